@@ -1,0 +1,1 @@
+"""Numba kernels only. Nothing here validates input: the public modules do that first."""

@@ -1,0 +1,304 @@
+"""FABRIK (Forward And Backward Reaching IK) for chains of any length.
+
+Public, validating wrappers over the njit kernels in ``meep_ik._kernels.fabrik``:
+
+* :func:`fabrik3d_solve_primitive` - one chain as a packed float32 XYZ buffer ``(3n,)``.
+* :func:`fabrik_solve` - one chain as ``(n, 3)`` positions and ``(n, 4)`` world rotations.
+* :func:`fabrik_solve_batch` - many chains of one length, lock-step, optionally parallel.
+* :func:`fabrik_solve_ragged` - many chains of mixed lengths packed end to end.
+
+Semantics (SEMANTICS.md section 1): the root is pinned on ``origin``; an unreachable target
+(``|target - origin| > sum(lengths)``) lays the chain straight toward it without iterating;
+otherwise backward + forward passes repeat until the squared tip-to-target distance is
+``<= distance_tolerance`` or ``max_iterations`` passes ran.  Coincident joints, zero-length
+bones and ``target == origin`` are handled: finite input never gives NaN (a joint with no
+direction to its neighbour steps along the origin-to-target direction, or +Y when target ==
+origin).  Optional joint limits (cones and hinges) are off by default and cost nothing then.
+"""
+import threading
+from typing import NamedTuple
+
+import numpy as np
+
+from . import _validate as V
+from ._kernels import fabrik as K
+
+__all__ = [
+    "FabrikResult",
+    "FabrikBatchResult",
+    "fabrik3d_solve_primitive",
+    "fabrik_solve",
+    "fabrik_solve_batch",
+    "fabrik_solve_ragged",
+    "warmup",
+]
+
+SCRATCH_JOINTS = 64
+
+
+class FabrikResult(NamedTuple):
+    """Outcome of one chain: passes run (0 = nothing to iterate) and final squared tip error."""
+    iterations: int
+    distance_sq: float
+
+
+class FabrikBatchResult(NamedTuple):
+    """Per-chain outcome of a batch: ``iterations`` (m,) int32, ``distance_sq`` (m,) float32."""
+    iterations: np.ndarray
+    distance_sq: np.ndarray
+
+
+# One preallocated scratch per Python thread: kernels release the GIL, so a scratch shared by
+# threads would let two solves overwrite each other's workspace.
+_tls = threading.local()
+_NO_ROT = np.zeros((0, 4), np.float32)
+_NO_CONE = np.zeros(0, np.float32)
+_NO_HINGE = np.zeros((0, 3), np.float32)
+
+
+def _scratch():
+    s = getattr(_tls, "scratch", None)
+    if s is None:
+        s = _tls.scratch = np.empty((K.workspace_rows(SCRATCH_JOINTS), 1), np.float32)
+    return s
+
+
+def _check_common(max_iterations, distance_tolerance):
+    it = V.integer("max_iterations", max_iterations, minimum=1)
+    tol = V.real("distance_tolerance", distance_tolerance, minimum=0.0)
+    return it, np.float32(tol)
+
+
+def _check_lengths(lengths, n, shape, name="lengths"):
+    V.array(name, lengths, shape)
+    if lengths.shape[-1] != n - 1:
+        raise ValueError(
+            f"{name}: expected {n - 1} bone lengths for {n} joints (lengths[i] = joint i to i+1), "
+            f"got {lengths.shape[-1]}"
+        )
+    V.finite(name, lengths)
+    V.non_negative(name, lengths)
+
+
+def _check_limits(cone_limits, hinge_axes, n):
+    """Normalise the optional joint limits; returns (limited, cone (n-1,), hinge (n-1, 3))."""
+    if cone_limits is None and hinge_axes is None:
+        return False, _NO_CONE, _NO_HINGE
+    if cone_limits is None:
+        cone = np.full(n - 1, np.pi, np.float32)
+    else:
+        cone = V.array("cone_limits", cone_limits, (n - 1,))
+        V.finite("cone_limits", cone)
+        V.non_negative("cone_limits", cone)
+    if hinge_axes is None:
+        hinge = np.zeros((n - 1, 3), np.float32)
+    else:
+        V.array("hinge_axes", hinge_axes, (n - 1, 3))
+        V.finite("hinge_axes", hinge_axes)
+        norms = np.linalg.norm(hinge_axes, axis=1)
+        if ((norms > 0) & (np.abs(norms - 1) > 1e-3)).any():
+            raise ValueError("hinge_axes: each row must be a unit axis, or zeros for no hinge; normalise the rows")
+        hinge = hinge_axes
+    return True, cone, hinge
+
+
+def _check_vec3(name, a):
+    V.array(name, a, (3,))
+    V.finite(name, a)
+
+
+def fabrik3d_solve_primitive(positions, lengths, origin, target, max_iterations=4,
+                             distance_tolerance=1e-7, *, cone_limits=None, hinge_axes=None):
+    """Solve one chain in place on a packed XYZ buffer.
+
+    positions: float32 (3n,), joint j at ``positions[3j:3j+3]``, root first; written in place.
+    lengths: float32 (n-1,), ``lengths[i]`` = distance from joint i to joint i+1 (>= 0).
+    origin, target: float32 (3,) root anchor and goal of the tip.
+    max_iterations: passes (backward + forward) at most, >= 1.
+    distance_tolerance: early exit when the *squared* tip-to-target distance is <= this.
+    cone_limits: optional float32 (n-1,), radians: bone i may turn at most this far from bone
+        i-1 (bone 0: from its direction before the solve).
+    hinge_axes: optional float32 (n-1, 3) unit world axes (zero row = none): bone i stays in the
+        plane perpendicular to its axis.  With limits the unreachable shortcut is not taken.
+
+    Chains of up to 64 joints use a preallocated per-thread scratch (no allocation); longer
+    chains allocate a temporary.  Returns :class:`FabrikResult`.
+    """
+    V.array("positions", positions, (None,), writable=True)
+    if positions.shape[0] % 3 or positions.shape[0] == 0:
+        raise ValueError(
+            f"positions: expected packed XYZ of length 3n (n >= 1), got length {positions.shape[0]}; "
+            "use positions.reshape(-1) of an (n, 3) array"
+        )
+    n = positions.shape[0] // 3
+    V.finite("positions", positions)
+    _check_lengths(lengths, n, (None,))
+    _check_vec3("origin", origin)
+    _check_vec3("target", target)
+    it, tol = _check_common(max_iterations, distance_tolerance)
+    limited, cone, hinge = _check_limits(cone_limits, hinge_axes, n)
+    V.no_alias([("positions", positions)], [("lengths", lengths), ("origin", origin), ("target", target)])
+    pos = positions.reshape(n, 3)
+    i, d2 = K.solve_single(pos, lengths, origin, target, _NO_ROT, False, it, tol, _scratch(), limited, cone, hinge)
+    return FabrikResult(int(i), float(d2))
+
+
+def fabrik_solve(positions, rotations, lengths, origin, target, max_iterations=4,
+                 distance_tolerance=1e-7, *, cone_limits=None, hinge_axes=None):
+    """Solve one chain of joints in place: positions and world rotations.
+
+    positions: float32 (n, 3), root first; rotations: float32 (n, 4) world rotations x, y, z, w.
+    After the position pass, bone i's rotation becomes ``delta * rotation`` where ``delta`` is
+    the shortest arc from the bone's direction before to its direction after.  The tip joint has
+    no bone of its own and keeps its world rotation; a bone of zero length keeps its rotation.
+    Other arguments as in :func:`fabrik3d_solve_primitive`.  Returns :class:`FabrikResult`.
+    """
+    V.array("positions", positions, (None, 3), writable=True)
+    n = positions.shape[0]
+    if n == 0:
+        raise ValueError("positions: the chain needs at least one joint")
+    V.array("rotations", rotations, (n, 4), writable=True)
+    V.finite("positions", positions)
+    V.finite("rotations", rotations)
+    _check_lengths(lengths, n, (None,))
+    _check_vec3("origin", origin)
+    _check_vec3("target", target)
+    it, tol = _check_common(max_iterations, distance_tolerance)
+    limited, cone, hinge = _check_limits(cone_limits, hinge_axes, n)
+    V.no_alias([("positions", positions), ("rotations", rotations)],
+               [("lengths", lengths), ("origin", origin), ("target", target)])
+    i, d2 = K.solve_single(positions, lengths, origin, target, rotations, True, it, tol, _scratch(),
+                           limited, cone, hinge)
+    return FabrikResult(int(i), float(d2))
+
+
+def _batch_outputs(m, iterations, distance_sq):
+    if iterations is None:
+        iterations = np.zeros(m, np.int32)
+    else:
+        V.array("iterations", iterations, (m,), np.int32, writable=True)
+    if distance_sq is None:
+        distance_sq = np.zeros(m, np.float32)
+    else:
+        V.array("distance_sq", distance_sq, (m,), writable=True)
+    return iterations, distance_sq
+
+
+def fabrik_solve_batch(positions, lengths, origins, targets, max_iterations=4, distance_tolerance=1e-7,
+                       *, rotations=None, parallel=False, cone_limits=None, hinge_axes=None,
+                       iterations=None, distance_sq=None):
+    """Solve m chains of n joints each in one call, in place.
+
+    positions: float32 (m, n, 3); lengths: float32 (n-1,) shared by all chains or (m, n-1);
+    origins, targets: float32 (m, 3); rotations: optional float32 (m, n, 4) world rotations,
+    updated as in :func:`fabrik_solve`.  Chains advance in lock-step (vectorised across
+    chains); each chain stops on its own tolerance, so results are bit-identical to solving the
+    chains one by one.  ``parallel=True`` spreads blocks of 256 chains over numba threads, with
+    results bit-identical to serial (worth it from a few thousand chains; it costs 1-2 us to
+    start).  Joint limits, shared by all chains, as in :func:`fabrik3d_solve_primitive`.
+    ``iterations`` (m,) int32 and ``distance_sq`` (m,) float32 may be passed to be filled.
+    Returns :class:`FabrikBatchResult`.
+    """
+    V.array("positions", positions, (None, None, 3), writable=True)
+    m, n = positions.shape[0], positions.shape[1]
+    if n == 0:
+        raise ValueError("positions: each chain needs at least one joint")
+    V.finite("positions", positions)
+    if isinstance(lengths, np.ndarray) and lengths.ndim == 2:
+        _check_lengths(lengths, n, (m, None))
+        lens = lengths
+    else:
+        _check_lengths(lengths, n, (None,))
+        lens = lengths.reshape(1, n - 1)
+    V.array("origins", origins, (m, 3))
+    V.array("targets", targets, (m, 3))
+    V.finite("origins", origins)
+    V.finite("targets", targets)
+    if rotations is not None:
+        V.array("rotations", rotations, (m, n, 4), writable=True)
+        V.finite("rotations", rotations)
+    it, tol = _check_common(max_iterations, distance_tolerance)
+    limited, cone, hinge = _check_limits(cone_limits, hinge_axes, n)
+    iterations, distance_sq = _batch_outputs(m, iterations, distance_sq)
+    V.no_alias([("positions", positions), ("rotations", rotations), ("iterations", iterations),
+                ("distance_sq", distance_sq)],
+               [("lengths", lengths), ("origins", origins), ("targets", targets)])
+    do_rot = rotations is not None
+    rot = rotations if do_rot else np.zeros((m, 0, 4), np.float32)
+    if m:
+        kernel = K.solve_batch_parallel if parallel else K.solve_batch
+        kernel(positions, lens, origins, targets, rot, do_rot, it, tol, iterations, distance_sq,
+               limited, cone, hinge)
+    return FabrikBatchResult(iterations, distance_sq)
+
+
+def fabrik_solve_ragged(positions, lengths, offsets, origins, targets, max_iterations=4,
+                        distance_tolerance=1e-7, *, rotations=None, parallel=False,
+                        iterations=None, distance_sq=None):
+    """Solve m chains of mixed lengths packed end to end, in place.
+
+    positions: float32 (total, 3); chain k owns rows ``offsets[k]:offsets[k+1]``.
+    offsets: int64 (m+1,), non-decreasing, ``offsets[0] == 0``, ``offsets[-1] == total``.
+    lengths: float32 (total - m,): chain k's n_k - 1 bone lengths, packed in chain order
+        (chain k's start at ``offsets[k] - k``).  Empty chains are allowed and skipped.
+    origins, targets: float32 (m, 3); rotations: optional float32 (total, 4).
+    Same per-chain results as :func:`fabrik_solve` (bit-identical); no joint limits here.
+    Returns :class:`FabrikBatchResult`.
+    """
+    V.array("positions", positions, (None, 3), writable=True)
+    total = positions.shape[0]
+    V.array("offsets", offsets, (None,), np.int64)
+    if offsets.shape[0] < 1 or offsets[0] != 0 or offsets[-1] != total or (np.diff(offsets) < 0).any():
+        raise ValueError(
+            f"offsets: expected a non-decreasing int64 array from 0 to len(positions) = {total}, "
+            "one entry per chain start plus the end"
+        )
+    m = offsets.shape[0] - 1
+    n_empty = int((np.diff(offsets) == 0).sum())
+    V.array("lengths", lengths, (total - m + n_empty,))
+    V.finite("lengths", lengths)
+    V.non_negative("lengths", lengths)
+    if n_empty:
+        raise ValueError("offsets: empty chains are not supported; drop them from offsets")
+    V.finite("positions", positions)
+    V.array("origins", origins, (m, 3))
+    V.array("targets", targets, (m, 3))
+    V.finite("origins", origins)
+    V.finite("targets", targets)
+    if rotations is not None:
+        V.array("rotations", rotations, (total, 4), writable=True)
+        V.finite("rotations", rotations)
+    it, tol = _check_common(max_iterations, distance_tolerance)
+    iterations, distance_sq = _batch_outputs(m, iterations, distance_sq)
+    V.no_alias([("positions", positions), ("rotations", rotations), ("iterations", iterations),
+                ("distance_sq", distance_sq)],
+               [("lengths", lengths), ("offsets", offsets), ("origins", origins), ("targets", targets)])
+    do_rot = rotations is not None
+    rot = rotations if do_rot else _NO_ROT
+    kernel = K.solve_ragged_parallel if parallel else K.solve_ragged
+    kernel(positions, lengths, offsets, origins, targets, rot, do_rot, it, tol, iterations, distance_sq)
+    return FabrikBatchResult(iterations, distance_sq)
+
+
+def warmup():
+    """Compile (or load from the disk cache) every FABRIK kernel on a tiny chain."""
+    f = np.float32
+    pos = np.zeros((1, 3, 3), f)
+    pos[0, :, 1] = [0, 1, 2]
+    lens = np.ones(2, f)
+    o = np.zeros((1, 3), f)
+    t = np.array([[1.0, 1.0, 0.0]], f)
+    rot = np.tile(np.array([0, 0, 0, 1], f), (1, 3, 1))
+    fabrik3d_solve_primitive(pos[0].reshape(-1).copy(), lens, o[0], t[0])
+    fabrik3d_solve_primitive(pos[0].reshape(-1).copy(), lens, o[0], t[0], cone_limits=np.full(2, 1.0, f))
+    fabrik_solve(pos[0].copy(), rot[0].copy(), lens, o[0], t[0])
+    fabrik_solve(pos[0].copy(), rot[0].copy(), lens, o[0], t[0], cone_limits=np.full(2, 1.0, f))
+    for par in (False, True):
+        fabrik_solve_batch(pos.copy(), lens, o, t, parallel=par)
+        fabrik_solve_batch(pos.copy(), lens, o, t, rotations=rot.copy(), parallel=par)
+        fabrik_solve_batch(pos.copy(), lens, o, t, parallel=par, cone_limits=np.full(2, 1.0, f))
+        fabrik_solve_batch(pos.copy(), lens, o, t, rotations=rot.copy(), parallel=par,
+                           cone_limits=np.full(2, 1.0, f))
+        off = np.array([0, 3], np.int64)
+        fabrik_solve_ragged(pos[0].copy(), lens, off, o, t, parallel=par)
+        fabrik_solve_ragged(pos[0].copy(), lens, off, o, t, rotations=rot[0].copy(), parallel=par)

@@ -1,0 +1,161 @@
+"""Plain-Python FABRIK: the same semantics as ``meep_ik.fabrik``, written to be obviously right.
+
+Chains are lists of ``(x, y, z)`` tuples; rotations lists of ``(x, y, z, w)``.  float64
+throughout (Python floats), so agreement with the float32 kernels is to float32 rounding.
+"""
+import math
+
+__all__ = ["fabrik_reference", "fabrik_rotations_reference"]
+
+TINY2 = 1e-30
+
+
+def _sub(a, b):
+    return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
+
+
+def _add_scaled(a, d, s):
+    return (a[0] + d[0] * s, a[1] + d[1] * s, a[2] + d[2] * s)
+
+
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _unit(v, fallback):
+    l2 = _dot(v, v)
+    if l2 <= TINY2:
+        return fallback
+    inv = 1.0 / math.sqrt(l2)
+    return (v[0] * inv, v[1] * inv, v[2] * inv)
+
+
+def _perpendicular(v):
+    ax, ay, az = abs(v[0]), abs(v[1]), abs(v[2])
+    if ax <= ay and ax <= az:
+        p = (0.0, -v[2], v[1])
+    elif ay <= az:
+        p = (v[2], 0.0, -v[0])
+    else:
+        p = (-v[1], v[0], 0.0)
+    return _unit(p, (1.0, 0.0, 0.0))
+
+
+def _constrain(d, r, cone, h):
+    """Hinge: project d (and r) into the plane perpendicular to h; cone: clamp angle(d, r)."""
+    hinge = _dot(h, h) > 0.0
+    if hinge:
+        k = _dot(r, h)
+        r = _unit(_add_scaled(r, h, -k), _perpendicular(h))
+        k = _dot(d, h)
+        d = _unit(_add_scaled(d, h, -k), r)
+    if cone < math.pi:
+        c = _dot(d, r)
+        cmax = math.cos(cone)
+        if c < cmax:
+            if hinge:
+                f = (h[1] * r[2] - h[2] * r[1], h[2] * r[0] - h[0] * r[2], h[0] * r[1] - h[1] * r[0])
+            else:
+                f = _perpendicular(r)
+            q = _unit(_add_scaled(d, r, -c), f)
+            s = math.sin(cone)
+            d = (r[0] * cmax + q[0] * s, r[1] * cmax + q[1] * s, r[2] * cmax + q[2] * s)
+    return d
+
+
+def fabrik_reference(joints, lengths, origin, target, max_iterations=4, distance_tolerance=1e-7,
+                     cone_limits=None, hinge_axes=None):
+    """Solve one chain; returns ``(new_joints, iterations, distance_sq)``.
+
+    joints: list of n (x, y, z); lengths: n-1 floats; origin, target: (x, y, z).
+    cone_limits (n-1 floats) / hinge_axes (n-1 unit triples or zeros): optional joint limits.
+    """
+    p = [tuple(float(c) for c in j) for j in joints]
+    L = [float(x) for x in lengths]
+    o = tuple(float(c) for c in origin)
+    t = tuple(float(c) for c in target)
+    n = len(p)
+    u = _unit(_sub(t, o), (0.0, 1.0, 0.0))
+    neg_u = (-u[0], -u[1], -u[2])
+    limited = cone_limits is not None or hinge_axes is not None
+    cone = [float(c) for c in cone_limits] if cone_limits is not None else [math.pi] * (n - 1)
+    hinge = [tuple(float(c) for c in h) for h in hinge_axes] if hinge_axes is not None else [(0.0, 0.0, 0.0)] * (n - 1)
+    r0 = _unit(_sub(p[1], p[0]), u) if n > 1 else u
+
+    def err():
+        d = _sub(p[-1], t)
+        return _dot(d, d)
+
+    if not limited and math.sqrt(_dot(_sub(t, o), _sub(t, o))) > sum(L):
+        p[0] = o
+        for i in range(n - 1):
+            p[i + 1] = _add_scaled(p[i], u, L[i])
+        return p, 0, err()
+    if p[0] == o and err() <= distance_tolerance:
+        return p, 0, err()
+    iterations = 0
+    for it in range(max_iterations):
+        iterations = it + 1
+        p[-1] = t
+        e = r0
+        for j in range(n - 2, -1, -1):
+            if limited:
+                d = _unit(_sub(p[j + 1], p[j]), u)
+                if j < n - 2:
+                    d = _constrain(d, e, cone[j + 1], (0.0, 0.0, 0.0))
+                if j == 0:
+                    d = _constrain(d, r0, cone[0], (0.0, 0.0, 0.0))
+                d = _constrain(d, d, math.pi, hinge[j])
+                p[j] = _add_scaled(p[j + 1], d, -L[j])
+                e = d
+            else:
+                back = _unit(_sub(p[j], p[j + 1]), neg_u)
+                p[j] = _add_scaled(p[j + 1], back, L[j])
+        p[0] = o
+        prev = r0
+        for i in range(n - 1):
+            d = _unit(_sub(p[i + 1], p[i]), prev if limited else u)
+            if limited:
+                d = _constrain(d, prev, cone[i], hinge[i])
+            p[i + 1] = _add_scaled(p[i], d, L[i])
+            prev = d
+        if err() <= distance_tolerance:
+            break
+    return p, iterations, err()
+
+
+def _qmul(a, b):
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return (aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz)
+
+
+def _from_unit_vectors(u, v):
+    d = _dot(u, v)
+    if d < -1.0 + 1e-6:
+        px, py, pz = _perpendicular(u)
+        return (px, py, pz, 0.0)
+    c = (u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0])
+    q = (c[0], c[1], c[2], 1.0 + d)
+    n = math.sqrt(sum(x * x for x in q))
+    return tuple(x / n for x in q)
+
+
+def fabrik_rotations_reference(before, after, rotations):
+    """World rotations after a solve: bone i gets the shortest arc before->after times its rotation.
+
+    The tip joint and zero-length bones keep their rotation.  Returns a new list.
+    """
+    out = [tuple(float(c) for c in r) for r in rotations]
+    for i in range(len(before) - 1):
+        b = _sub(before[i + 1], before[i])
+        a = _sub(after[i + 1], after[i])
+        if _dot(b, b) <= 1e-24 or _dot(a, a) <= 1e-24:
+            continue
+        q = _qmul(_from_unit_vectors(_unit(b, b), _unit(a, a)), out[i])
+        nq = math.sqrt(sum(x * x for x in q))
+        out[i] = tuple(x / nq for x in q)
+    return out

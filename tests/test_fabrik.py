@@ -1,0 +1,410 @@
+"""FABRIK: invariants of SEMANTICS.md section 1, reference agreement, batch/parallel identity."""
+import math
+import threading
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st, HealthCheck
+
+import meep_ik.fabrik as F
+from meep_ik.reference.fabrik import fabrik_reference, fabrik_rotations_reference
+
+f32 = np.float32
+
+
+def random_chain(rng, n, scale=1.0, zero_frac=0.0):
+    lengths = rng.uniform(0.2, 1.5, n - 1).astype(f32) * f32(scale)
+    if zero_frac:
+        lengths[rng.random(n - 1) < zero_frac] = 0
+    dirs = rng.normal(size=(n - 1, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    pos = np.zeros((n, 3))
+    pos[1:] = np.cumsum(dirs * lengths[:, None], axis=0)
+    return pos.astype(f32), lengths
+
+
+def random_rotations(rng, n):
+    q = rng.normal(size=(n, 4))
+    return (q / np.linalg.norm(q, axis=1, keepdims=True)).astype(f32)
+
+
+def bone_lengths(pos):
+    return np.linalg.norm(np.diff(pos.astype(np.float64), axis=-2), axis=-1)
+
+
+chains = st.builds(
+    lambda seed, n, zero, tfrac, offset: (seed, n, zero, tfrac, offset),
+    st.integers(0, 2**31), st.integers(2, 14), st.sampled_from([0.0, 0.3]),
+    st.floats(0.0, 1.6), st.floats(-50, 50),
+)
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(chains)
+def test_invariants_root_lengths_finite_and_reach(case):
+    seed, n, zero, tfrac, offset = case
+    rng = np.random.default_rng(seed)
+    pos, lengths = random_chain(rng, n, zero_frac=zero)
+    pos += f32(offset)
+    origin = (pos[0] + rng.normal(size=3) * 0.3).astype(f32)
+    d = rng.normal(size=3)
+    target = (origin + d / np.linalg.norm(d) * tfrac * lengths.sum()).astype(f32)
+    res = F.fabrik3d_solve_primitive(pos.reshape(-1), lengths, origin, target, 300, 1e-7)
+    assert np.isfinite(pos).all()
+    assert np.array_equal(pos[0], origin)                       # root pinned exactly
+    np.testing.assert_allclose(bone_lengths(pos), lengths, rtol=1e-5, atol=2e-6 * (1 + abs(offset)))
+    dist = float(np.linalg.norm(target.astype(np.float64) - origin))
+    if dist > lengths.astype(np.float64).sum() * (1 + 1e-6):
+        assert res.iterations == 0
+    elif dist < 0.98 * lengths.sum() and lengths.max() < 0.5 * lengths.sum():
+        # reachable with slack: FABRIK converges; the kernel reports what it measured
+        assert res.distance_sq <= 1e-7 + 1e-10 * offset**2
+        assert res.distance_sq == pytest.approx(float(np.sum((pos[-1] - target.astype(np.float64)) ** 2)), abs=1e-9)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**31), st.integers(2, 12), st.floats(1.01, 5.0))
+def test_unreachable_lays_chain_straight_toward_target(seed, n, over):
+    rng = np.random.default_rng(seed)
+    pos, lengths = random_chain(rng, n)
+    origin = rng.normal(size=3).astype(f32)
+    d = rng.normal(size=3)
+    u = d / np.linalg.norm(d)
+    target = (origin + u * over * lengths.sum()).astype(f32)
+    res = F.fabrik3d_solve_primitive(pos.reshape(-1), lengths, origin, target)
+    assert res.iterations == 0
+    want = origin + np.concatenate([[0], np.cumsum(lengths)])[:, None] * u
+    np.testing.assert_allclose(pos, want, atol=1e-5 * lengths.sum())
+    np.testing.assert_allclose(res.distance_sq, ((over - 1) * lengths.sum()) ** 2, rtol=1e-3)
+
+
+def test_tolerance_is_squared_distance_and_early_exit():
+    pos = np.array([[0, 0, 0], [0, 1, 0], [0, 2, 0], [0, 3, 0]], f32)
+    lengths = np.ones(3, f32)
+    target = np.array([1.0, 2.0, 0.5], f32)
+    loose = pos.copy()
+    r_loose = F.fabrik3d_solve_primitive(loose.reshape(-1), lengths, pos[0].copy(), target, 50, 1e-2)
+    tight = pos.copy()
+    r_tight = F.fabrik3d_solve_primitive(tight.reshape(-1), lengths, pos[0].copy(), target, 50, 1e-10)
+    assert r_loose.distance_sq <= 1e-2 < (1e-2) ** 0.5  # a squared threshold, not a distance
+    assert 1 <= r_loose.iterations < r_tight.iterations
+    # already solved: nothing moves, zero iterations
+    again = tight.copy()
+    r = F.fabrik3d_solve_primitive(again.reshape(-1), lengths, pos[0].copy(), tight[-1].copy(), 50, 1e-10)
+    assert r.iterations == 0 and np.array_equal(again, tight)
+    # max_iterations bounds the passes
+    capped = pos.copy()
+    assert F.fabrik3d_solve_primitive(capped.reshape(-1), lengths, pos[0].copy(), target, 1, 0.0).iterations == 1
+
+
+@pytest.mark.parametrize("case", ["coincident", "zero_lengths", "target_on_origin", "all_zero", "single_joint"])
+def test_degenerate_input_stays_finite(case):
+    n = 6
+    pos = np.zeros((n, 3), f32)
+    lengths = np.ones(n - 1, f32)
+    origin = np.zeros(3, f32)
+    target = np.array([1.0, 2.0, 0.0], f32)
+    if case == "zero_lengths":
+        pos[:, 1] = np.arange(n)
+        lengths[::2] = 0
+    elif case == "target_on_origin":
+        pos[:, 0] = np.arange(n)
+        target = origin.copy()
+    elif case == "all_zero":
+        lengths[:] = 0
+        target = origin.copy()
+    elif case == "single_joint":
+        pos, lengths = pos[:1].copy(), lengths[:0].copy()
+    rot = np.tile(np.array([0, 0, 0, 1], f32), (len(pos), 1))
+    F.fabrik_solve(pos, rot, lengths, origin, target, 20)
+    assert np.isfinite(pos).all() and np.isfinite(rot).all()
+    np.testing.assert_allclose(np.linalg.norm(rot, axis=1), 1, atol=1e-6)
+    np.testing.assert_allclose(bone_lengths(pos), lengths, atol=1e-5)
+    assert np.array_equal(pos[0], origin)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**31), st.integers(2, 12), st.floats(0.1, 1.5), st.booleans())
+def test_njit_agrees_with_reference(seed, n, tfrac, limited):
+    rng = np.random.default_rng(seed)
+    pos, lengths = random_chain(rng, n)
+    origin = pos[0].copy()
+    d = rng.normal(size=3)
+    target = (origin + d / np.linalg.norm(d) * tfrac * lengths.sum()).astype(f32)
+    kw = {}
+    if limited:
+        kw = dict(cone_limits=rng.uniform(0.5, 2.5, n - 1).astype(f32))
+    want, it_ref, _ = fabrik_reference(pos.tolist(), lengths.tolist(), origin.tolist(), target.tolist(), 6, 0.0,
+                                       **{k: v.tolist() for k, v in kw.items()})
+    got = pos.copy()
+    res = F.fabrik3d_solve_primitive(got.reshape(-1), lengths, origin, target, 6, 0.0, **kw)
+    if res.distance_sq > 1e-10:  # float32 can land exactly on the target a pass earlier
+        assert res.iterations == it_ref
+    np.testing.assert_allclose(got, np.array(want), atol=2e-4 * lengths.sum())
+
+
+def test_rotations_follow_bones_and_match_reference():
+    rng = np.random.default_rng(3)
+    pos, lengths = random_chain(rng, 7)
+    rot = random_rotations(rng, 7)
+    before, rot0 = pos.copy(), rot.copy()
+    target = (pos[0] + np.array([1.0, 1.5, -0.5])).astype(f32)
+    F.fabrik_solve(pos, rot, lengths, pos[0].copy(), target, 10)
+    want = fabrik_rotations_reference(before.astype(float).tolist(), pos.astype(float).tolist(), rot0.tolist())
+    np.testing.assert_allclose(rot, np.array(want), atol=1e-6)
+    assert np.array_equal(rot[-1], rot0[-1])  # the tip has no bone: its rotation is kept
+    # delta = rot_new * rot_old^-1 carries each bone's old direction onto its new one
+    from scipy.spatial.transform import Rotation as R
+    for i in range(6):
+        delta = R.from_quat(rot[i].astype(float)) * R.from_quat(rot0[i].astype(float)).inv()
+        b0 = before[i + 1] - before[i]
+        b1 = pos[i + 1] - pos[i]
+        np.testing.assert_allclose(delta.apply(b0 / np.linalg.norm(b0)), b1 / np.linalg.norm(b1), atol=1e-5)
+
+
+def make_batch(rng, m, n, per_chain_lengths=False):
+    P = np.empty((m, n, 3), f32)
+    Ls = np.empty((m, n - 1), f32)
+    for k in range(m):
+        P[k], Ls[k] = random_chain(rng, n)
+    if not per_chain_lengths:
+        Ls[:] = Ls[0]
+        for k in range(m):  # rebuild with the shared lengths
+            d = np.diff(P[k].astype(float), axis=0)
+            d /= np.linalg.norm(d, axis=1, keepdims=True)
+            P[k, 1:] = np.cumsum(d * Ls[0][:, None], axis=0)
+    O = P[:, 0].copy()
+    d = rng.normal(size=(m, 3))
+    frac = rng.uniform(0.0, 1.3, (m, 1))
+    T = (O + d / np.linalg.norm(d, axis=1, keepdims=True) * frac * Ls.sum(1, keepdims=True)).astype(f32)
+    T[::7] = O[::7]  # some targets on the origin
+    return P, (Ls if per_chain_lengths else Ls[0].copy()), O, T
+
+
+@pytest.mark.parametrize("per_chain", [False, True])
+@pytest.mark.parametrize("limited", [False, True])
+def test_batch_equals_loop_of_singles_and_parallel_equals_serial(per_chain, limited):
+    rng = np.random.default_rng(11)
+    m, n = 600, 8  # not a multiple of the 256-chain block
+    P, L, O, T = make_batch(rng, m, n, per_chain)
+    R0 = np.tile(random_rotations(rng, n), (m, 1, 1))
+    kw = dict(cone_limits=np.full(n - 1, 1.2, f32)) if limited else {}
+    Pb, Rb = P.copy(), R0.copy()
+    res = F.fabrik_solve_batch(Pb, L, O, T, 10, 1e-7, rotations=Rb, **kw)
+    Pp, Rp = P.copy(), R0.copy()
+    resp = F.fabrik_solve_batch(Pp, L, O, T, 10, 1e-7, rotations=Rp, parallel=True, **kw)
+    assert np.array_equal(Pb, Pp) and np.array_equal(Rb, Rp)
+    assert np.array_equal(res.iterations, resp.iterations) and np.array_equal(res.distance_sq, resp.distance_sq)
+    for k in range(m):
+        p, r = P[k].copy(), R0[k].copy()
+        one = F.fabrik_solve(p, r, L[k] if per_chain else L, O[k], T[k], 10, 1e-7, **kw)
+        assert np.array_equal(p, Pb[k]) and np.array_equal(r, Rb[k]), k
+        assert one.iterations == res.iterations[k] and np.float32(one.distance_sq) == res.distance_sq[k]
+    assert (res.iterations > 1).any() and ((res.iterations == 0).any() or limited)  # exercised both exits
+
+
+def test_positions_only_batch_equals_primitive():
+    rng = np.random.default_rng(5)
+    P, L, O, T = make_batch(rng, 300, 5)
+    Pb = P.copy()
+    F.fabrik_solve_batch(Pb, L, O, T, 7)
+    for k in range(300):
+        p = P[k].copy()
+        F.fabrik3d_solve_primitive(p.reshape(-1), L, O[k], T[k], 7)
+        assert np.array_equal(p, Pb[k])
+
+
+@pytest.mark.parametrize("parallel", [False, True])
+def test_ragged_equals_singles(parallel):
+    rng = np.random.default_rng(8)
+    sizes = rng.integers(1, 20, 150)
+    sizes[3] = 80  # longer than the 64-joint scratch
+    chains = [random_chain(rng, int(s)) for s in sizes]
+    pos = np.concatenate([c[0] for c in chains])
+    lengths = np.concatenate([c[1] for c in chains])
+    offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    O = np.array([c[0][0] for c in chains], f32)
+    T = (O + rng.normal(size=(len(sizes), 3)) * 2).astype(f32)
+    rot = random_rotations(rng, len(pos))
+    P2, R2 = pos.copy(), rot.copy()
+    res = F.fabrik_solve_ragged(P2, lengths, offsets, O, T, 9, rotations=R2, parallel=parallel)
+    for k, (p, l) in enumerate(chains):
+        p = p.copy()
+        r = rot[offsets[k]:offsets[k + 1]].copy()
+        one = F.fabrik_solve(p, r, l, O[k], T[k], 9)
+        assert np.array_equal(p, P2[offsets[k]:offsets[k + 1]])
+        assert np.array_equal(r, R2[offsets[k]:offsets[k + 1]])
+        assert one.iterations == res.iterations[k]
+
+
+def test_long_chain_beyond_scratch_matches_reference():
+    rng = np.random.default_rng(2)
+    pos, lengths = random_chain(rng, 100, scale=0.1)
+    target = (pos[0] + np.array([2.0, 3.0, 1.0])).astype(f32)
+    want, _, _ = fabrik_reference(pos.tolist(), lengths.tolist(), pos[0].tolist(), target.tolist(), 5, 0.0)
+    got = pos.copy()
+    F.fabrik3d_solve_primitive(got.reshape(-1), lengths, pos[0].copy(), target, 5, 0.0)
+    np.testing.assert_allclose(got, np.array(want), atol=1e-3)
+
+
+def test_threads_do_not_share_scratch():
+    rng = np.random.default_rng(4)
+    cases = []
+    for _ in range(8):
+        pos, lengths = random_chain(rng, 40)
+        target = (pos[0] + rng.normal(size=3) * 5).astype(f32)
+        want = pos.copy()
+        F.fabrik3d_solve_primitive(want.reshape(-1), lengths, pos[0].copy(), target, 50, 0.0)
+        cases.append((pos, lengths, target, want))
+    bad = []
+
+    def work(i):
+        pos, lengths, target, want = cases[i]
+        for _ in range(200):
+            p = pos.copy()
+            F.fabrik3d_solve_primitive(p.reshape(-1), lengths, pos[0].copy(), target, 50, 0.0)
+            if not np.array_equal(p, want):
+                bad.append(i)
+                return
+
+    ts = [threading.Thread(target=work, args=(i,)) for i in range(8)]
+    [t.start() for t in ts]
+    [t.join() for t in ts]
+    assert not bad
+
+
+# ------------------------------------------------------------------ joint limits
+
+def angle(u, v):
+    u = u / np.linalg.norm(u)
+    v = v / np.linalg.norm(v)
+    return math.acos(np.clip(np.dot(u, v), -1, 1))
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.integers(0, 2**31), st.integers(3, 10), st.floats(0.05, 1.5))
+def test_cone_limits_hold_at_every_bone(seed, n, cone):
+    rng = np.random.default_rng(seed)
+    # start inside the limits: a gently curved chain
+    lengths = rng.uniform(0.3, 1.0, n - 1).astype(f32)
+    pos = np.zeros((n, 3), f32)
+    pos[1:, 1] = np.cumsum(lengths)
+    r0 = np.array([0, 1.0, 0])
+    target = (rng.normal(size=3) * lengths.sum()).astype(f32)
+    cones = np.full(n - 1, cone, f32)
+    F.fabrik3d_solve_primitive(pos.reshape(-1), lengths, np.zeros(3, f32), target, 20, 1e-7, cone_limits=cones)
+    assert np.isfinite(pos).all()
+    np.testing.assert_allclose(bone_lengths(pos), lengths, rtol=1e-5, atol=1e-6)
+    bones = np.diff(pos.astype(float), axis=0)
+    assert angle(bones[0], r0) <= cone + 1e-4
+    for i in range(1, n - 1):
+        assert angle(bones[i], bones[i - 1]) <= cone + 1e-4
+
+
+def test_hinge_keeps_bones_in_plane_and_still_reaches():
+    n = 4
+    lengths = np.ones(n - 1, f32)
+    pos = np.zeros((n, 3), f32)
+    pos[1:, 1] = np.cumsum(lengths)
+    hinge = np.tile(np.array([0, 0, 1], f32), (n - 1, 1))   # bend in the XY plane only
+    for target in ([1.5, 1.5, 0.0], [0.5, -1.0, 0.0], [1.0, 1.0, 1.0]):
+        p = pos.copy()
+        target = np.array(target, f32)
+        res = F.fabrik3d_solve_primitive(p.reshape(-1), lengths, np.zeros(3, f32), target, 100, 1e-8,
+                                         hinge_axes=hinge)
+        bones = np.diff(p.astype(float), axis=0)
+        assert np.abs(bones[:, 2]).max() < 1e-5
+        if target[2] == 0:
+            assert res.distance_sq < 1e-6
+        else:
+            assert res.distance_sq > 0.9  # out of plane: cannot reach, but stays in plane
+
+
+def test_limits_off_is_the_unlimited_solver():
+    rng = np.random.default_rng(9)
+    pos, lengths = random_chain(rng, 6)
+    target = (pos[0] + 0.5).astype(f32)
+    a, b = pos.copy(), pos.copy()
+    F.fabrik3d_solve_primitive(a.reshape(-1), lengths, pos[0].copy(), target, 5)
+    F.fabrik3d_solve_primitive(b.reshape(-1), lengths, pos[0].copy(), target, 5, cone_limits=None, hinge_axes=None)
+    assert np.array_equal(a, b)
+
+
+# ------------------------------------------------------------------ bad input
+
+def good_args():
+    pos = np.zeros(12, f32)
+    pos[1::3] = np.arange(4)
+    return dict(positions=pos, lengths=np.ones(3, f32), origin=np.zeros(3, f32),
+                target=np.array([1, 1, 0], f32))
+
+
+@pytest.mark.parametrize("mutate, exc, words", [
+    (lambda a: a.update(positions=a["positions"].astype(np.float64)), TypeError, ["positions", "float32", "ascontiguousarray"]),
+    (lambda a: a.update(positions=list(a["positions"])), TypeError, ["positions", "numpy array"]),
+    (lambda a: a.update(lengths=np.ones(4, f32)), ValueError, ["lengths", "3 bone lengths"]),
+    (lambda a: a.update(lengths=np.array([1, -1, 1], f32)), ValueError, ["lengths", "negative"]),
+    (lambda a: a.update(lengths=np.array([1, np.nan, 1], f32)), ValueError, ["lengths", "NaN"]),
+    (lambda a: a.update(positions=np.zeros(24, f32)[::2]), ValueError, ["positions", "C-contiguous"]),
+    (lambda a: a.update(positions=np.zeros(11, f32)), ValueError, ["positions", "3n"]),
+    (lambda a: a.update(target=np.zeros(2, f32)), ValueError, ["target", "(3,)"]),
+    (lambda a: a.update(origin=np.zeros(3, np.float64)), TypeError, ["origin", "float32"]),
+    (lambda a: a.update(target=np.array([np.inf, 0, 0], f32)), ValueError, ["target", "finite"]),
+    (lambda a: a.update(target=a["positions"][3:6]), ValueError, ["positions", "shares memory", "target"]),
+    (lambda a: a.update(max_iterations=0), ValueError, ["max_iterations"]),
+    (lambda a: a.update(max_iterations=2.5), TypeError, ["max_iterations"]),
+    (lambda a: a.update(distance_tolerance=-1.0), ValueError, ["distance_tolerance"]),
+    (lambda a: a.update(cone_limits=np.ones(2, f32)), ValueError, ["cone_limits"]),
+    (lambda a: a.update(hinge_axes=np.ones((3, 3), f32)), ValueError, ["hinge_axes", "unit"]),
+])
+def test_primitive_rejects_bad_input_before_writing(mutate, exc, words):
+    args = good_args()
+    mutate(args)
+    snapshot = {k: np.copy(v) for k, v in args.items() if isinstance(v, np.ndarray)}
+    with pytest.raises(exc) as e:
+        F.fabrik3d_solve_primitive(**args)
+    for w in words:
+        assert w in str(e.value), (w, str(e.value))
+    for k, v in snapshot.items():
+        assert np.array_equal(args[k], v, equal_nan=True), k
+
+
+def test_read_only_output_is_rejected():
+    args = good_args()
+    args["positions"].setflags(write=False)
+    with pytest.raises(ValueError, match="read-only"):
+        F.fabrik3d_solve_primitive(**args)
+
+
+def test_batch_rejects_bad_input_before_writing():
+    rng = np.random.default_rng(0)
+    P, L, O, T = make_batch(rng, 10, 4)
+    rot = np.tile(np.array([0, 0, 0, 1], f32), (10, 4, 1))
+    P0, R0 = P.copy(), rot.copy()
+    bad_calls = [
+        (dict(targets=T[:9]), ValueError, "targets"),
+        (dict(lengths=np.ones((9, 3), f32)), ValueError, "lengths"),
+        (dict(rotations=rot[:, :3]), ValueError, "rotations"),
+        (dict(rotations=rot.astype(np.float64)), TypeError, "rotations"),
+        (dict(iterations=np.zeros(10, np.int64)), TypeError, "iterations"),
+        (dict(rotations=rot, distance_sq=np.zeros(20, f32)[::2]), ValueError, "C-contiguous"),
+        (dict(rotations=rot, iterations=np.zeros(10, np.int32), distance_sq=np.zeros(10, f32)[:9]), ValueError, "distance_sq"),
+    ]
+    for over, exc, word in bad_calls:
+        args = dict(positions=P, lengths=L, origins=O, targets=T)
+        kw = {k: v for k, v in over.items() if k in ("rotations", "iterations", "distance_sq")}
+        args.update({k: v for k, v in over.items() if k not in kw})
+        with pytest.raises(exc, match=word):
+            F.fabrik_solve_batch(args.pop("positions"), args.pop("lengths"), args.pop("origins"),
+                                 args.pop("targets"), **kw)
+        assert np.array_equal(P, P0) and np.array_equal(rot, R0)
+
+
+def test_ragged_rejects_bad_offsets():
+    pos = np.zeros((6, 3), f32)
+    with pytest.raises(ValueError, match="offsets"):
+        F.fabrik_solve_ragged(pos, np.ones(4, f32), np.array([0, 4, 5], np.int64), np.zeros((2, 3), f32),
+                              np.zeros((2, 3), f32))
+    with pytest.raises(TypeError, match="offsets"):
+        F.fabrik_solve_ragged(pos, np.ones(4, f32), np.array([0, 3, 6], np.int32), np.zeros((2, 3), f32),
+                              np.zeros((2, 3), f32))

@@ -54,6 +54,16 @@ _tls = threading.local()
 _NO_ROT = np.zeros((0, 4), np.float32)
 _NO_CONE = np.zeros(0, np.float32)
 _NO_HINGE = np.zeros((0, 3), np.float32)
+_ROWS = np.arange(4 * 1024 + 64, dtype=np.int64)
+_ROWS.setflags(write=False)
+
+
+def _row_table(n):
+    """Row index table ``R[i] == i`` covering a workspace of n joints (see backward_pass)."""
+    rows = K.workspace_rows(n)
+    if rows > _ROWS.shape[0]:
+        return np.arange(rows, dtype=np.int64)
+    return _ROWS
 
 
 def _scratch():
@@ -139,7 +149,8 @@ def fabrik3d_solve_primitive(positions, lengths, origin, target, max_iterations=
     limited, cone, hinge = _check_limits(cone_limits, hinge_axes, n)
     V.no_alias([("positions", positions)], [("lengths", lengths), ("origin", origin), ("target", target)])
     pos = positions.reshape(n, 3)
-    i, d2 = K.solve_single(pos, lengths, origin, target, _NO_ROT, False, it, tol, _scratch(), limited, cone, hinge)
+    i, d2 = K.solve_single(pos, lengths, origin, target, _NO_ROT, False, it, tol, _scratch(), _row_table(n),
+                             limited, cone, hinge)
     return FabrikResult(int(i), float(d2))
 
 
@@ -168,7 +179,7 @@ def fabrik_solve(positions, rotations, lengths, origin, target, max_iterations=4
     V.no_alias([("positions", positions), ("rotations", rotations)],
                [("lengths", lengths), ("origin", origin), ("target", target)])
     i, d2 = K.solve_single(positions, lengths, origin, target, rotations, True, it, tol, _scratch(),
-                           limited, cone, hinge)
+                           _row_table(n), limited, cone, hinge)
     return FabrikResult(int(i), float(d2))
 
 
@@ -228,7 +239,7 @@ def fabrik_solve_batch(positions, lengths, origins, targets, max_iterations=4, d
     if m:
         kernel = K.solve_batch_parallel if parallel else K.solve_batch
         kernel(positions, lens, origins, targets, rot, do_rot, it, tol, iterations, distance_sq,
-               limited, cone, hinge)
+               _row_table(n), limited, cone, hinge)
     return FabrikBatchResult(iterations, distance_sq)
 
 
@@ -276,7 +287,9 @@ def fabrik_solve_ragged(positions, lengths, offsets, origins, targets, max_itera
     do_rot = rotations is not None
     rot = rotations if do_rot else _NO_ROT
     kernel = K.solve_ragged_parallel if parallel else K.solve_ragged
-    kernel(positions, lengths, offsets, origins, targets, rot, do_rot, it, tol, iterations, distance_sq)
+    longest = int(np.diff(offsets).max()) if m else 0
+    kernel(positions, lengths, offsets, origins, targets, rot, do_rot, it, tol, iterations, distance_sq,
+           _row_table(longest))
     return FabrikBatchResult(iterations, distance_sq)
 
 

@@ -1,20 +1,21 @@
 """FABRIK kernels (njit only; the public wrappers in ``meep_ik.fabrik`` validate input).
 
 Layout.  Every solve, single or batched, runs on a *workspace* ``W`` of shape
-``(rows(n), bs)`` float32 holding ``bs`` chains of ``n`` joints in struct-of-arrays form, one
-column per chain:
+``(rows(n), bs)`` float32 holding up to ``bs`` chains of ``n`` joints in struct-of-arrays form,
+one column per chain:
 
-    rows [0, n)        x of joint j           rows [3n, 4n-1)  length of bone j (j -> j+1)
-    rows [n, 2n)       y of joint j           row  B = 4n-1 +  0..2 origin, 3..5 target,
-    rows [2n, 3n)      z of joint j                            6..8 unit fallback direction,
-                                                               9 active flag, 10..12 root ref.
+    rows [0, n)      x of joint j        rows [3n, 4n-1)  length of bone j (joint j -> j+1)
+    rows [n, 2n)     y of joint j        row B = 4n-1, then B+0..2 origin, B+3..5 target,
+    rows [2n, 3n)    z of joint j        B+6..8 unit fallback direction, B+9 active flag,
+                                         B+10..12 root reference direction, B+13 chain length
 
 The inner loops run over chains (columns), so chains of one length advance in lock-step and
-LLVM vectorises the passes (measured ~20x faster than a loop over chains).  A single chain is
-the same code with ``bs == 1``: batch results are bit-identical to a loop of single solves, and
-a parallel batch (blocks of chains on threads, each block with its own workspace) is
-bit-identical to a serial one.  Arithmetic in the passes is float32 on purpose: it vectorises
-twice as wide, and each pass re-imposes every bone length exactly, so rounding does not pile up.
+LLVM vectorises the passes (measured ~20x faster than a loop over chains).  Chains that are
+done (converged, straightened, already solved) are masked by the flag row.  A single chain is the same code with one
+column: batch results are bit-identical to a loop of single solves, and a parallel batch
+(blocks of chains on threads, each block with its own workspace) is bit-identical to a serial
+one.  Arithmetic in the passes is float32 on purpose: it vectorises twice as wide, and every
+pass re-imposes each bone length, so rounding does not pile up.
 """
 import math
 
@@ -26,10 +27,11 @@ from .quat import q_from_unit_vectors, q_mul, q_normalize, v_normalize, v_dot, v
 
 F0 = np.float32(0.0)
 F1 = np.float32(1.0)
+F2 = np.float32(2.0)
 # A joint-to-joint vector shorter than sqrt(TINY2) has no usable direction; the pass then
 # steps along the chain's fallback direction instead of dividing by ~0.
 TINY2 = np.float32(1e-30)
-EXTRA_ROWS = 13
+EXTRA_ROWS = 14
 BLOCK = 256  # chains per workspace block: a block's workspace stays in L1/L2 over all iterations
 
 
@@ -39,39 +41,50 @@ def workspace_rows(n):
 
 
 @jit
-def load_chain(W, col, pos, lengths, origin, target):
-    """Copy one chain (``pos`` (n, 3), ``lengths`` (n-1,)) into column ``col`` of ``W``."""
-    n = pos.shape[0]
+def load_block(W, pos, lengths, origins, targets, c0, cnt):
+    """Transpose chains c0 .. c0+cnt of ``pos`` (m, n, 3) into the first cnt columns of W."""
+    n = pos.shape[1]
     B = 4 * n - 1
     for j in range(n):
-        W[j, col] = pos[j, 0]
-        W[n + j, col] = pos[j, 1]
-        W[2 * n + j, col] = pos[j, 2]
-    total = F0
+        for k in range(cnt):
+            W[j, k] = pos[c0 + k, j, 0]
+            W[n + j, k] = pos[c0 + k, j, 1]
+            W[2 * n + j, k] = pos[c0 + k, j, 2]
+    for k in range(cnt):
+        W[B + 13, k] = F0
     for j in range(n - 1):
-        W[3 * n + j, col] = lengths[j]
-        total += lengths[j]
-    for k in range(3):
-        W[B + k, col] = origin[k]
-        W[B + 3 + k, col] = target[k]
-    dx = np.float32(target[0] - origin[0])
-    dy = np.float32(target[1] - origin[1])
-    dz = np.float32(target[2] - origin[2])
-    ux, uy, uz = v_normalize(dx, dy, dz, F0, F1, F0)
-    W[B + 6, col] = ux
-    W[B + 7, col] = uy
-    W[B + 8, col] = uz
-    # Reference direction of the root bone for the root cone limit: its starting direction.
-    if n > 1:
-        rx, ry, rz = v_normalize(
-            W[1, col] - W[0, col], W[n + 1, col] - W[n, col], W[2 * n + 1, col] - W[2 * n, col], ux, uy, uz
-        )
-    else:
-        rx, ry, rz = ux, uy, uz
-    W[B + 10, col] = rx
-    W[B + 11, col] = ry
-    W[B + 12, col] = rz
-    return total
+        if lengths.shape[0] == 1:
+            for k in range(cnt):
+                W[3 * n + j, k] = lengths[0, j]
+        else:
+            for k in range(cnt):
+                W[3 * n + j, k] = lengths[c0 + k, j]
+        for k in range(cnt):
+            W[B + 13, k] += W[3 * n + j, k]   # summed in bone order: same bits in every path
+    for k in range(cnt):
+        ox, oy, oz = origins[c0 + k, 0], origins[c0 + k, 1], origins[c0 + k, 2]
+        tx, ty, tz = targets[c0 + k, 0], targets[c0 + k, 1], targets[c0 + k, 2]
+        W[B, k], W[B + 1, k], W[B + 2, k] = ox, oy, oz
+        W[B + 3, k], W[B + 4, k], W[B + 5, k] = tx, ty, tz
+        dx, dy, dz = tx - ox, ty - oy, tz - oz
+        d2 = dx * dx + dy * dy + dz * dz
+        ok = d2 > TINY2
+        inv = F1 / np.sqrt(d2 if ok else F1)
+        ux = dx * inv if ok else F0
+        uy = dy * inv if ok else F1   # target on the origin: +Y
+        uz = dz * inv if ok else F0
+        W[B + 6, k], W[B + 7, k], W[B + 8, k] = ux, uy, uz
+        # root reference for the root cone limit: bone 0's direction before the solve
+        if n > 1:
+            ex, ey, ez = W[1, k] - W[0, k], W[n + 1, k] - W[n, k], W[2 * n + 1, k] - W[2 * n, k]
+            e2 = ex * ex + ey * ey + ez * ez
+            ok = e2 > TINY2
+            inv = F1 / np.sqrt(e2 if ok else F1)
+            W[B + 10, k] = ex * inv if ok else ux
+            W[B + 11, k] = ey * inv if ok else uy
+            W[B + 12, k] = ez * inv if ok else uz
+        else:
+            W[B + 10, k], W[B + 11, k], W[B + 12, k] = ux, uy, uz
 
 
 @jit
@@ -84,115 +97,146 @@ def tip_distance_sq(W, n, col):
 
 
 @jit
-def prepare(W, n, cnt, totals, tol, iters, straighten):
-    """Per chain: straighten unreachable targets, mark chains already solved as inactive.
+def straighten(W, n, k):
+    """Lay chain k in a straight line from its origin along its fallback direction."""
+    B = 4 * n - 1
+    ux, uy, uz = W[B + 6, k], W[B + 7, k], W[B + 8, k]
+    px, py, pz = W[B, k], W[B + 1, k], W[B + 2, k]
+    W[0, k], W[n, k], W[2 * n, k] = px, py, pz
+    for j in range(n - 1):
+        L = W[3 * n + j, k]
+        px, py, pz = px + ux * L, py + uy * L, pz + uz * L
+        W[j + 1, k], W[n + j + 1, k], W[2 * n + j + 1, k] = px, py, pz
 
-    Returns the number of chains left to iterate.
+
+@jit
+def prepare(W, n, cnt, tol, allow_straight):
+    """Set the flag row (1 = iterate, 0 = done) and straighten unreachable chains.
+
+    Done before any pass: an unreachable target (when ``allow_straight``) or a chain whose root
+    already sits on the origin with its tip within tolerance.  Returns the count to iterate.
     """
     B = 4 * n - 1
     nact = 0
-    for c in range(cnt):
-        iters[c] = 0
-        dx = W[B + 3, c] - W[B, c]
-        dy = W[B + 4, c] - W[B + 1, c]
-        dz = W[B + 5, c] - W[B + 2, c]
-        dist = np.sqrt(dx * dx + dy * dy + dz * dz)
-        if straighten and dist > totals[c]:
-            # Unreachable: lay the chain straight from the origin toward the target.
-            ux, uy, uz = W[B + 6, c], W[B + 7, c], W[B + 8, c]
-            px, py, pz = W[B, c], W[B + 1, c], W[B + 2, c]
-            W[0, c], W[n, c], W[2 * n, c] = px, py, pz
-            for j in range(n - 1):
-                L = W[3 * n + j, c]
-                px, py, pz = px + ux * L, py + uy * L, pz + uz * L
-                W[j + 1, c], W[n + j + 1, c], W[2 * n + j + 1, c] = px, py, pz
-            W[B + 9, c] = F0
-        elif (
-            W[0, c] == W[B, c] and W[n, c] == W[B + 1, c] and W[2 * n, c] == W[B + 2, c]
-            and tip_distance_sq(W, n, c) <= tol
-        ):
-            W[B + 9, c] = F0  # root pinned and tip on target already: nothing to do
+    for k in range(cnt):
+        dx = W[B + 3, k] - W[B, k]
+        dy = W[B + 4, k] - W[B + 1, k]
+        dz = W[B + 5, k] - W[B + 2, k]
+        far = np.sqrt(dx * dx + dy * dy + dz * dz) > W[B + 13, k]
+        pinned = W[0, k] == W[B, k] and W[n, k] == W[B + 1, k] and W[2 * n, k] == W[B + 2, k]
+        solved = pinned and tip_distance_sq(W, n, k) <= tol
+        if far and allow_straight:
+            straighten(W, n, k)
+            W[B + 9, k] = F0
+        elif solved:
+            W[B + 9, k] = F0
         else:
-            W[B + 9, c] = F1
+            W[B + 9, k] = F1
             nact += 1
     return nact
 
 
 @jit
-def lockstep(W, n, cnt, max_iter, tol, iters):
-    """Unconstrained FABRIK on the first ``cnt`` columns of ``W``; ``iters`` (cnt,) int32 out."""
+def backward_pass(W, R, n, cnt):
+    """Tip onto the target, then each joint toward its child at bone length (active chains).
+
+    Finished chains are masked (flag row 0) rather than swapped out: swapping columns of a
+    row-major workspace touches one cache line per row and measured slower than the masks.
+    """
     B = 4 * n - 1
-    totals = np.zeros(cnt, np.float32)
+    act = W[R[B + 9]]
     for c in range(cnt):
-        for j in range(n - 1):
-            totals[c] += W[3 * n + j, c]
-    nact = prepare(W, n, cnt, totals, tol, iters, True)
-    act = W[B + 9]
-    ox, oy, oz = W[B], W[B + 1], W[B + 2]
-    tx, ty, tz = W[B + 3], W[B + 4], W[B + 5]
-    ux, uy, uz = W[B + 6], W[B + 7], W[B + 8]
-    for it in range(max_iter):
-        if nact == 0:
-            break
-        # Backward pass: tip onto the target, then each joint toward its child at bone length.
-        X, Y, Z = W[n - 1], W[2 * n - 1], W[3 * n - 1]
+        a = act[c] > F0
+        W[n - 1, c] = W[B + 3, c] if a else W[n - 1, c]
+        W[2 * n - 1, c] = W[B + 4, c] if a else W[2 * n - 1, c]
+        W[3 * n - 1, c] = W[B + 5, c] if a else W[3 * n - 1, c]
+    ux, uy, uz = W[R[B + 6]], W[R[B + 7]], W[R[B + 8]]
+    for j in range(n - 2, -1, -1):
+        # Rows go through the index table R (R[i] == i): with affine row addresses LLVM's
+        # runtime alias check always failed and the loop ran scalar (4.2 -> 1.1 us a pass).
+        X, Y, Z = W[R[j]], W[R[n + j]], W[R[2 * n + j]]
+        Xn, Yn, Zn = W[R[j + 1]], W[R[n + j + 1]], W[R[2 * n + j + 1]]
+        L = W[R[3 * n + j]]
         for c in range(cnt):
+            # all loads first: after a store LLVM must assume the rows may alias
+            x, y, z, xn, yn, zn, l = X[c], Y[c], Z[c], Xn[c], Yn[c], Zn[c], L[c]
+            dx = x - xn
+            dy = y - yn
+            dz = z - zn
+            d2 = dx * dx + dy * dy + dz * dz
+            ok = d2 > TINY2
+            s = l / np.sqrt(d2 if ok else F1)
+            # coincident joints: step from the child back toward the origin
+            nx = xn + (dx * s if ok else -ux[c] * l)
+            ny = yn + (dy * s if ok else -uy[c] * l)
+            nz = zn + (dz * s if ok else -uz[c] * l)
             a = act[c] > F0
-            X[c] = tx[c] if a else X[c]
-            Y[c] = ty[c] if a else Y[c]
-            Z[c] = tz[c] if a else Z[c]
-        for j in range(n - 2, -1, -1):
-            X, Y, Z = W[j], W[n + j], W[2 * n + j]
-            Xn, Yn, Zn = W[j + 1], W[n + j + 1], W[2 * n + j + 1]
-            L = W[3 * n + j]
-            for c in range(cnt):
-                dx = X[c] - Xn[c]
-                dy = Y[c] - Yn[c]
-                dz = Z[c] - Zn[c]
-                d2 = dx * dx + dy * dy + dz * dz
-                ok = d2 > TINY2
-                s = L[c] / np.sqrt(d2 if ok else F1)
-                # coincident joints: step from the child back toward the origin
-                nx = Xn[c] + (dx * s if ok else -ux[c] * L[c])
-                ny = Yn[c] + (dy * s if ok else -uy[c] * L[c])
-                nz = Zn[c] + (dz * s if ok else -uz[c] * L[c])
-                a = act[c] > F0
-                X[c] = nx if a else X[c]
-                Y[c] = ny if a else Y[c]
-                Z[c] = nz if a else Z[c]
-        # Forward pass: root pinned on the origin, each joint toward its old spot at bone length.
-        X, Y, Z = W[0], W[n], W[2 * n]
+            X[c] = nx if a else x
+            Y[c] = ny if a else y
+            Z[c] = nz if a else z
+
+
+@jit
+def forward_pass(W, R, n, cnt):
+    """Root pinned on the origin, each joint toward its old spot at bone length (active chains)."""
+    B = 4 * n - 1
+    act = W[R[B + 9]]
+    for c in range(cnt):
+        a = act[c] > F0
+        W[0, c] = W[B, c] if a else W[0, c]
+        W[n, c] = W[B + 1, c] if a else W[n, c]
+        W[2 * n, c] = W[B + 2, c] if a else W[2 * n, c]
+    ux, uy, uz = W[R[B + 6]], W[R[B + 7]], W[R[B + 8]]
+    for j in range(n - 1):
+        X, Y, Z = W[R[j]], W[R[n + j]], W[R[2 * n + j]]
+        Xn, Yn, Zn = W[R[j + 1]], W[R[n + j + 1]], W[R[2 * n + j + 1]]
+        L = W[R[3 * n + j]]
         for c in range(cnt):
+            x, y, z, xn, yn, zn, l = X[c], Y[c], Z[c], Xn[c], Yn[c], Zn[c], L[c]
+            dx = xn - x
+            dy = yn - y
+            dz = zn - z
+            d2 = dx * dx + dy * dy + dz * dz
+            ok = d2 > TINY2
+            s = l / np.sqrt(d2 if ok else F1)
+            nx = x + (dx * s if ok else ux[c] * l)
+            ny = y + (dy * s if ok else uy[c] * l)
+            nz = z + (dz * s if ok else uz[c] * l)
             a = act[c] > F0
-            X[c] = ox[c] if a else X[c]
-            Y[c] = oy[c] if a else Y[c]
-            Z[c] = oz[c] if a else Z[c]
-        for j in range(n - 1):
-            X, Y, Z = W[j], W[n + j], W[2 * n + j]
-            Xn, Yn, Zn = W[j + 1], W[n + j + 1], W[2 * n + j + 1]
-            L = W[3 * n + j]
-            for c in range(cnt):
-                dx = Xn[c] - X[c]
-                dy = Yn[c] - Y[c]
-                dz = Zn[c] - Z[c]
-                d2 = dx * dx + dy * dy + dz * dz
-                ok = d2 > TINY2
-                s = L[c] / np.sqrt(d2 if ok else F1)
-                nx = X[c] + (dx * s if ok else ux[c] * L[c])
-                ny = Y[c] + (dy * s if ok else uy[c] * L[c])
-                nz = Z[c] + (dz * s if ok else uz[c] * L[c])
-                a = act[c] > F0
-                Xn[c] = nx if a else Xn[c]
-                Yn[c] = ny if a else Yn[c]
-                Zn[c] = nz if a else Zn[c]
-        nact = 0
-        for c in range(cnt):
-            if act[c] > F0:
-                iters[c] = it + 1
-                if tip_distance_sq(W, n, c) <= tol:
-                    act[c] = F0
-                else:
-                    nact += 1
+            Xn[c] = nx if a else xn
+            Yn[c] = ny if a else yn
+            Zn[c] = nz if a else zn
+
+
+@jit
+def converge(W, n, cnt, it, tol, iters):
+    """Count a pass for active chains, retire those within tolerance; returns chains left."""
+    B = 4 * n - 1
+    nact = 0
+    for c in range(cnt):
+        dx = W[n - 1, c] - W[B + 3, c]
+        dy = W[2 * n - 1, c] - W[B + 4, c]
+        dz = W[3 * n - 1, c] - W[B + 5, c]
+        a = W[B + 9, c] > F0
+        done = dx * dx + dy * dy + dz * dz <= tol
+        iters[c] = it if a else iters[c]
+        W[B + 9, c] = F0 if done else W[B + 9, c]
+        nact += 1 if (a and not done) else 0
+    return nact
+
+
+@jit
+def lockstep(W, R, n, cnt, max_iter, tol, iters):
+    """Unconstrained FABRIK on the first ``cnt`` columns of ``W``; ``iters`` (cnt,) int32 out."""
+    for k in range(cnt):
+        iters[k] = 0
+    nact = prepare(W, n, cnt, tol, True)
+    it = 0
+    while it < max_iter and nact > 0:
+        backward_pass(W, R, n, cnt)
+        forward_pass(W, R, n, cnt)
+        it += 1
+        nact = converge(W, n, cnt, it, tol, iters)
 
 
 # ---------------------------------------------------------------- joint limits (opt-in)
@@ -254,9 +298,9 @@ def lockstep_limited(W, n, cnt, max_iter, tol, iters, cone, hinge):
     break the limits).  Chains run one after another (the limit logic does not vectorise).
     """
     B = 4 * n - 1
-    totals = np.zeros(cnt, np.float32)
-    nact = prepare(W, n, cnt, totals, tol, iters, False)
+    prepare(W, n, cnt, tol, False)
     for c in range(cnt):
+        iters[c] = 0
         if W[B + 9, c] == F0:
             continue
         ux, uy, uz = np.float64(W[B + 6, c]), np.float64(W[B + 7, c]), np.float64(W[B + 8, c])
@@ -287,48 +331,53 @@ def lockstep_limited(W, n, cnt, max_iter, tol, iters, cone, hinge):
             iters[c] = it + 1
             if tip_distance_sq(W, n, c) <= tol:
                 break
-        W[B + 9, c] = F0
-    return nact
 
 
 # ---------------------------------------------------------------- unload + rotations
 
 @jit
-def unload_chain(W, col, pos, rot, do_rot):
-    """Write column ``col`` back into ``pos`` (n, 3); with ``do_rot`` update ``rot`` (n, 4).
+def unload_block(W, pos, rot, do_rot, c0, cnt, dist2):
+    """Write the columns back to chains c0 .. c0+cnt of ``pos``; with ``do_rot`` update ``rot``.
 
     Per bone i: delta = shortest arc from its direction before (``pos``) to after (``W``),
     world rotation <- delta * rotation.  The tip joint has no bone: its rotation is left as is.
     A bone of zero length before or after has no direction and keeps its rotation.
     """
-    n = pos.shape[0]
+    n = pos.shape[1]
+    for k in range(cnt):
+        dist2[c0 + k] = tip_distance_sq(W, n, k)
     if do_rot:
-        for i in range(n - 1):
-            bx = np.float64(pos[i + 1, 0]) - pos[i, 0]
-            by = np.float64(pos[i + 1, 1]) - pos[i, 1]
-            bz = np.float64(pos[i + 1, 2]) - pos[i, 2]
-            ax = np.float64(W[i + 1, col]) - W[i, col]
-            ay = np.float64(W[n + i + 1, col]) - W[n + i, col]
-            az = np.float64(W[2 * n + i + 1, col]) - W[2 * n + i, col]
-            lb = bx * bx + by * by + bz * bz
-            la = ax * ax + ay * ay + az * az
-            if lb <= 1e-24 or la <= 1e-24:
-                continue
-            ib, ia = 1.0 / math.sqrt(lb), 1.0 / math.sqrt(la)
-            qx, qy, qz, qw = q_from_unit_vectors(bx * ib, by * ib, bz * ib, ax * ia, ay * ia, az * ia)
-            rx, ry, rz, rw = q_normalize(*q_mul(qx, qy, qz, qw, np.float64(rot[i, 0]), np.float64(rot[i, 1]),
-                                                np.float64(rot[i, 2]), np.float64(rot[i, 3])))
-            rot[i, 0], rot[i, 1], rot[i, 2], rot[i, 3] = rx, ry, rz, rw
+        for k in range(cnt):
+            c = c0 + k
+            for i in range(n - 1):
+                bx = np.float64(pos[c, i + 1, 0]) - pos[c, i, 0]
+                by = np.float64(pos[c, i + 1, 1]) - pos[c, i, 1]
+                bz = np.float64(pos[c, i + 1, 2]) - pos[c, i, 2]
+                ax = np.float64(W[i + 1, k]) - W[i, k]
+                ay = np.float64(W[n + i + 1, k]) - W[n + i, k]
+                az = np.float64(W[2 * n + i + 1, k]) - W[2 * n + i, k]
+                lb = bx * bx + by * by + bz * bz
+                la = ax * ax + ay * ay + az * az
+                if lb <= 1e-24 or la <= 1e-24:
+                    continue
+                ib, ia = 1.0 / math.sqrt(lb), 1.0 / math.sqrt(la)
+                qx, qy, qz, qw = q_from_unit_vectors(bx * ib, by * ib, bz * ib, ax * ia, ay * ia, az * ia)
+                rx, ry, rz, rw = q_normalize(*q_mul(qx, qy, qz, qw, np.float64(rot[c, i, 0]),
+                                                    np.float64(rot[c, i, 1]), np.float64(rot[c, i, 2]),
+                                                    np.float64(rot[c, i, 3])))
+                rot[c, i, 0], rot[c, i, 1], rot[c, i, 2], rot[c, i, 3] = rx, ry, rz, rw
     for j in range(n):
-        pos[j, 0] = W[j, col]
-        pos[j, 1] = W[n + j, col]
-        pos[j, 2] = W[2 * n + j, col]
+        for k in range(cnt):
+            c = c0 + k
+            pos[c, j, 0] = W[j, k]
+            pos[c, j, 1] = W[n + j, k]
+            pos[c, j, 2] = W[2 * n + j, k]
 
 
 # ---------------------------------------------------------------- entry points
 
 @jit
-def solve_block(W, pos, lengths, origins, targets, rot, do_rot, c0, cnt, max_iter, tol,
+def solve_block(W, R, pos, lengths, origins, targets, rot, do_rot, c0, cnt, max_iter, tol,
                 iters, dist2, limited, cone, hinge):
     """Solve chains c0 .. c0+cnt of the batch arrays with workspace ``W`` (rows, >= cnt).
 
@@ -336,49 +385,43 @@ def solve_block(W, pos, lengths, origins, targets, rot, do_rot, c0, cnt, max_ite
     ``rot`` (m, n, 4) when ``do_rot``; ``iters`` (m,) int32 and ``dist2`` (m,) float32 out.
     """
     n = pos.shape[1]
-    shared = lengths.shape[0] == 1
-    for k in range(cnt):
-        c = c0 + k
-        load_chain(W, k, pos[c], lengths[0] if shared else lengths[c], origins[c], targets[c])
+    load_block(W, pos, lengths, origins, targets, c0, cnt)
     it = iters[c0:c0 + cnt]
     if limited:
         lockstep_limited(W, n, cnt, max_iter, tol, it, cone, hinge)
     else:
-        lockstep(W, n, cnt, max_iter, tol, it)
-    for k in range(cnt):
-        c = c0 + k
-        dist2[c] = tip_distance_sq(W, n, k)
-        unload_chain(W, k, pos[c], rot[c], do_rot)
+        lockstep(W, R, n, cnt, max_iter, tol, it)
+    unload_block(W, pos, rot, do_rot, c0, cnt, dist2)
 
 
 @jit
-def solve_single(pos, lengths, origin, target, rot, do_rot, max_iter, tol, scratch, limited, cone, hinge):
+def solve_single(pos, lengths, origin, target, rot, do_rot, max_iter, tol, scratch, R, limited, cone, hinge):
     """One chain, ``pos`` (n, 3).  ``scratch`` (rows(64), 1) float32 is used when n <= 64."""
     n = pos.shape[0]
     rows = workspace_rows(n)
     W = scratch[:rows] if rows <= scratch.shape[0] else np.empty((rows, 1), np.float32)
     iters = np.zeros(1, np.int32)
     dist2 = np.zeros(1, np.float32)
-    solve_block(W, pos.reshape((1, n, 3)), lengths.reshape((1, n - 1)), origin.reshape((1, 3)),
+    solve_block(W, R, pos.reshape((1, n, 3)), lengths.reshape((1, n - 1)), origin.reshape((1, 3)),
                 target.reshape((1, 3)), rot.reshape((1, rot.shape[0], 4)), do_rot, 0, 1, max_iter, tol,
                 iters, dist2, limited, cone, hinge)
     return iters[0], dist2[0]
 
 
 @jit
-def solve_batch(pos, lengths, origins, targets, rot, do_rot, max_iter, tol, iters, dist2, limited, cone, hinge):
+def solve_batch(pos, lengths, origins, targets, rot, do_rot, max_iter, tol, iters, dist2, R, limited, cone, hinge):
     """Chains of one length, serial, in blocks of BLOCK chains."""
     m, n = pos.shape[0], pos.shape[1]
     nb = (m + BLOCK - 1) // BLOCK
     W = np.empty((workspace_rows(n), min(m, BLOCK)), np.float32)
     for b in range(nb):
         c0 = b * BLOCK
-        solve_block(W, pos, lengths, origins, targets, rot, do_rot, c0, min(BLOCK, m - c0),
+        solve_block(W, R, pos, lengths, origins, targets, rot, do_rot, c0, min(BLOCK, m - c0),
                     max_iter, tol, iters, dist2, limited, cone, hinge)
 
 
 @jit_parallel
-def solve_batch_parallel(pos, lengths, origins, targets, rot, do_rot, max_iter, tol, iters, dist2,
+def solve_batch_parallel(pos, lengths, origins, targets, rot, do_rot, max_iter, tol, iters, dist2, R,
                          limited, cone, hinge):
     """As ``solve_batch`` with blocks on threads; each block owns its workspace slice."""
     m, n = pos.shape[0], pos.shape[1]
@@ -386,40 +429,36 @@ def solve_batch_parallel(pos, lengths, origins, targets, rot, do_rot, max_iter, 
     W = np.empty((nb, workspace_rows(n), BLOCK), np.float32)
     for b in prange(nb):
         c0 = b * BLOCK
-        solve_block(W[b], pos, lengths, origins, targets, rot, do_rot, c0, min(BLOCK, m - c0),
+        solve_block(W[b], R, pos, lengths, origins, targets, rot, do_rot, c0, min(BLOCK, m - c0),
                     max_iter, tol, iters, dist2, limited, cone, hinge)
 
 
 @jit
-def _solve_ragged_chain(k, pos, lengths, offsets, origins, targets, rot, do_rot, max_iter, tol, iters, dist2):
+def _solve_ragged_chain(k, pos, lengths, offsets, origins, targets, rot, do_rot, max_iter, tol, iters, dist2, R):
     s, e = offsets[k], offsets[k + 1]
     n = e - s
-    if n == 0:
-        iters[k] = 0
-        dist2[k] = 0.0
-        return
     W = np.empty((workspace_rows(n), 1), np.float32)
     ls = s - k
     it = np.zeros(1, np.int32)
     d2 = np.zeros(1, np.float32)
     cone = np.empty(0, np.float32)
     hinge = np.empty((0, 3), np.float32)
-    solve_block(W, pos[s:e].reshape((1, n, 3)), lengths[ls:ls + n - 1].reshape((1, n - 1)),
-                origins[k:k + 1], targets[k:k + 1], rot[s:e].reshape((1, rot[s:e].shape[0], 4)) if do_rot
-                else rot.reshape((1, rot.shape[0], 4)),
+    r = rot[s:e] if do_rot else rot
+    solve_block(W, R, pos[s:e].reshape((1, n, 3)), lengths[ls:ls + n - 1].reshape((1, n - 1)),
+                origins[k:k + 1], targets[k:k + 1], r.reshape((1, r.shape[0], 4)),
                 do_rot, 0, 1, max_iter, tol, it, d2, False, cone, hinge)
     iters[k] = it[0]
     dist2[k] = d2[0]
 
 
 @jit
-def solve_ragged(pos, lengths, offsets, origins, targets, rot, do_rot, max_iter, tol, iters, dist2):
+def solve_ragged(pos, lengths, offsets, origins, targets, rot, do_rot, max_iter, tol, iters, dist2, R):
     """Chains of mixed lengths packed in ``pos`` (total, 3); chain k is offsets[k]:offsets[k+1]."""
     for k in range(offsets.shape[0] - 1):
-        _solve_ragged_chain(k, pos, lengths, offsets, origins, targets, rot, do_rot, max_iter, tol, iters, dist2)
+        _solve_ragged_chain(k, pos, lengths, offsets, origins, targets, rot, do_rot, max_iter, tol, iters, dist2, R)
 
 
 @jit_parallel
-def solve_ragged_parallel(pos, lengths, offsets, origins, targets, rot, do_rot, max_iter, tol, iters, dist2):
+def solve_ragged_parallel(pos, lengths, offsets, origins, targets, rot, do_rot, max_iter, tol, iters, dist2, R):
     for k in prange(offsets.shape[0] - 1):
-        _solve_ragged_chain(k, pos, lengths, offsets, origins, targets, rot, do_rot, max_iter, tol, iters, dist2)
+        _solve_ragged_chain(k, pos, lengths, offsets, origins, targets, rot, do_rot, max_iter, tol, iters, dist2, R)

@@ -5,11 +5,13 @@ layout, writability, aliasing, value) naming the argument and saying how to fix 
 functions run all their checks before writing to any buffer, so a rejected call leaves every
 caller-owned array exactly as it was.
 """
+import math
 import numbers
 
 import numpy as np
 
 _FIX = "use np.ascontiguousarray(x, dtype=np.{dt})"
+_DTYPES = {t: np.dtype(t) for t in (np.float32, np.float64, np.int32, np.int64, np.uint8, np.bool_)}
 
 
 def _shape_str(shape):
@@ -25,7 +27,20 @@ def array(name, a, shape, dtype=np.float32, writable=False):
     writable buffer (outputs and in-place arguments).  Returns ``a`` unchanged: never a copy,
     since a hidden copy would silently lose the solver's writes.
     """
-    dt = np.dtype(dtype)
+    # Fast path first (this runs on every per-frame call); messages are built only on failure.
+    dt = _DTYPES.get(dtype) or np.dtype(dtype)
+    if type(a) is np.ndarray and a.dtype is dt and a.ndim == len(shape):
+        fl = a.flags
+        if fl.c_contiguous and (fl.writeable or not writable):
+            if None not in shape:
+                if a.shape == shape:
+                    return a
+            else:
+                for s, t in zip(shape, a.shape):
+                    if s is not None and s != t:
+                        break
+                else:
+                    return a
     want = f"{dt.name} C-contiguous {_shape_str(shape)}"
     if not isinstance(a, np.ndarray):
         raise TypeError(
@@ -44,7 +59,7 @@ def array(name, a, shape, dtype=np.float32, writable=False):
         )
     if writable and not a.flags.writeable:
         raise ValueError(f"{name}: the solver writes into this array but it is read-only; pass a writable copy (x.copy())")
-    return a
+    return a  # an ndarray subclass (e.g. np.memmap) that passes every check
 
 
 def same_len(names_arrays, axis=0):
@@ -68,7 +83,11 @@ def no_alias(outputs, inputs):
     ins = [(n, a) for n, a in inputs if a is not None]
     for i, (no, ao) in enumerate(outs):
         for ni, ai in outs[i + 1:] + ins:
-            if np.shares_memory(ao, ai):
+            # two distinct arrays that own their memory cannot overlap (the per-frame common
+            # case, checked without a numpy call); otherwise bounds first, exact test last
+            if ao is not ai and ao.base is None and ai.base is None:
+                continue
+            if np.may_share_memory(ao, ai) and np.shares_memory(ao, ai):
                 raise ValueError(
                     f"{no}: shares memory with {ni}; the solver writes {no} while reading {ni}, pass separate arrays"
                 )
@@ -88,6 +107,8 @@ def non_negative(name, a):
 
 
 def integer(name, v, minimum=None):
+    if type(v) is int and (minimum is None or v >= minimum):
+        return v
     if isinstance(v, bool) or not isinstance(v, (numbers.Integral, np.integer)):
         raise TypeError(f"{name}: expected an int, got {type(v).__name__}")
     if minimum is not None and v < minimum:
@@ -96,6 +117,11 @@ def integer(name, v, minimum=None):
 
 
 def real(name, v, minimum=None, maximum=None):
+    t = type(v)
+    if (t is float or t is int) and math.isfinite(v) and (minimum is None or v >= minimum) and (
+        maximum is None or v <= maximum
+    ):
+        return float(v)
     if isinstance(v, bool) or not isinstance(v, (numbers.Real, np.floating, np.integer)):
         raise TypeError(f"{name}: expected a number, got {type(v).__name__}")
     v = float(v)

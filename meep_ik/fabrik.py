@@ -67,10 +67,45 @@ def _row_table(n):
 
 
 def _scratch():
+    """Per-thread workspace for one chain of up to 64 joints on the joint-limit path."""
     s = getattr(_tls, "scratch", None)
     if s is None:
         s = _tls.scratch = np.empty((K.workspace_rows(SCRATCH_JOINTS), 1), np.float32)
     return s
+
+
+def _before(n):
+    """Per-thread (64, 3) scratch for the pre-solve pose of ``fabrik_solve``; longer chains allocate."""
+    if n > SCRATCH_JOINTS:
+        return np.empty((n, 3), np.float32)
+    s = getattr(_tls, "before", None)
+    if s is None:
+        s = _tls.before = np.empty((SCRATCH_JOINTS, 3), np.float32)
+    return s
+
+
+_BAD = {1: ("positions", "contains NaN or inf; pass finite values"),
+        2: ("lengths", "contains NaN or inf; pass finite values"),
+        3: ("lengths", "contains negative values; bone lengths must be >= 0"),
+        4: ("origin", "contains NaN or inf; pass finite values"),
+        5: ("target", "contains NaN or inf; pass finite values"),
+        6: ("rotations", "contains NaN or inf; pass finite values"),
+        7: ("positions", "shares memory with lengths; the solver writes positions while reading lengths, pass separate arrays"),
+        8: ("positions", "shares memory with origin; the solver writes positions while reading origin, pass separate arrays"),
+        9: ("positions", "shares memory with target; the solver writes positions while reading target, pass separate arrays"),
+        10: ("rotations", "shares memory with positions, lengths, origin or target; pass separate arrays")}
+
+
+def _raise_bad(code):
+    name, why = _BAD[code]
+    raise ValueError(f"{name}: {why}")
+
+
+def _check_values(pos, lengths, origin, target):
+    """Finite / non-negative checks in one njit scan (cheaper than four numpy reductions)."""
+    code = K.check_chain(pos, lengths, origin, target)
+    if code:
+        _raise_bad(code)
 
 
 def _check_common(max_iterations, distance_tolerance):
@@ -79,15 +114,16 @@ def _check_common(max_iterations, distance_tolerance):
     return it, np.float32(tol)
 
 
-def _check_lengths(lengths, n, shape, name="lengths"):
+def _check_lengths(lengths, n, shape, name="lengths", values=True):
     V.array(name, lengths, shape)
     if lengths.shape[-1] != n - 1:
         raise ValueError(
             f"{name}: expected {n - 1} bone lengths for {n} joints (lengths[i] = joint i to i+1), "
             f"got {lengths.shape[-1]}"
         )
-    V.finite(name, lengths)
-    V.non_negative(name, lengths)
+    if values:
+        V.finite(name, lengths)
+        V.non_negative(name, lengths)
 
 
 def _check_limits(cone_limits, hinge_axes, n):
@@ -131,8 +167,9 @@ def fabrik3d_solve_primitive(positions, lengths, origin, target, max_iterations=
     hinge_axes: optional float32 (n-1, 3) unit world axes (zero row = none): bone i stays in the
         plane perpendicular to its axis.  With limits the unreachable shortcut is not taken.
 
-    Chains of up to 64 joints use a preallocated per-thread scratch (no allocation); longer
-    chains allocate a temporary.  Returns :class:`FabrikResult`.
+    Unconstrained, the chain is solved straight on ``positions`` with no allocation; with joint
+    limits a preallocated per-thread 64-joint workspace is used (longer chains allocate).
+    Returns :class:`FabrikResult`.
     """
     V.array("positions", positions, (None,), writable=True)
     if positions.shape[0] % 3 or positions.shape[0] == 0:
@@ -141,16 +178,22 @@ def fabrik3d_solve_primitive(positions, lengths, origin, target, max_iterations=
             "use positions.reshape(-1) of an (n, 3) array"
         )
     n = positions.shape[0] // 3
-    V.finite("positions", positions)
-    _check_lengths(lengths, n, (None,))
-    _check_vec3("origin", origin)
-    _check_vec3("target", target)
+    _check_lengths(lengths, n, (None,), values=False)
+    V.array("origin", origin, (3,))
+    V.array("target", target, (3,))
     it, tol = _check_common(max_iterations, distance_tolerance)
     limited, cone, hinge = _check_limits(cone_limits, hinge_axes, n)
-    V.no_alias([("positions", positions)], [("lengths", lengths), ("origin", origin), ("target", target)])
     pos = positions.reshape(n, 3)
-    i, d2 = K.solve_single(pos, lengths, origin, target, _NO_ROT, False, it, tol, _scratch(), _row_table(n),
-                             limited, cone, hinge)
+    if limited:
+        V.no_alias([("positions", positions)], [("lengths", lengths), ("origin", origin), ("target", target)])
+        _check_values(pos, lengths, origin, target)
+        i, d2 = K.solve_single(pos, lengths, origin, target, _NO_ROT, False, it, tol, _scratch(), _row_table(n),
+                               limited, cone, hinge)
+    else:
+        # the kernel checks values and aliasing before writing anything
+        i, d2 = K.solve_chain(pos, lengths, origin, target, it, tol)
+        if i < 0:
+            _raise_bad(-i)
     return FabrikResult(int(i), float(d2))
 
 
@@ -162,6 +205,8 @@ def fabrik_solve(positions, rotations, lengths, origin, target, max_iterations=4
     After the position pass, bone i's rotation becomes ``delta * rotation`` where ``delta`` is
     the shortest arc from the bone's direction before to its direction after.  The tip joint has
     no bone of its own and keeps its world rotation; a bone of zero length keeps its rotation.
+    The pre-solve pose is kept in a preallocated per-thread 64-joint scratch (longer chains
+    allocate a temporary).
     Other arguments as in :func:`fabrik3d_solve_primitive`.  Returns :class:`FabrikResult`.
     """
     V.array("positions", positions, (None, 3), writable=True)
@@ -169,17 +214,23 @@ def fabrik_solve(positions, rotations, lengths, origin, target, max_iterations=4
     if n == 0:
         raise ValueError("positions: the chain needs at least one joint")
     V.array("rotations", rotations, (n, 4), writable=True)
-    V.finite("positions", positions)
-    V.finite("rotations", rotations)
-    _check_lengths(lengths, n, (None,))
-    _check_vec3("origin", origin)
-    _check_vec3("target", target)
+    _check_lengths(lengths, n, (None,), values=False)
+    V.array("origin", origin, (3,))
+    V.array("target", target, (3,))
     it, tol = _check_common(max_iterations, distance_tolerance)
     limited, cone, hinge = _check_limits(cone_limits, hinge_axes, n)
-    V.no_alias([("positions", positions), ("rotations", rotations)],
-               [("lengths", lengths), ("origin", origin), ("target", target)])
-    i, d2 = K.solve_single(positions, lengths, origin, target, rotations, True, it, tol, _scratch(),
-                           _row_table(n), limited, cone, hinge)
+    if limited:
+        V.no_alias([("positions", positions), ("rotations", rotations)],
+                   [("lengths", lengths), ("origin", origin), ("target", target)])
+        _check_values(positions, lengths, origin, target)
+        V.finite("rotations", rotations)
+        i, d2 = K.solve_single(positions, lengths, origin, target, rotations, True, it, tol, _scratch(),
+                               _row_table(n), limited, cone, hinge)
+    else:
+        # the kernel checks values and aliasing before writing anything
+        i, d2 = K.solve_chain_rot(positions, rotations, lengths, origin, target, it, tol, _before(n))
+        if i < 0:
+            _raise_bad(-i)
     return FabrikResult(int(i), float(d2))
 
 
@@ -287,9 +338,7 @@ def fabrik_solve_ragged(positions, lengths, offsets, origins, targets, max_itera
     do_rot = rotations is not None
     rot = rotations if do_rot else _NO_ROT
     kernel = K.solve_ragged_parallel if parallel else K.solve_ragged
-    longest = int(np.diff(offsets).max()) if m else 0
-    kernel(positions, lengths, offsets, origins, targets, rot, do_rot, it, tol, iterations, distance_sq,
-           _row_table(longest))
+    kernel(positions, lengths, offsets, origins, targets, rot, do_rot, it, tol, iterations, distance_sq)
     return FabrikBatchResult(iterations, distance_sq)
 
 

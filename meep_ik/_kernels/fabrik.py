@@ -333,45 +333,195 @@ def lockstep_limited(W, n, cnt, max_iter, tol, iters, cone, hinge):
                 break
 
 
-# ---------------------------------------------------------------- unload + rotations
+# ---------------------------------------------------------------- rotations + unload
 
 @jit
-def unload_block(W, pos, rot, do_rot, c0, cnt, dist2):
+def rotate_bones(before, after, rot):
+    """World rotations follow their bones: rot[i] <- arc(before bone i -> after bone i) * rot[i].
+
+    ``before``/``after`` (n, 3) joint positions, ``rot`` (n, 4).  float64 math.  The tip joint
+    has no bone and keeps its rotation; a bone of zero length before or after keeps its rotation.
+    """
+    for i in range(before.shape[0] - 1):
+        bx = np.float64(before[i + 1, 0]) - before[i, 0]
+        by = np.float64(before[i + 1, 1]) - before[i, 1]
+        bz = np.float64(before[i + 1, 2]) - before[i, 2]
+        ax = np.float64(after[i + 1, 0]) - after[i, 0]
+        ay = np.float64(after[i + 1, 1]) - after[i, 1]
+        az = np.float64(after[i + 1, 2]) - after[i, 2]
+        lb = bx * bx + by * by + bz * bz
+        la = ax * ax + ay * ay + az * az
+        if lb <= 1e-24 or la <= 1e-24:
+            continue
+        ib, ia = 1.0 / math.sqrt(lb), 1.0 / math.sqrt(la)
+        qx, qy, qz, qw = q_from_unit_vectors(bx * ib, by * ib, bz * ib, ax * ia, ay * ia, az * ia)
+        rx, ry, rz, rw = q_normalize(*q_mul(qx, qy, qz, qw, np.float64(rot[i, 0]), np.float64(rot[i, 1]),
+                                            np.float64(rot[i, 2]), np.float64(rot[i, 3])))
+        rot[i, 0], rot[i, 1], rot[i, 2], rot[i, 3] = rx, ry, rz, rw
+
+
+@jit
+def unload_block(W, pos, rot, do_rot, c0, cnt, dist2, tmp):
     """Write the columns back to chains c0 .. c0+cnt of ``pos``; with ``do_rot`` update ``rot``.
 
-    Per bone i: delta = shortest arc from its direction before (``pos``) to after (``W``),
-    world rotation <- delta * rotation.  The tip joint has no bone: its rotation is left as is.
-    A bone of zero length before or after has no direction and keeps its rotation.
+    ``tmp`` (n, 3) float32 holds one chain's solved joints while its rotations are updated.
     """
     n = pos.shape[1]
     for k in range(cnt):
         dist2[c0 + k] = tip_distance_sq(W, n, k)
     if do_rot:
         for k in range(cnt):
-            c = c0 + k
-            for i in range(n - 1):
-                bx = np.float64(pos[c, i + 1, 0]) - pos[c, i, 0]
-                by = np.float64(pos[c, i + 1, 1]) - pos[c, i, 1]
-                bz = np.float64(pos[c, i + 1, 2]) - pos[c, i, 2]
-                ax = np.float64(W[i + 1, k]) - W[i, k]
-                ay = np.float64(W[n + i + 1, k]) - W[n + i, k]
-                az = np.float64(W[2 * n + i + 1, k]) - W[2 * n + i, k]
-                lb = bx * bx + by * by + bz * bz
-                la = ax * ax + ay * ay + az * az
-                if lb <= 1e-24 or la <= 1e-24:
-                    continue
-                ib, ia = 1.0 / math.sqrt(lb), 1.0 / math.sqrt(la)
-                qx, qy, qz, qw = q_from_unit_vectors(bx * ib, by * ib, bz * ib, ax * ia, ay * ia, az * ia)
-                rx, ry, rz, rw = q_normalize(*q_mul(qx, qy, qz, qw, np.float64(rot[c, i, 0]),
-                                                    np.float64(rot[c, i, 1]), np.float64(rot[c, i, 2]),
-                                                    np.float64(rot[c, i, 3])))
-                rot[c, i, 0], rot[c, i, 1], rot[c, i, 2], rot[c, i, 3] = rx, ry, rz, rw
+            for j in range(n):
+                tmp[j, 0], tmp[j, 1], tmp[j, 2] = W[j, k], W[n + j, k], W[2 * n + j, k]
+            rotate_bones(pos[c0 + k], tmp, rot[c0 + k])
     for j in range(n):
         for k in range(cnt):
             c = c0 + k
             pos[c, j, 0] = W[j, k]
             pos[c, j, 1] = W[n + j, k]
             pos[c, j, 2] = W[2 * n + j, k]
+
+
+# ---------------------------------------------------------------- one chain, scalar
+
+@jit
+def overlaps(a, b):
+    """Whether two C-contiguous arrays' byte ranges overlap (then they share memory)."""
+    pa, pb = a.ctypes.data, b.ctypes.data
+    return a.nbytes > 0 and b.nbytes > 0 and pa < pb + b.nbytes and pb < pa + a.nbytes
+
+
+@jit
+def check_chain(pos, lengths, origin, target):
+    """0 if usable, else which input is bad: 1 pos non-finite, 2 lengths non-finite,
+    3 lengths negative, 4 origin non-finite, 5 target non-finite, 7/8/9 pos shares memory with
+    lengths/origin/target.  Reads only."""
+    if overlaps(pos, lengths):
+        return 7
+    if overlaps(pos, origin):
+        return 8
+    if overlaps(pos, target):
+        return 9
+    for j in range(pos.shape[0]):
+        for k in range(3):
+            if not np.isfinite(pos[j, k]):
+                return 1
+    for j in range(lengths.shape[0]):
+        if not np.isfinite(lengths[j]):
+            return 2
+        if lengths[j] < 0:
+            return 3
+    for k in range(3):
+        if not np.isfinite(origin[k]):
+            return 4
+        if not np.isfinite(target[k]):
+            return 5
+    return 0
+
+
+@jit
+def solve_chain(pos, lengths, origin, target, max_iter, tol):
+    """Unconstrained FABRIK on one chain ``pos`` (n, 3) in place; returns (passes, tip error^2).
+
+    Inputs are scanned first (``check_chain``); a bad one returns (-code, 0) with nothing written.
+
+    The float32 operations, and their order, are exactly those of the lock-step kernel
+    (load_block, prepare, backward_pass, forward_pass, converge), so a chain solved here is
+    bit-identical to the same chain solved in a batch; tests check it.  No workspace: a single
+    chain is fastest straight on its (n, 3) rows.
+    """
+    n = pos.shape[0]
+    bad = check_chain(pos, lengths, origin, target)
+    if bad:
+        return -bad, F0   # nothing written: the wrapper raises
+    ox, oy, oz = origin[0], origin[1], origin[2]
+    tx, ty, tz = target[0], target[1], target[2]
+    dx, dy, dz = tx - ox, ty - oy, tz - oz
+    d2 = dx * dx + dy * dy + dz * dz
+    ok = d2 > TINY2
+    inv = F1 / np.sqrt(d2 if ok else F1)
+    ux = dx * inv if ok else F0
+    uy = dy * inv if ok else F1
+    uz = dz * inv if ok else F0
+    total = F0
+    for j in range(n - 1):
+        total += lengths[j]
+    if np.sqrt(d2) > total:
+        px, py, pz = ox, oy, oz
+        pos[0, 0], pos[0, 1], pos[0, 2] = px, py, pz
+        for j in range(n - 1):
+            L = lengths[j]
+            px, py, pz = px + ux * L, py + uy * L, pz + uz * L
+            pos[j + 1, 0], pos[j + 1, 1], pos[j + 1, 2] = px, py, pz
+        return 0, _tip_err(pos, tx, ty, tz)
+    if pos[0, 0] == ox and pos[0, 1] == oy and pos[0, 2] == oz and _tip_err(pos, tx, ty, tz) <= tol:
+        return 0, _tip_err(pos, tx, ty, tz)
+    it = 0
+    while it < max_iter:
+        # The previous joint stays in registers: each step waits on the last (a latency chain).
+        xn, yn, zn = tx, ty, tz
+        pos[n - 1, 0], pos[n - 1, 1], pos[n - 1, 2] = xn, yn, zn
+        for j in range(n - 2, -1, -1):
+            l = lengths[j]
+            dx = pos[j, 0] - xn
+            dy = pos[j, 1] - yn
+            dz = pos[j, 2] - zn
+            d2 = dx * dx + dy * dy + dz * dz
+            ok = d2 > TINY2
+            r = np.sqrt(d2)  # (the test below runs beside the sqrt, off the latency chain)
+            s = l / (r if ok else F1)
+            xn = xn + (dx * s if ok else -ux * l)
+            yn = yn + (dy * s if ok else -uy * l)
+            zn = zn + (dz * s if ok else -uz * l)
+            pos[j, 0], pos[j, 1], pos[j, 2] = xn, yn, zn
+        x, y, z = ox, oy, oz
+        pos[0, 0], pos[0, 1], pos[0, 2] = x, y, z
+        for j in range(n - 1):
+            l = lengths[j]
+            dx = pos[j + 1, 0] - x
+            dy = pos[j + 1, 1] - y
+            dz = pos[j + 1, 2] - z
+            d2 = dx * dx + dy * dy + dz * dz
+            ok = d2 > TINY2
+            r = np.sqrt(d2)  # (the test below runs beside the sqrt, off the latency chain)
+            s = l / (r if ok else F1)
+            x = x + (dx * s if ok else ux * l)
+            y = y + (dy * s if ok else uy * l)
+            z = z + (dz * s if ok else uz * l)
+            pos[j + 1, 0], pos[j + 1, 1], pos[j + 1, 2] = x, y, z
+        it += 1
+        dx, dy, dz = x - tx, y - ty, z - tz
+        if dx * dx + dy * dy + dz * dz <= tol:
+            break
+    return it, _tip_err(pos, tx, ty, tz)
+
+
+@jit
+def _tip_err(pos, tx, ty, tz):
+    n = pos.shape[0]
+    dx = pos[n - 1, 0] - tx
+    dy = pos[n - 1, 1] - ty
+    dz = pos[n - 1, 2] - tz
+    return dx * dx + dy * dy + dz * dz
+
+
+@jit
+def solve_chain_rot(pos, rot, lengths, origin, target, max_iter, tol, before):
+    """``solve_chain`` plus rotations; ``before`` (>= n, 3) float32 scratch for the old pose."""
+    n = pos.shape[0]
+    if overlaps(rot, pos) or overlaps(rot, lengths) or overlaps(rot, origin) or overlaps(rot, target):
+        return -10, F0
+    for j in range(rot.shape[0]):
+        for k in range(4):
+            if not np.isfinite(rot[j, k]):
+                return -6, F0
+    b = before[:n]
+    for j in range(n):
+        b[j, 0], b[j, 1], b[j, 2] = pos[j, 0], pos[j, 1], pos[j, 2]
+    it, e = solve_chain(pos, lengths, origin, target, max_iter, tol)
+    if it >= 0:
+        rotate_bones(b, pos, rot)
+    return it, e
 
 
 # ---------------------------------------------------------------- entry points
@@ -385,18 +535,21 @@ def solve_block(W, R, pos, lengths, origins, targets, rot, do_rot, c0, cnt, max_
     ``rot`` (m, n, 4) when ``do_rot``; ``iters`` (m,) int32 and ``dist2`` (m,) float32 out.
     """
     n = pos.shape[1]
+    tmp = np.empty((n, 3), np.float32)
     load_block(W, pos, lengths, origins, targets, c0, cnt)
     it = iters[c0:c0 + cnt]
     if limited:
         lockstep_limited(W, n, cnt, max_iter, tol, it, cone, hinge)
     else:
         lockstep(W, R, n, cnt, max_iter, tol, it)
-    unload_block(W, pos, rot, do_rot, c0, cnt, dist2)
+    unload_block(W, pos, rot, do_rot, c0, cnt, dist2, tmp)
 
 
 @jit
 def solve_single(pos, lengths, origin, target, rot, do_rot, max_iter, tol, scratch, R, limited, cone, hinge):
-    """One chain, ``pos`` (n, 3).  ``scratch`` (rows(64), 1) float32 is used when n <= 64."""
+    """One chain through the workspace path (used with joint limits), ``pos`` (n, 3).
+
+    ``scratch`` (rows(64), 1) float32 is used when n <= 64, longer chains allocate."""
     n = pos.shape[0]
     rows = workspace_rows(n)
     W = scratch[:rows] if rows <= scratch.shape[0] else np.empty((rows, 1), np.float32)
@@ -434,31 +587,28 @@ def solve_batch_parallel(pos, lengths, origins, targets, rot, do_rot, max_iter, 
 
 
 @jit
-def _solve_ragged_chain(k, pos, lengths, offsets, origins, targets, rot, do_rot, max_iter, tol, iters, dist2, R):
+def _solve_ragged_chain(k, pos, lengths, offsets, origins, targets, rot, do_rot, max_iter, tol, iters, dist2):
     s, e = offsets[k], offsets[k + 1]
-    n = e - s
-    W = np.empty((workspace_rows(n), 1), np.float32)
     ls = s - k
-    it = np.zeros(1, np.int32)
-    d2 = np.zeros(1, np.float32)
-    cone = np.empty(0, np.float32)
-    hinge = np.empty((0, 3), np.float32)
-    r = rot[s:e] if do_rot else rot
-    solve_block(W, R, pos[s:e].reshape((1, n, 3)), lengths[ls:ls + n - 1].reshape((1, n - 1)),
-                origins[k:k + 1], targets[k:k + 1], r.reshape((1, r.shape[0], 4)),
-                do_rot, 0, 1, max_iter, tol, it, d2, False, cone, hinge)
-    iters[k] = it[0]
-    dist2[k] = d2[0]
+    n = e - s
+    if do_rot:
+        before = np.empty((n, 3), np.float32)
+        it, d2 = solve_chain_rot(pos[s:e], rot[s:e], lengths[ls:ls + n - 1], origins[k], targets[k],
+                                 max_iter, tol, before)
+    else:
+        it, d2 = solve_chain(pos[s:e], lengths[ls:ls + n - 1], origins[k], targets[k], max_iter, tol)
+    iters[k] = it
+    dist2[k] = d2
 
 
 @jit
-def solve_ragged(pos, lengths, offsets, origins, targets, rot, do_rot, max_iter, tol, iters, dist2, R):
+def solve_ragged(pos, lengths, offsets, origins, targets, rot, do_rot, max_iter, tol, iters, dist2):
     """Chains of mixed lengths packed in ``pos`` (total, 3); chain k is offsets[k]:offsets[k+1]."""
     for k in range(offsets.shape[0] - 1):
-        _solve_ragged_chain(k, pos, lengths, offsets, origins, targets, rot, do_rot, max_iter, tol, iters, dist2, R)
+        _solve_ragged_chain(k, pos, lengths, offsets, origins, targets, rot, do_rot, max_iter, tol, iters, dist2)
 
 
 @jit_parallel
-def solve_ragged_parallel(pos, lengths, offsets, origins, targets, rot, do_rot, max_iter, tol, iters, dist2, R):
+def solve_ragged_parallel(pos, lengths, offsets, origins, targets, rot, do_rot, max_iter, tol, iters, dist2):
     for k in prange(offsets.shape[0] - 1):
-        _solve_ragged_chain(k, pos, lengths, offsets, origins, targets, rot, do_rot, max_iter, tol, iters, dist2, R)
+        _solve_ragged_chain(k, pos, lengths, offsets, origins, targets, rot, do_rot, max_iter, tol, iters, dist2)

@@ -1,0 +1,138 @@
+"""Two-bone IK speed: one batched njit call over 100,000 limbs vs the pure-Python reference
+(on a 2,000-limb subset, compared per limb) vs a numpy-vectorised implementation, plus the
+overhead of a single ``two_joint_ik`` call.
+
+    pytest bench/bench_two_bone.py --benchmark-only -s
+
+prints ns per limb and the ratios after the last benchmark (issue targets: >= 300x the
+reference, >= 10x numpy, <= 2.5 ns/limb on one core).  Every benchmark makes a warm-up call
+first, so compilation / cache loading is never timed.
+"""
+import os
+import sys
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation as R
+
+sys.path.insert(0, os.path.dirname(__file__))
+from _numpy_two_bone import two_bone_ik_numpy  # noqa: E402
+
+from meep_ik.reference import two_bone as ref  # noqa: E402
+from meep_ik.two_bone import MISSED, two_bone_ik_batch, two_joint_ik, warmup  # noqa: E402
+
+N = 100_000
+N_REF = 2_000
+F32 = np.float32
+RESULTS = {}   # name -> ns per limb (or per call)
+
+
+@pytest.fixture(scope="module")
+def limbs():
+    """N random limbs under random parents, each with a reachable 3-D target."""
+    rng = np.random.default_rng(0)
+    parent, a_lr, b_lr = (R.random(N, random_state=s) for s in (1, 2, 3))
+    a = rng.normal(size=(N, 3))
+    ob, oc = rng.normal(size=(N, 3)), rng.normal(size=(N, 3))
+    a_gr = parent * a_lr
+    b = a + a_gr.apply(ob)
+    b_gr = a_gr * b_lr
+    c = b + b_gr.apply(oc)
+    lab, lbc = np.linalg.norm(ob, axis=1), np.linalg.norm(oc, axis=1)
+    lo, hi = np.abs(lab - lbc) + 0.01, lab + lbc - 0.01
+    u = rng.normal(size=(N, 3))
+    u /= np.linalg.norm(u, axis=1)[:, None]
+    t = a + u * (lo + rng.uniform(0.02, 0.98, N) * (hi - lo))[:, None]
+    f = lambda x: np.ascontiguousarray(x, F32)  # noqa: E731
+    warmup()
+    return dict(a=f(a), b=f(b), c=f(c), t=f(t), a_gr=f(a_gr.as_quat()), b_gr=f(b_gr.as_quat()),
+                a_lr=f(a_lr.as_quat()), b_lr=f(b_lr.as_quat()))
+
+
+def _record(benchmark, name, per):
+    RESULTS[name] = benchmark.stats.stats.min * 1e9 / per
+
+
+def _batch(benchmark, limbs, name, **kw):
+    d = limbs
+    a_lr, b_lr, status = d["a_lr"].copy(), d["b_lr"].copy(), np.empty(N, np.uint8)
+
+    def reset():
+        a_lr[:] = d["a_lr"]
+        b_lr[:] = d["b_lr"]
+
+    def run():
+        two_bone_ik_batch(d["a"], d["b"], d["c"], d["t"], 0.01, d["a_gr"], d["b_gr"], a_lr, b_lr,
+                          status=status, **kw)
+
+    run()                                                   # warm-up
+    reset()
+    benchmark.pedantic(run, setup=reset, rounds=40, warmup_rounds=2)
+    assert (status & MISSED == 0).mean() > 0.999
+    _record(benchmark, name, N)
+
+
+def test_batch_serial(benchmark, limbs):
+    _batch(benchmark, limbs, "njit batch, serial")
+
+
+def test_batch_parallel(benchmark, limbs):
+    _batch(benchmark, limbs, "njit batch, parallel", parallel=True)
+
+
+def test_numpy_vectorised(benchmark, limbs):
+    d = limbs
+    a_lr, b_lr = d["a_lr"].copy(), d["b_lr"].copy()
+
+    def run():
+        return two_bone_ik_numpy(d["a"], d["b"], d["c"], d["t"], 0.01, d["a_gr"], d["b_gr"], a_lr, b_lr)
+
+    run()
+    status = benchmark.pedantic(run, rounds=5, warmup_rounds=0)
+    assert (status & MISSED == 0).mean() > 0.999
+    _record(benchmark, "numpy vectorised", N)
+
+
+def test_reference_subset(benchmark, limbs):
+    rows = {k: v[:N_REF].astype(float).tolist() for k, v in limbs.items()}
+
+    def run():
+        return ref.two_bone_ik_batch(rows["a"], rows["b"], rows["c"], rows["t"], 0.01, rows["a_gr"],
+                                     rows["b_gr"], [list(x) for x in rows["a_lr"]],
+                                     [list(x) for x in rows["b_lr"]])
+
+    run()
+    status = benchmark.pedantic(run, rounds=3, warmup_rounds=0)
+    assert sum(s & MISSED == 0 for s in status) > 0.99 * N_REF
+    _record(benchmark, "pure-Python reference", N_REF)
+
+
+def test_single_call_overhead(benchmark, limbs):
+    d = {k: v[0].copy() for k, v in limbs.items()}
+    a_lr, b_lr = d["a_lr"].copy(), d["b_lr"].copy()
+
+    def run():
+        a_lr[:] = d["a_lr"]
+        b_lr[:] = d["b_lr"]
+        return two_joint_ik(d["a"], d["b"], d["c"], d["t"], 0.01, d["a_gr"], d["b_gr"], a_lr, b_lr)
+
+    run()
+    assert benchmark(run)
+    _record(benchmark, "single two_joint_ik call", 1)
+    _report()
+
+
+def _report():
+    lines = ["", "two-bone IK, 100,000 limbs, float32 (min over rounds)"]
+    for name, ns in RESULTS.items():
+        unit = "ns per call" if "single" in name else "ns per limb"
+        lines.append(f"  {name:28s} {ns:12.1f} {unit}")
+    s = RESULTS.get("njit batch, serial")
+    if s:
+        r, n = RESULTS.get("pure-Python reference"), RESULTS.get("numpy vectorised")
+        if r:
+            lines.append(f"  speed-up vs reference  {r / s:9.0f}x   (target >= 300x: {'met' if r / s >= 300 else 'MISSED'})")
+        if n:
+            lines.append(f"  speed-up vs numpy      {n / s:9.1f}x   (target >= 10x: {'met' if n / s >= 10 else 'MISSED'})")
+        lines.append(f"  serial ns per limb     {s:9.2f}    (target <= 2.5 ns: {'met' if s <= 2.5 else 'MISSED'})")
+    print("\n".join(lines))

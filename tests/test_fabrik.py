@@ -408,3 +408,35 @@ def test_ragged_rejects_bad_offsets():
     with pytest.raises(TypeError, match="offsets"):
         F.fabrik_solve_ragged(pos, np.ones(4, f32), np.array([0, 3, 6], np.int32), np.zeros((2, 3), f32),
                               np.zeros((2, 3), f32))
+
+
+def test_fabrik_solve_rejects_aliasing_and_nan_rotations_before_writing():
+    args = good_args()
+    pos = args["positions"].reshape(4, 3)
+    rot = np.tile(np.array([0, 0, 0, 1], f32), (4, 1))
+    p0, r0 = pos.copy(), rot.copy()
+    with pytest.raises(ValueError, match="rotations"):
+        bad = rot.copy()
+        bad[2, 1] = np.nan
+        F.fabrik_solve(pos, bad, args["lengths"], args["origin"], args["target"])
+    buf = np.zeros(28, f32)  # rotations overlapping positions' memory
+    buf[:12] = p0.reshape(-1)
+    with pytest.raises(ValueError, match="shares memory"):
+        F.fabrik_solve(buf[:12].reshape(4, 3), buf[8:24].reshape(4, 4), args["lengths"], args["origin"], args["target"])
+    assert np.array_equal(buf[:12], p0.reshape(-1))
+    assert np.array_equal(pos, p0) and np.array_equal(rot, r0)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(1, 700), st.integers(1, 9), st.integers(0, 2**31))
+def test_parallel_equals_serial_any_size(m, n, seed):
+    rng = np.random.default_rng(seed)
+    P = rng.normal(size=(m, n, 3)).astype(f32)
+    L = rng.uniform(0, 1, n - 1).astype(f32)
+    O = rng.normal(size=(m, 3)).astype(f32)
+    T = rng.normal(size=(m, 3)).astype(f32) * 2
+    a, b = P.copy(), P.copy()
+    ra = F.fabrik_solve_batch(a, L, O, T, 6)
+    rb = F.fabrik_solve_batch(b, L, O, T, 6, parallel=True)
+    assert np.array_equal(a, b) and np.array_equal(ra.iterations, rb.iterations)
+    assert np.isfinite(a).all()

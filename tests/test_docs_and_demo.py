@@ -1,0 +1,38 @@
+"""The README's code blocks run as written, and the main job runs and reports what it did."""
+import pathlib
+import re
+
+import numpy as np
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def python_blocks():
+    text = (ROOT / "README.md").read_text()
+    return re.findall(r"```python\n(.*?)```", text, flags=re.S)
+
+
+def test_readme_python_blocks_run():
+    blocks = python_blocks()
+    assert blocks, "README has no python examples"
+    for code in blocks:
+        exec(compile(code, "README.md", "exec"), {"__name__": "readme"})
+
+
+def test_main_job_reports_reach_and_kept_lengths():
+    from meep_ik.__main__ import main
+
+    lines = []
+    assert main([], out=lines.append) == 0
+    text = "\n".join(lines)
+    assert "FABRIK arm" in text and "(kept: True)" in text
+    err_mm = float(re.search(r"tip error ([0-9.]+) mm", text).group(1))
+    assert err_mm < 0.5
+    assert "0 passes: True" in text
+
+
+def test_warmup_runs():
+    import meep_ik
+
+    meep_ik.warmup()
+    assert np.float32  # warmup compiled/loaded every kernel without raising

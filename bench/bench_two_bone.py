@@ -13,6 +13,7 @@ import sys
 
 import numpy as np
 import pytest
+from numba import njit
 from scipy.spatial.transform import Rotation as R
 
 sys.path.insert(0, os.path.dirname(__file__))
@@ -78,6 +79,39 @@ def test_batch_serial(benchmark, limbs):
 
 def test_batch_parallel(benchmark, limbs):
     _batch(benchmark, limbs, "njit batch, parallel", parallel=True)
+
+
+@njit(cache=True, error_model="numpy")
+def _touch_only(a, b, c, t, a_gr, b_gr, a_lr, b_lr, status):
+    """Reads and writes exactly the buffers the solver does, with almost no arithmetic: the
+    data-movement floor of the (N, 3) / (N, 4) layout on this machine."""
+    n = status.shape[0]
+    a, b, c, t = a.reshape(-1), b.reshape(-1), c.reshape(-1), t.reshape(-1)
+    a_gr, b_gr, a_lr, b_lr = a_gr.reshape(-1), b_gr.reshape(-1), a_lr.reshape(-1), b_lr.reshape(-1)
+    u1, u2, u3, u4 = np.uint64(1), np.uint64(2), np.uint64(3), np.uint64(4)
+    for i in range(n):
+        u = np.uint64(i)
+        j, k = u3 * u, u4 * u
+        s = (a[j] + a[j + u1] + a[j + u2] + b[j] + b[j + u1] + b[j + u2]
+             + c[j] + c[j + u1] + c[j + u2] + t[j] + t[j + u1] + t[j + u2])
+        g = (a_gr[k] + a_gr[k + u1] + a_gr[k + u2] + a_gr[k + u3]
+             + b_gr[k] + b_gr[k + u1] + b_gr[k + u2] + b_gr[k + u3])
+        for q in (a_lr, b_lr):
+            x0, x1, x2, x3 = q[k] + s, q[k + u1] + g, q[k + u2] - s, q[k + u3] - g
+            q[k], q[k + u1], q[k + u2], q[k + u3] = x3, x2, x1, x0
+        status[u] = 1 if s > g else 0
+
+
+def test_memory_floor(benchmark, limbs):
+    d = limbs
+    a_lr, b_lr, status = d["a_lr"].copy(), d["b_lr"].copy(), np.empty(N, np.uint8)
+
+    def run():
+        _touch_only(d["a"], d["b"], d["c"], d["t"], d["a_gr"], d["b_gr"], a_lr, b_lr, status)
+
+    run()
+    benchmark.pedantic(run, rounds=40, warmup_rounds=2)
+    _record(benchmark, "data movement only (floor)", N)
 
 
 def test_numpy_vectorised(benchmark, limbs):

@@ -3,6 +3,12 @@
 Float32 everywhere by default; positions are ``(n, 3)``, quaternions ``(n, 4)`` in
 x, y, z, w order; solvers write into caller-owned buffers.  Kernels are compiled by numba on
 first use and cached on disk; call :func:`warmup` to pay that before the first frame.
+
+* FABRIK chains: :func:`fabrik3d_solve_primitive`, :func:`fabrik_solve`,
+  :func:`fabrik_solve_batch`, :func:`fabrik_solve_ragged`.
+* Two-bone limbs with a pole: :func:`two_joint_ik`, :func:`two_bone_ik_batch`.
+* Ground: :class:`Terrain` (Embree or heightfield raycasts), :func:`terrain_contacts`.
+* One-bone surface alignment: :func:`align_bones`, :func:`align_bones_to_terrain`.
 """
 __version__ = "0.1.0.dev0"
 
@@ -14,6 +20,10 @@ from .fabrik import (  # noqa: F401
     fabrik_solve_batch,
     fabrik_solve_ragged,
 )
+from .two_bone import two_bone_ik_batch, two_joint_ik, status_names  # noqa: F401
+from .terrain import RayHits, Terrain  # noqa: F401
+from .contact import Contacts, terrain_contacts  # noqa: F401
+from .one_bone import align_bones, align_bones_to_terrain  # noqa: F401
 
 
 def warmup():
@@ -22,6 +32,9 @@ def warmup():
     The first jitted call in a process also pays numba's own start-up (a few hundred ms);
     after ``warmup()`` every solver's first call costs what later calls cost.
     """
-    from . import fabrik
+    from . import fabrik, one_bone, terrain, two_bone
 
     fabrik.warmup()
+    two_bone.warmup()
+    terrain.warmup()
+    one_bone.warmup()

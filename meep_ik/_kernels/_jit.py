@@ -10,11 +10,22 @@
 
 numba's disk cache ignores jit options, so a serial and a parallel variant must be two
 functions with their own names, never one function jitted twice.
+
+``jit_inline`` inlines at numba-IR level (``inline="always"``): for per-item helpers called
+inside a batch loop, where a call left in the loop body keeps LLVM from vectorising it.
 """
+import llvmlite.binding as llvm
 from numba import njit
+
+# Batch loops that read many arrays exceed LLVM's default budget of 16 runtime SCEV checks
+# ("Too many SCEV assumptions") and stay scalar; raising the budget lets them vectorise
+# behind runtime checks (two-bone batch: 116 -> 24 ns per limb).  This is a process-wide LLVM
+# option, set here once before any kernel compiles; it only lets more loops vectorise.
+llvm.set_option("", "--vectorize-scev-check-threshold=256")
 
 JIT = dict(cache=True, nogil=True, error_model="numpy")
 JIT_PARALLEL = dict(JIT, parallel=True)
 
 jit = njit(**JIT)
 jit_parallel = njit(**JIT_PARALLEL)
+jit_inline = njit(inline="always", **JIT)

@@ -39,11 +39,11 @@ def v_any_perpendicular(x, y, z):
     # Cross with the world axis least aligned with v: never degenerate.
     ax, ay, az = abs(x), abs(y), abs(z)
     if ax <= ay and ax <= az:
-        px, py, pz = 0.0, -z, y          # v x X
+        px, py, pz = 0.0, -z, y          # X x v
     elif ay <= az:
-        px, py, pz = z, 0.0, -x          # v x Y
+        px, py, pz = z, 0.0, -x          # Y x v
     else:
-        px, py, pz = -y, x, 0.0          # v x Z
+        px, py, pz = -y, x, 0.0          # Z x v
     return v_normalize(px, py, pz, 1.0, 0.0, 0.0)
 
 

@@ -1,0 +1,519 @@
+"""Two-bone IK kernels (njit only; the public module validates input first).
+
+One scalar core, ``solve_limb``, solves one limb from plain scalars and returns the new local
+rotations of bones A and B plus a status bit set.  The single-limb kernel and the two batched
+kernels (serial / parallel) all call it, so every path runs the same per-limb arithmetic and
+gives the same bits.
+
+Algorithm (exact for every reachable target):
+
+1. Bone lengths ``lab``, ``lbc``; target distance ``dt`` clamped to
+   ``[|lab - lbc| + eps, lab + lbc - eps]`` (optionally softened near full extension).
+2. Final bend plane: normal ``n2`` perpendicular to the target direction ``u2``; from the pole
+   (knee toward the pole) or, without one, the current plane normal projected perpendicular
+   to ``u2`` (targets in the current plane keep the plane exactly).  A straight limb takes
+   bone B's local -Z (in world space) as the knee hint.
+3. Cosine rule gives the knee position in that plane: ``b' = a + x u2 + h v2``,
+   ``c' = a + d u2``.
+4. Each bone's world delta is the rotation taking its old frame (bone direction, plane normal)
+   onto its new frame: bend and swing composed in one exact rotation, no stale axis.
+5. World deltas become local ones: ``a_lr' = a_lr * (a_gr^-1 dA a_gr)`` and
+   ``b_lr' = b_lr * (b_gr^-1 dA^-1 dB b_gr)`` (A's rotation moves B's parent), then a
+   shortest-path normalised blend by ``weight``.
+
+Constants are ``np.float32`` so float32 input stays float32 (a Python float literal would
+promote the whole computation to float64 and halve the SIMD width); float64 input computes
+in float64.  Divisions and square roots are shared where two reciprocals can come from one
+division.  Only the type-preserving helpers of ``quat`` are used here (``q_mul``,
+``q_conj``, ``v_cross``, ``v_dot``): the others contain float64 literals.
+"""
+import math
+
+import numpy as np
+from numba import njit, prange
+
+from ._jit import jit, jit_inline, jit_parallel
+from . import quat as _quat
+
+# ---- status bits (documented again in meep_ik.two_bone) ----
+OK = 0
+UNREACHABLE = 1          # target distance outside [|lab-lbc|+eps, lab+lbc-eps]: clamped
+SOFTENED = 2             # soft IK pulled the effector short of the target
+TARGET_AT_ROOT = 4       # t == a: no target direction, bone A's direction is used
+ZERO_LENGTH_BONE = 8     # a bone has no length: rotations left exactly as they were
+DEGENERATE_PLANE = 16    # bend plane undefined (hint/pole on the limb line): fallback used
+NON_UNIT_QUATERNION = 32  # an input quaternion was not unit length (normalised / identity)
+PARTIAL_WEIGHT = 64      # weight < 1: blended short of the solution
+MISSED = UNREACHABLE | SOFTENED | ZERO_LENGTH_BONE | PARTIAL_WEIGHT
+
+# The per-limb helpers are inlined at numba-IR level into each loop (``jit_inline``): a call
+# left in the loop body stops vectorisation (measured: 119 ns/limb scalar with the call).
+
+# quat's type-preserving helpers, the same Python code compiled for inlining: LLVM's inliner
+# stops inlining calls inside a function this large, and a leftover call (q_mul was one)
+# keeps the loop scalar.
+q_mul = jit_inline(_quat.q_mul.py_func)
+q_conj = jit_inline(_quat.q_conj.py_func)
+v_cross = jit_inline(_quat.v_cross.py_func)
+v_dot = jit_inline(_quat.v_dot.py_func)
+
+_Z = np.float32(0.0)
+_H = np.float32(0.5)
+_1 = np.float32(1.0)
+_2 = np.float32(2.0)
+_TINY = np.float32(1e-30)        # squared lengths below this are zero
+_PAR2 = np.float32(1e-10)        # sin^2 below this: vectors treated as parallel
+_UNIT_TOL = np.float32(1e-3)     # | |q|^2 - 1 | above this flags NON_UNIT_QUATERNION
+_U1, _U2, _U3, _U4 = np.uint64(1), np.uint64(2), np.uint64(3), np.uint64(4)
+
+
+@jit_inline
+def _perp(x, y, z):
+    """A vector perpendicular to the unit vector (x, y, z), length in [0.81, 1] (not unit):
+    the cross product with the world axis least aligned with it.  Float type preserved."""
+    ax, ay, az = abs(x), abs(y), abs(z)
+    use_x = (ax <= ay) & (ax <= az)
+    use_y = (ay < ax) & (ay <= az)
+    zero = x - x
+    px = zero if use_x else (z if use_y else -y)      # v x X, v x Y, v x Z
+    py = -z if use_x else (zero if use_y else x)
+    pz = y if use_x else (-x if use_y else zero)
+    return px, py, pz
+
+
+@jit_inline
+def _sandwich(gx, gy, gz, gw, g2, vx, vy, vz, s):
+    """conj(g) * (v, s) * g for any g with |g|^2 = g2: (|g|^2 R(g)^T v, |g|^2 s).
+
+    The vector part uses the homogeneous rotation formula (valid for non-unit g), cheaper than
+    two quaternion products.
+    """
+    uv = gx * vx + gy * vy + gz * vz
+    cx, cy, cz = v_cross(gx, gy, gz, vx, vy, vz)
+    k1 = gw * gw - (gx * gx + gy * gy + gz * gz)
+    k2 = uv + uv
+    k3 = gw + gw
+    return (vx * k1 + gx * k2 - cx * k3, vy * k1 + gy * k2 - cy * k3,
+            vz * k1 + gz * k2 - cz * k3, s * g2)
+
+
+@jit_inline
+def _frame_quat(e1x, e1y, e1z, e2x, e2y, e2z, f1x, f1y, f1z, f2x, f2y, f2z):
+    """Unnormalised quaternion of the rotation taking frame (e1, e2, e1 x e2) onto
+    (f1, f2, f1 x f2); both frames orthonormal.  Shepperd's method with the branch picked by
+    selects (largest diagonal term), so it is accurate for every angle, half turns included.
+    """
+    e3x, e3y, e3z = v_cross(e1x, e1y, e1z, e2x, e2y, e2z)
+    f3x, f3y, f3z = v_cross(f1x, f1y, f1z, f2x, f2y, f2z)
+    m00 = f1x * e1x + f2x * e2x + f3x * e3x
+    m01 = f1x * e1y + f2x * e2y + f3x * e3y
+    m02 = f1x * e1z + f2x * e2z + f3x * e3z
+    m10 = f1y * e1x + f2y * e2x + f3y * e3x
+    m11 = f1y * e1y + f2y * e2y + f3y * e3y
+    m12 = f1y * e1z + f2y * e2z + f3y * e3z
+    m20 = f1z * e1x + f2z * e2x + f3z * e3x
+    m21 = f1z * e1y + f2z * e2y + f3z * e3y
+    m22 = f1z * e1z + f2z * e2z + f3z * e3z
+    tw = _1 + m00 + m11 + m22
+    tx = _1 + m00 - m11 - m22
+    ty = _1 - m00 + m11 - m22
+    tz = _1 - m00 - m11 + m22
+    s21 = m21 - m12
+    s02 = m02 - m20
+    s10 = m10 - m01
+    p01 = m01 + m10
+    p02 = m02 + m20
+    p12 = m12 + m21
+    # candidates: w (s21, s02, s10, tw), x (tx, p01, p02, s21),
+    #             y (p01, ty, p12, s02), z (p02, p12, tz, s10)
+    use_w = (tw >= tx) & (tw >= ty) & (tw >= tz)
+    use_x = (tx > tw) & (tx >= ty) & (tx >= tz)
+    use_y = (ty > tw) & (ty > tx) & (ty >= tz)
+    qx = s21 if use_w else (tx if use_x else (p01 if use_y else p02))
+    qy = s02 if use_w else (p01 if use_x else (ty if use_y else p12))
+    qz = s10 if use_w else (p02 if use_x else (p12 if use_y else tz))
+    qw = tw if use_w else (s21 if use_x else (s02 if use_y else s10))
+    return qx, qy, qz, qw
+
+
+@jit_inline
+def solve_limb(a, b, c, t, p, has_pole, eps, soften, w, a_gr, b_gr, a_lr, b_lr):
+    """Solve one limb.  Returns (a_lr x,y,z,w, b_lr x,y,z,w, status).
+
+    a, b, c, t, p: 3-tuples (p read only when ``has_pole``); a_gr, b_gr, a_lr, b_lr: 4-tuples
+    (x, y, z, w).  All floats share one type (float32 or float64); ``eps >= 0``,
+    ``0 <= soften <= 1``; ``w`` is clamped to [0, 1] (NaN counts as 0).  Tuples keep every
+    call under CPython's 30-argument limit, past which numba cannot inline it.
+    """
+    ax, ay, az = a
+    bx, by, bz = b
+    cx, cy, cz = c
+    tx, ty, tz = t
+    px, py, pz = p
+    agx, agy, agz, agw = a_gr
+    bgx, bgy, bgz, bgw = b_gr
+    alx, aly, alz, alw = a_lr
+    blx, bly, blz, blw = b_lr
+    st = 0
+    # ---- input quaternions: zero -> identity, flag non-unit ----
+    ga2 = agx * agx + agy * agy + agz * agz + agw * agw
+    gb2 = bgx * bgx + bgy * bgy + bgz * bgz + bgw * bgw
+    la2 = alx * alx + aly * aly + alz * alz + alw * alw
+    lb2 = blx * blx + bly * bly + blz * blz + blw * blw
+    nonunit = ((abs(ga2 - _1) > _UNIT_TOL) | (abs(gb2 - _1) > _UNIT_TOL)
+               | (abs(la2 - _1) > _UNIT_TOL) | (abs(lb2 - _1) > _UNIT_TOL))
+    if nonunit:
+        st |= NON_UNIT_QUATERNION
+    ga_ok = ga2 > _TINY
+    gb_ok = gb2 > _TINY
+    agx = agx if ga_ok else _Z
+    agy = agy if ga_ok else _Z
+    agz = agz if ga_ok else _Z
+    agw = agw if ga_ok else _1
+    ga2 = ga2 if ga_ok else _1
+    bgx = bgx if gb_ok else _Z
+    bgy = bgy if gb_ok else _Z
+    bgz = bgz if gb_ok else _Z
+    bgw = bgw if gb_ok else _1
+    gb2 = gb2 if gb_ok else _1
+
+    # ---- bones and target ----
+    abx = bx - ax
+    aby = by - ay
+    abz = bz - az
+    bcx = cx - bx
+    bcy = cy - by
+    bcz = cz - bz
+    atx = tx - ax
+    aty = ty - ay
+    atz = tz - az
+    lab2 = v_dot(abx, aby, abz, abx, aby, abz)
+    lbc2 = v_dot(bcx, bcy, bcz, bcx, bcy, bcz)
+    dt2 = v_dot(atx, aty, atz, atx, aty, atz)
+    bones_ok = (lab2 > _TINY) & (lbc2 > _TINY)
+    lab2s = lab2 if bones_ok else _1
+    lbc2s = lbc2 if bones_ok else _1
+    lab = math.sqrt(lab2s)
+    lbc = math.sqrt(lbc2s)
+    dt = math.sqrt(dt2)
+    r = _1 / (lab * lbc)
+    iab = r * lbc
+    ibc = r * lab
+    eabx = abx * iab
+    eaby = aby * iab
+    eabz = abz * iab
+    ebcx = bcx * ibc
+    ebcy = bcy * ibc
+    ebcz = bcz * ibc
+
+    # ---- reach: clamp (and optionally soften) the target distance ----
+    hi = lab + lbc - eps
+    lo = abs(lab - lbc) + eps
+    if (dt < lo) | (dt > hi):
+        st |= UNREACHABLE
+    d = dt
+    if soften > _Z:
+        ds = soften * hi
+        da = hi - ds
+        soft = (dt > da) & (ds > _Z)
+        ex = dt - da
+        dsoft = da + ds * ex / (ds + ex if soft else _1)
+        d = dsoft if soft else d
+        if soft:
+            st |= SOFTENED
+    d = lo if d < lo else d
+    d = hi if d > hi else d
+    d = _Z if d < _Z else d            # eps > min bone length: empty interval
+
+    # ---- target direction u2 (bone A's direction when t == a) ----
+    has_dir = dt2 > _TINY
+    if not has_dir:
+        st |= TARGET_AT_ROOT
+    dts = dt if has_dir else _1
+    dpos = d > _Z
+    dsafe = d if dpos else _1
+    r2 = _1 / (dts * dsafe)
+    idt = r2 * dsafe
+    i2d = _H * r2 * dts
+    u2x = atx * idt if has_dir else eabx
+    u2y = aty * idt if has_dir else eaby
+    u2z = atz * idt if has_dir else eabz
+
+    # ---- current bend plane normal n (knee direction = u x n) ----
+    nx, ny, nz = v_cross(abx, aby, abz, bcx, bcy, bcz)
+    nn2 = v_dot(nx, ny, nz, nx, ny, nz)
+    straight = nn2 <= _PAR2 * lab2s * lbc2s
+    # straight limb: knee toward bone B's local -Z (world space): n = k x e_ab
+    kx = -_2 * (bgx * bgz + bgy * bgw)
+    ky = -_2 * (bgy * bgz - bgx * bgw)
+    kz = -(bgw * bgw + bgz * bgz - bgx * bgx - bgy * bgy)
+    hx, hy, hz = v_cross(kx, ky, kz, eabx, eaby, eabz)
+    hh2 = v_dot(hx, hy, hz, hx, hy, hz)
+    hint_par = hh2 <= _PAR2 * gb2 * gb2
+    fx, fy, fz = _perp(eabx, eaby, eabz)
+    if straight & hint_par:
+        st |= DEGENERATE_PLANE
+    nx = (fx if hint_par else hx) if straight else nx
+    ny = (fy if hint_par else hy) if straight else ny
+    nz = (fz if hint_par else hz) if straight else nz
+    nn2 = (v_dot(fx, fy, fz, fx, fy, fz) if hint_par else hh2) if straight else nn2
+
+    # ---- final bend plane normal m (perpendicular to u2) ----
+    # without a pole: the current normal with its u2 component removed (n not yet unit)
+    dnu = v_dot(nx, ny, nz, u2x, u2y, u2z)
+    mx = nx - dnu * u2x
+    my = ny - dnu * u2y
+    mz = nz - dnu * u2z
+    mm2 = v_dot(mx, my, mz, mx, my, mz)
+    along_n = mm2 <= _PAR2 * nn2
+    sgn = _1 if dnu < _Z else -_1
+    mx = sgn * eabx if along_n else mx
+    my = sgn * eaby if along_n else my
+    mz = sgn * eabz if along_n else mz
+    plane_bad = along_n
+    if has_pole:
+        qx = px - ax
+        qy = py - ay
+        qz = pz - az
+        ox, oy, oz = v_cross(qx, qy, qz, u2x, u2y, u2z)
+        oo2 = v_dot(ox, oy, oz, ox, oy, oz)
+        pole_par = oo2 <= _PAR2 * v_dot(qx, qy, qz, qx, qy, qz)
+        plane_bad = pole_par
+        mx = mx if pole_par else ox
+        my = my if pole_par else oy
+        mz = mz if pole_par else oz
+    if plane_bad:
+        st |= DEGENERATE_PLANE
+    # exact perpendicularity to u2; then n and m to unit length with one division
+    dmu = v_dot(mx, my, mz, u2x, u2y, u2z)
+    mx = mx - dmu * u2x
+    my = my - dmu * u2y
+    mz = mz - dmu * u2z
+    sn = math.sqrt(nn2)
+    sm = math.sqrt(v_dot(mx, my, mz, mx, my, mz))
+    r4 = _1 / (sn * sm)
+    inv_n = r4 * sm
+    inv_m = r4 * sn
+    nux = nx * inv_n
+    nuy = ny * inv_n
+    nuz = nz * inv_n
+    mx = mx * inv_m
+    my = my * inv_m
+    mz = mz * inv_m
+    v2x, v2y, v2z = v_cross(u2x, u2y, u2z, mx, my, mz)
+
+    # ---- cosine rule: knee in the final plane ----
+    x = (lab2s - lbc2s + d * d) * i2d
+    x = x if dpos else _Z
+    x = -lab if x < -lab else x
+    x = lab if x > lab else x
+    k2 = lab2s - x * x
+    kh = math.sqrt(k2 if k2 > _Z else _Z)
+    dx = d - x
+    fax = (x * u2x + kh * v2x) * iab
+    fay = (x * u2y + kh * v2y) * iab
+    faz = (x * u2z + kh * v2z) * iab
+    fbx = (dx * u2x - kh * v2x) * ibc
+    fby = (dx * u2y - kh * v2y) * ibc
+    fbz = (dx * u2z - kh * v2z) * ibc
+
+    # ---- old frames: plane normal made exactly perpendicular to each bone ----
+    dna = v_dot(nux, nuy, nuz, eabx, eaby, eabz)
+    nax = nux - dna * eabx
+    nay = nuy - dna * eaby
+    naz = nuz - dna * eabz
+    dnb = v_dot(nux, nuy, nuz, ebcx, ebcy, ebcz)
+    nbx = nux - dnb * ebcx
+    nby = nuy - dnb * ebcy
+    nbz = nuz - dnb * ebcz
+
+    # ---- world deltas (unnormalised) ----
+    qax, qay, qaz, qaw = _frame_quat(eabx, eaby, eabz, nax, nay, naz, fax, fay, faz, mx, my, mz)
+    qbx, qby, qbz, qbw = _frame_quat(ebcx, ebcy, ebcz, nbx, nby, nbz, fbx, fby, fbz, mx, my, mz)
+    sqa = math.sqrt(qax * qax + qay * qay + qaz * qaz + qaw * qaw)
+    sqb = math.sqrt(qbx * qbx + qby * qby + qbz * qbz + qbw * qbw)
+
+    # ---- local deltas: g^-1 X g = conj(g) X g / |g|^2 (scale kept, normalised below) ----
+    dax, day, daz, daw = _sandwich(agx, agy, agz, agw, ga2, qax, qay, qaz, qaw)
+    sa = sqa * ga2
+    cax, cay, caz, caw = q_conj(qax, qay, qaz, qaw)
+    xx, xy, xz, xw = q_mul(cax, cay, caz, caw, qbx, qby, qbz, qbw)
+    dbx, dby, dbz, dbw = _sandwich(bgx, bgy, bgz, bgw, gb2, xx, xy, xz, xw)
+    sb = sqa * sqb * gb2
+
+    # ---- weight: shortest-path normalised blend from identity toward the delta ----
+    w = w if w > _Z else _Z            # NaN -> 0
+    w = w if w < _1 else _1
+    if w < _1:
+        st |= PARTIAL_WEIGHT
+    wa = w if daw >= _Z else -w
+    wb = w if dbw >= _Z else -w
+    iw = _1 - w
+    dax = wa * dax
+    day = wa * day
+    daz = wa * daz
+    daw = wa * daw + iw * sa
+    dbx = wb * dbx
+    dby = wb * dby
+    dbz = wb * dbz
+    dbw = wb * dbw + iw * sb
+    oax, oay, oaz, oaw = q_mul(alx, aly, alz, alw, dax, day, daz, daw)
+    obx, oby, obz, obw = q_mul(blx, bly, blz, blw, dbx, dby, dbz, dbw)
+    oa2 = oax * oax + oay * oay + oaz * oaz + oaw * oaw
+    ob2 = obx * obx + oby * oby + obz * obz + obw * obw
+    oa_ok = oa2 > _TINY
+    ob_ok = ob2 > _TINY
+    soa = math.sqrt(oa2 if oa_ok else _1)
+    sob = math.sqrt(ob2 if ob_ok else _1)
+    r3 = _1 / (soa * sob)
+    ia = r3 * sob
+    ib = r3 * soa
+    oax = oax * ia if oa_ok else _Z
+    oay = oay * ia if oa_ok else _Z
+    oaz = oaz * ia if oa_ok else _Z
+    oaw = oaw * ia if oa_ok else _1
+    obx = obx * ib if ob_ok else _Z
+    oby = oby * ib if ob_ok else _Z
+    obz = obz * ib if ob_ok else _Z
+    obw = obw * ib if ob_ok else _1
+
+    # ---- zero-length bone or zero weight: leave the rotations exactly as they were ----
+    keep = (lab2 <= _TINY) | (lbc2 <= _TINY) | (w <= _Z)
+    if not bones_ok:
+        st = ZERO_LENGTH_BONE | (st & NON_UNIT_QUATERNION)
+    oax = alx if keep else oax
+    oay = aly if keep else oay
+    oaz = alz if keep else oaz
+    oaw = alw if keep else oaw
+    obx = blx if keep else obx
+    oby = bly if keep else oby
+    obz = blz if keep else obz
+    obw = blw if keep else obw
+    return oax, oay, oaz, oaw, obx, oby, obz, obw, st
+
+
+@jit
+def _overlap(x, y):
+    """Whether two C-contiguous arrays share any byte."""
+    x0 = x.ctypes.data
+    y0 = y.ctypes.data
+    return x0 < y0 + y.size * y.itemsize and y0 < x0 + x.size * x.itemsize
+
+
+@jit
+def _all_finite(x):
+    s = x[0] - x[0]
+    for i in range(x.shape[0]):
+        s += x[i] - x[i]              # inf - inf and NaN give NaN
+    return s == s
+
+
+@jit
+def two_joint_ik_kernel(a, b, c, t, eps, a_gr, b_gr, a_lr, b_lr, pole, has_pole, w, soften):
+    """Single limb on (3,) / (4,) arrays of one float type; writes a_lr, b_lr; returns status.
+
+    Returns -2 (aliasing outputs) or -1 (non-finite input) before writing anything, so the
+    wrapper can name the argument: the checks cost nanoseconds here instead of microseconds
+    of numpy calls.
+    """
+    for x in (a, b, c, t, a_gr, b_gr, pole):
+        if _overlap(a_lr, x) or _overlap(b_lr, x):
+            return -2
+    if _overlap(a_lr, b_lr):
+        return -2
+    for x in (a, b, c, t, pole):
+        if not _all_finite(x):
+            return -1
+    for x in (a_gr, b_gr, a_lr, b_lr):
+        if not _all_finite(x):
+            return -1
+    o = solve_limb((a[0], a[1], a[2]), (b[0], b[1], b[2]), (c[0], c[1], c[2]),
+                   (t[0], t[1], t[2]), (pole[0], pole[1], pole[2]), has_pole, eps, soften, w,
+                   (a_gr[0], a_gr[1], a_gr[2], a_gr[3]), (b_gr[0], b_gr[1], b_gr[2], b_gr[3]),
+                   (a_lr[0], a_lr[1], a_lr[2], a_lr[3]), (b_lr[0], b_lr[1], b_lr[2], b_lr[3]))
+    a_lr[0] = o[0]
+    a_lr[1] = o[1]
+    a_lr[2] = o[2]
+    a_lr[3] = o[3]
+    b_lr[0] = o[4]
+    b_lr[1] = o[5]
+    b_lr[2] = o[6]
+    b_lr[3] = o[7]
+    return o[8]
+
+
+# The two batch kernels below share their loop body line for line (kept in sync by hand,
+# checked bit for bit by the tests).  It is written out in each loop rather than in a helper
+# taking the arrays: an inlined helper with array arguments leaves reference-count calls in
+# the loop, and any call stops vectorisation.  Flat (3N,) / (4N,) views give constant strides,
+# so LLVM can prove that writing row i of a_lr / b_lr never overlaps rows other lanes read;
+# unsigned indices spare numba's negative-index wraparound, which LLVM cannot vectorise.
+
+
+@jit
+def two_bone_batch(a, b, c, t, pole, has_pole, eps, soften, weight, has_weight, w0,
+                   a_gr, b_gr, a_lr, b_lr, status, reached, has_reached):
+    """Serial batch over N limbs: (N, 3) / (N, 4) C-contiguous arrays, status (N,) uint8.
+
+    ``weight`` is (N,) when ``has_weight``, else every limb uses ``w0``; ``pole`` is read only
+    when ``has_pole`` (pass any (N, 3) array otherwise), ``reached`` written only when
+    ``has_reached``.
+    """
+    n = status.shape[0]
+    a, b, c, t, pole = a.reshape(-1), b.reshape(-1), c.reshape(-1), t.reshape(-1), pole.reshape(-1)
+    a_gr, b_gr, a_lr, b_lr = a_gr.reshape(-1), b_gr.reshape(-1), a_lr.reshape(-1), b_lr.reshape(-1)
+    for i in range(n):
+        u = np.uint64(i)
+        j = _U3 * u
+        k = _U4 * u
+        w = weight[u] if has_weight else w0
+        o = solve_limb((a[j], a[j + _U1], a[j + _U2]), (b[j], b[j + _U1], b[j + _U2]),
+                       (c[j], c[j + _U1], c[j + _U2]), (t[j], t[j + _U1], t[j + _U2]),
+                       (pole[j], pole[j + _U1], pole[j + _U2]), has_pole, eps, soften, w,
+                       (a_gr[k], a_gr[k + _U1], a_gr[k + _U2], a_gr[k + _U3]),
+                       (b_gr[k], b_gr[k + _U1], b_gr[k + _U2], b_gr[k + _U3]),
+                       (a_lr[k], a_lr[k + _U1], a_lr[k + _U2], a_lr[k + _U3]),
+                       (b_lr[k], b_lr[k + _U1], b_lr[k + _U2], b_lr[k + _U3]))
+        a_lr[k] = o[0]
+        a_lr[k + _U1] = o[1]
+        a_lr[k + _U2] = o[2]
+        a_lr[k + _U3] = o[3]
+        b_lr[k] = o[4]
+        b_lr[k + _U1] = o[5]
+        b_lr[k + _U2] = o[6]
+        b_lr[k + _U3] = o[7]
+        status[u] = o[8]
+        if has_reached:
+            reached[u] = (o[8] & MISSED) == 0
+
+
+@jit_parallel
+def two_bone_batch_parallel(a, b, c, t, pole, has_pole, eps, soften, weight, has_weight, w0,
+                            a_gr, b_gr, a_lr, b_lr, status, reached, has_reached):
+    """Parallel batch (prange over limbs): the same per-limb code as ``two_bone_batch``."""
+    n = status.shape[0]
+    a, b, c, t, pole = a.reshape(-1), b.reshape(-1), c.reshape(-1), t.reshape(-1), pole.reshape(-1)
+    a_gr, b_gr, a_lr, b_lr = a_gr.reshape(-1), b_gr.reshape(-1), a_lr.reshape(-1), b_lr.reshape(-1)
+    for i in prange(n):
+        u = np.uint64(i)
+        j = _U3 * u
+        k = _U4 * u
+        w = weight[u] if has_weight else w0
+        o = solve_limb((a[j], a[j + _U1], a[j + _U2]), (b[j], b[j + _U1], b[j + _U2]),
+                       (c[j], c[j + _U1], c[j + _U2]), (t[j], t[j + _U1], t[j + _U2]),
+                       (pole[j], pole[j + _U1], pole[j + _U2]), has_pole, eps, soften, w,
+                       (a_gr[k], a_gr[k + _U1], a_gr[k + _U2], a_gr[k + _U3]),
+                       (b_gr[k], b_gr[k + _U1], b_gr[k + _U2], b_gr[k + _U3]),
+                       (a_lr[k], a_lr[k + _U1], a_lr[k + _U2], a_lr[k + _U3]),
+                       (b_lr[k], b_lr[k + _U1], b_lr[k + _U2], b_lr[k + _U3]))
+        a_lr[k] = o[0]
+        a_lr[k + _U1] = o[1]
+        a_lr[k + _U2] = o[2]
+        a_lr[k + _U3] = o[3]
+        b_lr[k] = o[4]
+        b_lr[k + _U1] = o[5]
+        b_lr[k + _U2] = o[6]
+        b_lr[k + _U3] = o[7]
+        status[u] = o[8]
+        if has_reached:
+            reached[u] = (o[8] & MISSED) == 0

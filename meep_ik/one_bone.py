@@ -1,0 +1,160 @@
+"""One-bone surface alignment (1BSA): turn bones so a bone-local axis meets a surface normal.
+
+A foot on a slope: each bone is rotated by the shortest arc (no twist about the normal) that
+takes its bone-local ``axis`` onto the contact ``normal``, exact for every starting angle from
+0 to 180 degrees (after a full-strength solve within the limit, the angle left is <= 1e-4 rad;
+measured ~2e-6).  The correction is clamped to ``limit`` radians (a larger one stops exactly
+at the limit), then blended by ``strength * influence`` with a unit-length, shortest-path
+slerp: ``slerp(current, aligned, strength * influence)``.
+
+Exactly opposite axis and normal have no unique shortest arc: the half turn is about
+``e x axis_world``, ``e`` the world axis least aligned with ``axis_world`` (the rule of
+``meep_ik._kernels.quat.v_any_perpendicular``).
+
+* :func:`align_bones` -- the batched solver (serial, or ``parallel=True`` with the same bits).
+* :func:`align_bones_to_terrain` -- the ECS flow: the two-raycast contact step
+  (:func:`meep_ik.contact.terrain_contacts`) then :func:`align_bones` with its influence;
+  bones whose ray finds no ground are left exactly as they were.
+* :func:`warmup` -- compile / load every kernel up front.
+
+Cost (one core of this project's shared 2-core Xeon, ``bench/bench_one_bone.py``): 100,000
+bones take 6-9 ns per bone (shared axis; per-bone axes/weights/limits ~1 ns more; with parent
+rotations about twice), ~10 us per call (argument checks); ~800x the pure-Python reference.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from . import _validate as V
+from ._kernels import heightfield as _HK
+from ._kernels import one_bone as _K
+from .contact import Contacts, terrain_contacts
+
+__all__ = ["align_bones", "align_bones_to_terrain", "warmup"]
+
+_F32_EXP = np.uint32(0x7F800000)
+
+
+def _all_finite(name, a):
+    """Reject NaN/inf with one vectorised pass over the float32 bits (no temporary array)."""
+    if _HK.any_nonfinite_bits(a.view(np.uint32), _F32_EXP):
+        raise ValueError(f"{name}: contains NaN or inf; pass finite values")
+
+
+def _scalar_or_array(name, x, n, lo=None, hi=None):
+    """A number (returned as np.float32) or a float32 C-contiguous (n,) array (returned as is)."""
+    if isinstance(x, np.ndarray) and x.ndim > 0:
+        V.array(name, x, (n,), np.float32)
+        _all_finite(name, x)
+        if lo is not None and (x < lo).any():
+            raise ValueError(f"{name}: expected values >= {lo}, got min {x.min()}")
+        if hi is not None and (x > hi).any():
+            raise ValueError(f"{name}: expected values <= {hi}, got max {x.max()}")
+        return x
+    if isinstance(x, np.ndarray):
+        x = x.item()
+    return np.float32(V.real(name, x, minimum=lo, maximum=hi))
+
+
+def align_bones(rotations, axes, normals, strength=1.0, influence=None, limit=math.pi, *,
+                parent_rotations=None, out=None, parallel=False):
+    """Batched 1BSA.  Writes and returns ``out`` (default: ``rotations``, in place).
+
+    ``rotations``: (n, 4) float32 unit quaternions (x, y, z, w): world rotations, or local
+    ones when ``parent_rotations`` (n, 4) world rotations of the parents are given (then the
+    alignment happens in world space and the new local rotation is written).
+    ``axes``: bone-local unit axis, (3,) for all bones or (n, 3).
+    ``normals``: (n, 3) world contact normals (any non-zero length).
+    ``strength`` in [0, 1], ``influence`` in [0, 1] (default 1), ``limit`` >= 0 radians: each
+    a number or a float32 (n,) array.
+    A bone with weight 0, a zero axis or normal, or NaN / inf in its rotation, axis, normal or
+    parent rotation is left bit-for-bit unchanged (checked per bone inside the kernel, at no
+    extra pass over memory; a NaN / inf strength, influence or limit is a ValueError).
+    ``out``: (n, 4) float32, ``rotations`` itself (in place, the default) or a buffer that
+    shares no memory with any input.  ``parallel``: threads over chunks of 2,048 bones;
+    bit-identical to serial; worth it only for large batches on otherwise idle cores.
+    Every check (types, shapes, ranges, aliasing) runs before anything is written.
+    """
+    V.array("rotations", rotations, (None, 4), np.float32)
+    n = rotations.shape[0]
+    if isinstance(axes, np.ndarray) and axes.ndim == 1:
+        V.array("axes", axes, (3,), np.float32)
+    else:
+        V.array("axes", axes, (n, 3), np.float32)
+    V.array("normals", normals, (n, 3), np.float32)
+    if parent_rotations is not None:
+        V.array("parent_rotations", parent_rotations, (n, 4), np.float32)
+    st = _scalar_or_array("strength", strength, n, 0.0, 1.0)
+    inf = None if influence is None else _scalar_or_array("influence", influence, n, 0.0, 1.0)
+    lim = _scalar_or_array("limit", limit, n, 0.0)
+    if out is None:
+        out = rotations
+    V.array("out", out, (n, 4), np.float32, writable=True)
+    inplace = out is rotations or (out.ctypes.data == rotations.ctypes.data and n > 0)
+    inputs = [("axes", axes), ("normals", normals), ("parent_rotations", parent_rotations)]
+    for name, a in (("strength", st), ("influence", inf), ("limit", lim)):
+        if isinstance(a, np.ndarray):
+            inputs.append((name, a))
+    if not inplace:
+        inputs.append(("rotations", rotations))
+    V.no_alias([("out", out)], inputs)
+    # weight = strength * influence (an array only when one of them is)
+    if inf is None:
+        weight = st
+    elif isinstance(st, np.ndarray) or isinstance(inf, np.ndarray):
+        weight = np.multiply(st, inf, dtype=np.float32)
+    else:
+        weight = np.float32(st * inf)
+    if n == 0:
+        return out
+    kernel = _K.align_parallel if parallel else _K.align_serial
+    kernel(rotations, parent_rotations, axes, normals, weight, lim, out, inplace)
+    return out
+
+
+def align_bones_to_terrain(terrain, rotations, axes, parent_positions, bone_positions,
+                           limb_lengths, *, offset=0.0, distance=(0.0, 0.1), strength=1.0,
+                           limit=math.pi, parent_rotations=None, out=None, contacts=None,
+                           parallel=False, backend=None):
+    """The 1BSA flow of SEMANTICS.md section 4: contact step, then :func:`align_bones`.
+
+    Positions are float32 (n, 3) world positions of each bone's parent (A) and the bone (C);
+    ``limb_lengths`` normalises ``distance`` (e.g. ``|C - A|``).  Bones whose ray 1 misses
+    get influence 0 and stay exactly as they were.  ``contacts``: optional
+    ``(point, normal, hit, influence)`` buffers for the contact step.  Returns
+    ``(out, contacts)``.
+    """
+    c = terrain_contacts(terrain, parent_positions, bone_positions, limb_lengths, offset=offset,
+                         distance=distance, out=contacts, backend=backend)
+    normals = c.normal if c.normal.dtype == np.float32 else c.normal.astype(np.float32)
+    infl = c.influence if c.influence.dtype == np.float32 else c.influence.astype(np.float32)
+    res = align_bones(rotations, axes, normals, strength, infl, limit,
+                      parent_rotations=parent_rotations, out=out, parallel=parallel)
+    return res, Contacts(*c)
+
+
+def warmup():
+    """Compile (or load from numba's disk cache) the 1BSA kernels for the common argument
+    kinds -- shared (3,) or per-bone axes, scalar or per-bone weights and limits, with and
+    without parents, in place or not, serial and parallel -- and the contact kernels.
+    Other combinations compile on first use (then come from the disk cache)."""
+    q = np.array([[0.0, 0.0, 0.0, 1.0]], np.float32)
+    a1 = np.array([0.0, 1.0, 0.0], np.float32)
+    an = a1[None, :].copy()
+    nrm = np.array([[0.0, 0.0, 1.0]], np.float32)
+    w = np.ones(1, np.float32)
+    for par in (False, True):
+        for axes, s, lim, parents in ((a1, 1.0, math.pi, None), (a1, w, math.pi, None),
+                                      (an, w, w, None), (a1, 1.0, math.pi, q), (a1, w, math.pi, q),
+                                      (an, w, w, q)):
+            align_bones(q.copy(), axes, nrm, s, None, lim, parent_rotations=parents, parallel=par)
+            align_bones(q, axes, nrm, s, None, lim, parent_rotations=parents,
+                        out=np.empty_like(q), parallel=par)
+    from .terrain import Terrain, warmup as _terrain_warmup
+    _terrain_warmup()
+    t = Terrain.from_heightfield(np.zeros((2, 2), np.float32), 1.0)
+    p = np.array([[0.5, 1.0, 0.5]], np.float32)
+    b = np.array([[0.5, 0.1, 0.5]], np.float32)
+    align_bones_to_terrain(t, q.copy(), a1, p, b, 1.0)

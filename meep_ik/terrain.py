@@ -1,0 +1,395 @@
+"""Terrain: ground geometry with batched raycasts.
+
+Two backends answer the same question, where does each ray first meet the ground:
+
+* ``"embree"`` -- any triangle mesh, through Intel Embree (the ``embreex`` package).  One
+  Embree call per batch, never one per ray.
+* ``"heightfield"`` -- a regular height grid, walked cell by cell in an njit kernel, no Embree.
+  It sees exactly the triangles of the mesh that :meth:`Terrain.from_heightfield` gives Embree
+  (two per cell, split along the diagonal from ``(i, k)`` to ``(i + 1, k + 1)``), so both agree:
+  same hits; normals equal to float32 rounding (away from triangle edges, where either side's
+  normal is a valid answer).
+
+Results (:class:`RayHits`), per ray: ``hit`` (bool), ``point`` (world), ``normal`` (unit,
+the geometric normal of the hit triangle turned to face the ray, ``dot(normal, dir) <= 0``),
+``distance`` (metres along the normalised direction).  A miss -- nothing within
+``max_distance``, or a zero-length direction -- gives ``hit = False``, point and normal
+``(0, 0, 0)`` and ``distance = inf``.  Directions need not be unit length.
+
+Cost (one core of this project's shared 2-core Xeon, ``bench/bench_terrain.py``): the Embree
+path about 13 us per call (checks, recentring, the Embree call, normals) plus 150 ns per ray
+for coherent rays (grid order) to 270 ns for incoherent ones (random order); the heightfield
+path about 8 us per call plus ~20 ns per vertical ray -- a slanted ray costs one step per grid
+cell it crosses inside the terrain's height band (~130 ns for 1.5 m rays at 30 degrees on
+0.5 m cells).  Misses over the terrain get a second Embree call (see below), usually empty.
+
+Embree can let a ray through exactly at a vertex shared by several triangles even with a
+robust scene (seen here: 1 in ~4,000 rays aimed at grid vertices at 45 degrees).  Misses whose
+ray crosses the terrain's box are therefore traced once more with the origin nudged sideways
+by 2e-6 x the terrain size (the distance along the ray is unchanged); a test proves the fix.
+Both backends treat the far border of a grid as outside (Embree's edge tie-breaking there).
+
+Precision: vertices and ray origins are recentred on the terrain's bounding-box centre in
+float64 before the float32 cast Embree needs, so terrain far from the world origin keeps
+its precision (origins may be float64 for that reason).  The Embree scene is built robust,
+so rays exactly on shared triangle edges or vertices of a regular grid do not slip through.
+"""
+from __future__ import annotations
+
+import math
+import numbers
+import threading
+from typing import NamedTuple
+
+import numpy as np
+
+from . import _validate as V
+from ._kernels import heightfield as _K
+
+__all__ = ["Terrain", "RayHits", "warmup"]
+
+BACKENDS = ("auto", "embree", "heightfield")
+_NO_IDX = np.empty(0, np.int64)
+_NO_ROWS = np.empty((0, 3), np.float32)
+
+
+class RayHits(NamedTuple):
+    """Batched raycast results; arrays of one row per ray."""
+    hit: np.ndarray       # (n,) bool
+    point: np.ndarray     # (n, 3) world hit point
+    normal: np.ndarray    # (n, 3) unit normal facing the ray
+    distance: np.ndarray  # (n,) distance along the ray, inf on a miss
+
+
+def _import_embree():
+    try:
+        from embreex import rtcore_scene
+        from embreex.mesh_construction import TriangleMesh
+    except ImportError as e:  # pragma: no cover - embreex is a normal dependency
+        raise ImportError(
+            "Terrain's Embree backend needs the 'embreex' package: pip install embreex "
+            "(or use backend='heightfield' for height-grid terrain)"
+        ) from e
+    return rtcore_scene.EmbreeScene, TriangleMesh
+
+
+def _float_array(name, a, shape_desc, ndim):
+    try:
+        arr = np.asarray(a, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise TypeError(f"{name}: expected a numeric array {shape_desc}, got {type(a).__name__}") from e
+    if arr.ndim != ndim:
+        raise ValueError(f"{name}: expected shape {shape_desc}, got {arr.shape}")
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{name}: contains NaN or inf; pass finite values (fill holes first)")
+    return arr
+
+
+_EXP_MASK = {np.dtype(np.float32): (np.uint32, np.uint32(0x7F800000)),
+             np.dtype(np.float64): (np.uint64, np.uint64(0x7FF0000000000000))}
+
+
+def _nonfinite(a, b):
+    """Any NaN/inf in two float arrays of one dtype (a vectorised pass over their bits, no copy)."""
+    ut, mask = _EXP_MASK[a.dtype]
+    return bool(_K.any_nonfinite_bits2(a.view(ut), b.view(ut), mask))
+
+
+def _vec3(name, v):
+    arr = _float_array(name, v, "(3,)", 1)
+    if arr.shape != (3,):
+        raise ValueError(f"{name}: expected 3 values (x, y, z), got shape {arr.shape}")
+    return arr
+
+
+class Terrain:
+    """Ground for raycasts: a height grid or a triangle mesh.
+
+    Build one with :meth:`from_heightfield` or :meth:`from_mesh`.  A Terrain can be pickled
+    and sent to another process: it keeps its arrays and rebuilds the Embree scene lazily on
+    first use there (Embree scenes themselves cannot be pickled).
+    """
+
+    def __init__(self, *, vertices=None, faces=None, heights=None, spacing=None,
+                 origin=None, backend="auto"):
+        if backend not in BACKENDS:
+            raise ValueError(f"backend: expected one of {BACKENDS}, got {backend!r}")
+        self._heights = heights          # float32 (nx, nz) relative to origin[1], or None
+        self._spacing = spacing          # (dx, dz) float64
+        self._origin = origin            # float64 (3,)
+        self._vertices = vertices        # float64 (v, 3)
+        self._faces = faces              # int32 (f, 3)
+        self._face_normals = None        # float32 (f, 3), unit
+        self._scene = None
+        self._lock = threading.Lock()
+        if heights is None and backend == "heightfield":
+            raise ValueError("backend: 'heightfield' needs a terrain built with Terrain.from_heightfield; "
+                             "use backend='embree' for a mesh")
+        self.backend = ("heightfield" if heights is not None else "embree") if backend == "auto" else backend
+        if heights is not None:
+            nx, nz = heights.shape
+            lo = np.array([origin[0], origin[1] + float(heights.min()), origin[2]])
+            hi = np.array([origin[0] + (nx - 1) * spacing[0], origin[1] + float(heights.max()),
+                           origin[2] + (nz - 1) * spacing[1]])
+            # the kernel clips rays to this height band: padded, so a flat terrain (zero
+            # thickness) still gives the walk a sign change to find
+            pad = 1e-5 * max(1.0, float(heights.max() - heights.min()),
+                             (nx - 1) * spacing[0], (nz - 1) * spacing[1])
+            self._hmin = float(heights.min()) - pad
+            self._hmax = float(heights.max()) + pad
+            # x0, y0, z0, dx, dz, hmin, hmax for the kernel (one argument: cheaper dispatch)
+            self._grid = np.array([origin[0], origin[1], origin[2], spacing[0], spacing[1],
+                                   self._hmin, self._hmax])
+        else:
+            lo = vertices.min(axis=0)
+            hi = vertices.max(axis=0)
+        self.bounds = np.stack([lo, hi])                 # (2, 3) float64
+        self.center = 0.5 * (lo + hi)                    # recentring offset, float64
+        ext = float(np.max(hi - lo)) or 1.0
+        # the retry box: grown in y, shrunk in x / z so a ray on the outer border (a miss by
+        # Embree's half-open rule, and by the heightfield kernel's) is not nudged inside
+        pad = np.array([-1e-4, 1e-4, -1e-4]) * ext
+        self._local_lo = (lo - self.center - pad).astype(np.float32)
+        self._local_hi = (hi - self.center + pad).astype(np.float32)
+        self._nudge = 2e-6 * ext                         # retry offset (see embree_retry_prep)
+
+    # ----------------------------------------------------------------- constructors
+    @classmethod
+    def from_heightfield(cls, heights, spacing, origin=(0.0, 0.0, 0.0), backend="auto"):
+        """Terrain from a regular height grid.
+
+        ``heights[i, k]`` is the ground height (y, metres, added to ``origin[1]``) at
+        ``x = origin[0] + i * spacing_x``, ``z = origin[2] + k * spacing_z``; at least 2 x 2
+        samples, all finite.  ``spacing`` is one number or ``(spacing_x, spacing_z)``, > 0.
+        ``backend="auto"`` uses the njit heightfield path; ``"embree"`` traces its mesh.
+        """
+        h = _float_array("heights", heights, "(nx, nz)", 2)
+        if h.shape[0] < 2 or h.shape[1] < 2:
+            raise ValueError(f"heights: needs at least 2 x 2 samples (one cell), got shape {h.shape}")
+        if isinstance(spacing, numbers.Real) and not isinstance(spacing, bool):
+            sp = np.array([float(spacing), float(spacing)])
+        else:
+            sp = _float_array("spacing", spacing, "(2,) (spacing_x, spacing_z)", 1)
+            if sp.shape != (2,):
+                raise ValueError(f"spacing: expected one number or (spacing_x, spacing_z), got shape {sp.shape}")
+        if not (np.isfinite(sp).all() and (sp > 0).all()):
+            raise ValueError(f"spacing: expected finite values > 0, got {sp.tolist()}")
+        o = _vec3("origin", origin)
+        return cls(heights=np.ascontiguousarray(h, dtype=np.float32), spacing=sp, origin=o,
+                   backend=backend)
+
+    @classmethod
+    def from_mesh(cls, vertices, faces=None, backend="auto"):
+        """Terrain from a triangle mesh: ``vertices`` (v, 3), ``faces`` (f, 3) vertex indices.
+
+        A ``trimesh.Trimesh`` (or anything with ``.vertices`` and ``.faces``) may be passed as
+        ``vertices`` alone.  Degenerate (zero-area) triangles can never be hit and are dropped
+        (``Terrain.faces`` holds the kept ones); a mesh with no proper triangle is an error.
+        """
+        if faces is None and hasattr(vertices, "vertices") and hasattr(vertices, "faces"):
+            vertices, faces = vertices.vertices, vertices.faces
+        if faces is None:
+            raise TypeError("faces: expected an int array (f, 3); pass faces, or a trimesh.Trimesh as vertices")
+        v = _float_array("vertices", vertices, "(v, 3)", 2)
+        if v.shape[1] != 3 or v.shape[0] == 0:
+            raise ValueError(f"vertices: expected shape (v, 3) with v >= 3, got {v.shape}")
+        f = np.asarray(faces)
+        if f.dtype.kind not in "iu":
+            raise TypeError(f"faces: expected an integer array (f, 3), got dtype {f.dtype}; use faces.astype(np.int32)")
+        if f.ndim != 2 or f.shape[1] != 3:
+            raise ValueError(f"faces: expected shape (f, 3), got {f.shape}")
+        if f.shape[0] == 0:
+            raise ValueError("faces: the mesh is empty (0 triangles); a terrain needs at least one")
+        if f.min() < 0 or f.max() >= v.shape[0]:
+            raise ValueError(f"faces: indices must lie in [0, {v.shape[0] - 1}], got [{f.min()}, {f.max()}]")
+        f = f.astype(np.int32)
+        cr = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+        area2 = np.linalg.norm(cr, axis=1)
+        scale = float(np.ptp(v, axis=0).max()) or 1.0
+        keep = area2 > 1e-12 * scale * scale
+        if not keep.any():
+            raise ValueError("faces: every triangle is degenerate (zero area); nothing to hit")
+        if backend == "heightfield":
+            raise ValueError("backend: 'heightfield' needs Terrain.from_heightfield; use 'embree' or 'auto' for a mesh")
+        t = cls(vertices=v, faces=np.ascontiguousarray(f[keep]), backend=backend)
+        t._face_normals = np.ascontiguousarray((cr[keep] / area2[keep, None]).astype(np.float32))
+        return t
+
+    # ----------------------------------------------------------------- mesh data
+    def _build_mesh(self):
+        h = self._heights.astype(np.float64)
+        nx, nz = h.shape
+        xs = self._origin[0] + np.arange(nx) * self._spacing[0]
+        zs = self._origin[2] + np.arange(nz) * self._spacing[1]
+        X, Z = np.meshgrid(xs, zs, indexing="ij")
+        v = np.stack([X.ravel(), (self._origin[1] + h).ravel(), Z.ravel()], axis=1)
+        c00 = (np.arange(nx - 1)[:, None] * nz + np.arange(nz - 1)[None, :]).ravel()
+        c10, c01, c11 = c00 + nz, c00 + 1, c00 + nz + 1
+        # cell (i,k): triangle u >= w = (00, 11, 10), triangle w > u = (00, 01, 11); both wound up (+y)
+        f = np.empty((2 * c00.size, 3), np.int32)
+        f[0::2] = np.stack([c00, c11, c10], axis=1)
+        f[1::2] = np.stack([c00, c01, c11], axis=1)
+        cr = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+        self._vertices = v
+        self._faces = f
+        self._face_normals = np.ascontiguousarray(
+            (cr / np.linalg.norm(cr, axis=1)[:, None]).astype(np.float32))
+
+    @property
+    def vertices(self):
+        """(v, 3) float64 world vertices (built on demand for a heightfield)."""
+        if self._vertices is None:
+            self._build_mesh()
+        return self._vertices
+
+    @property
+    def faces(self):
+        """(f, 3) int32 triangles (non-degenerate ones only)."""
+        if self._faces is None:
+            self._build_mesh()
+        return self._faces
+
+    @property
+    def face_normals(self):
+        """(f, 3) float32 unit normals by the right-hand rule of each triangle's vertex order."""
+        if self._face_normals is None:
+            self._build_mesh()
+        return self._face_normals
+
+    @property
+    def is_heightfield(self):
+        return self._heights is not None
+
+    @property
+    def heights(self):
+        return self._heights
+
+    def _embree(self):
+        """The Embree scene, built on first use (also after unpickling)."""
+        if self._scene is None:
+            with self._lock:
+                if self._scene is None:
+                    EmbreeScene, TriangleMesh = _import_embree()
+                    scene = EmbreeScene(robust=True)
+                    local = np.ascontiguousarray((self.vertices - self.center).astype(np.float32))
+                    TriangleMesh(scene, local, self.faces)
+                    self._scene = scene
+        return self._scene
+
+    # ----------------------------------------------------------------- pickling
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_scene"] = None
+        del state["_lock"]
+        if self._heights is not None:       # the mesh is rebuilt from the grid on demand
+            state["_vertices"] = state["_faces"] = state["_face_normals"] = None
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._lock = threading.Lock()
+
+    def __repr__(self):
+        if self._heights is not None:
+            kind = f"heightfield {self._heights.shape[0]}x{self._heights.shape[1]}"
+        else:
+            kind = f"mesh {self._faces.shape[0]} triangles"
+        return f"Terrain({kind}, backend={self.backend!r})"
+
+    # ----------------------------------------------------------------- raycasts
+    def raycast(self, origins, directions, max_distance=np.inf, out=None, backend=None):
+        """First hit of each ray with the ground.
+
+        ``origins``, ``directions``: C-contiguous ``(n, 3)``, both float32 (default) or both
+        float64 (far from the world origin); directions need not be unit, a zero one is a miss.
+        ``max_distance``: one number >= 0 (inf allowed) or an ``(n,)`` array of the rays' dtype.
+        ``out``: optional ``(hit, point, normal, distance)`` buffers -- bool ``(n,)``, ``(n, 3)``,
+        ``(n, 3)``, ``(n,)`` in the rays' dtype -- written in place and returned; otherwise new
+        arrays are returned.  ``backend``: override the terrain's default for this call.
+        Non-finite origins, directions or max distances raise ``ValueError`` before any write.
+        """
+        dt = origins.dtype if isinstance(origins, np.ndarray) else np.float32
+        if dt not in (np.float32, np.float64):
+            dt = np.float32
+        V.array("origins", origins, (None, 3), dt)
+        V.array("directions", directions, (None, 3), dt)
+        n = V.same_len([("origins", origins), ("directions", directions)])
+        if isinstance(max_distance, np.ndarray):
+            maxd = V.array("max_distance", max_distance, (n,), dt)
+            if not bool((maxd >= 0).all()):
+                raise ValueError("max_distance: contains NaN or negative values; pass values >= 0 (inf allowed)")
+        else:
+            if isinstance(max_distance, bool) or not isinstance(max_distance, numbers.Real):
+                raise TypeError(f"max_distance: expected a number or an ({n},) array, got {type(max_distance).__name__}")
+            m = float(max_distance)
+            if math.isnan(m) or m < 0:
+                raise ValueError(f"max_distance: expected a number >= 0 (inf allowed), got {m}")
+            maxd = np.array([m], dtype=dt)
+        be = self.backend if backend is None else backend
+        if be == "auto":
+            be = "heightfield" if self._heights is not None else "embree"
+        if be not in ("embree", "heightfield"):
+            raise ValueError(f"backend: expected one of {BACKENDS}, got {backend!r}")
+        if be == "heightfield" and self._heights is None:
+            raise ValueError("backend: 'heightfield' needs a terrain built with Terrain.from_heightfield")
+        if out is None:
+            out = RayHits(np.empty(n, np.bool_), np.empty((n, 3), dt), np.empty((n, 3), dt),
+                          np.empty(n, dt))
+        else:
+            if not isinstance(out, tuple) or len(out) != 4:
+                raise TypeError("out: expected a tuple (hit, point, normal, distance) of arrays")
+            out = RayHits(*out)
+            V.array("out.hit", out.hit, (n,), np.bool_, writable=True)
+            V.array("out.point", out.point, (n, 3), dt, writable=True)
+            V.array("out.normal", out.normal, (n, 3), dt, writable=True)
+            V.array("out.distance", out.distance, (n,), dt, writable=True)
+            if _K.outputs_overlap(*out, origins, directions, maxd):
+                V.no_alias([("out.hit", out.hit), ("out.point", out.point),
+                            ("out.normal", out.normal), ("out.distance", out.distance)],
+                           [("origins", origins), ("directions", directions),
+                            ("max_distance", maxd)])
+        if n == 0:
+            return out
+        if be == "heightfield":
+            if _nonfinite(origins, directions):
+                raise ValueError("origins/directions: contain NaN or inf; pass finite rays")
+            _K.hf_raycast(self._heights, self._grid, origins, directions, maxd, *out)
+            return out
+        scene = self._embree()
+        o32 = np.empty((n, 3), np.float32)
+        d32 = np.empty((n, 3), np.float32)
+        tfar = np.empty(n, np.float32)
+        valid = np.empty(n, np.bool_)
+        c = self.center
+        if _K.ray_prep(origins, directions, maxd, c[0], c[1], c[2], o32, d32, tfar, valid):
+            raise ValueError("origins/directions: contain NaN or inf; pass finite rays")
+        res = scene.run(o32, d32, dists=tfar, output=1)
+        prim, tf = res["primID"], res["tfar"]
+        # second look at misses over the terrain (Embree can slip through shared vertices)
+        args = (valid, prim, o32, d32, tf, self._local_lo, self._local_hi, self._nudge)
+        m = _K.embree_retry_prep(*args, _NO_IDX, _NO_ROWS)
+        if m:
+            idx = np.empty(m, np.int64)
+            o_r = np.empty((m, 3), np.float32)
+            _K.embree_retry_prep(*args, idx, o_r)
+            sel = idx[:m]
+            r2 = scene.run(o_r[:m], d32[sel], dists=tf[sel].copy(), output=1)
+            # a nudged origin within a few nudges of the surface could change sides: keep
+            # those misses (the answer without the retry)
+            ok = (r2["primID"] >= 0) & (r2["tfar"] > 16.0 * self._nudge)
+            prim[sel[ok]] = r2["primID"][ok]
+            tf[sel[ok]] = r2["tfar"][ok]
+        _K.embree_post(origins, d32, valid, tf, prim, self.face_normals, *out)
+        return out
+
+
+def warmup():
+    """Compile (or load from the disk cache) every raycast kernel on tiny inputs."""
+    t = Terrain.from_heightfield(np.zeros((2, 2), np.float32), 1.0)
+    for dt in (np.float32, np.float64):
+        o = np.array([[0.5, 1.0, 0.5]], dt)
+        d = np.array([[0.0, -1.0, 0.0]], dt)
+        t.raycast(o, d, backend="heightfield")
+        t.raycast(o, d, max_distance=np.ones(1, dt), backend="heightfield")
+        t.raycast(o, d, backend="embree")
+        t.raycast(o, d, max_distance=np.ones(1, dt), backend="embree")

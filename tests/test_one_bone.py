@@ -1,0 +1,406 @@
+"""One-bone surface alignment (1BSA) and the terrain contact step."""
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+from scipy.spatial.transform import Rotation as R
+
+from meep_ik.contact import terrain_contacts
+from meep_ik.one_bone import align_bones, align_bones_to_terrain, warmup
+from meep_ik.reference import one_bone as ref
+from meep_ik.terrain import Terrain
+
+F = np.float32
+UP = np.array([0.0, 1.0, 0.0], F)
+
+
+def unit(v):
+    v = np.asarray(v, np.float64)
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def angle(a, b):
+    """Angle between vectors, accurate near 0 and pi (float64)."""
+    a = np.asarray(a, np.float64)
+    b = np.asarray(b, np.float64)
+    return np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.einsum("...i,...i->...", a, b))
+
+
+def world_axis(q, axis, parents=None):
+    r = R.from_quat(np.asarray(q, np.float64))
+    if parents is not None:
+        r = R.from_quat(np.asarray(parents, np.float64)) * r
+    return r.apply(np.array(np.broadcast_to(np.asarray(axis, np.float64), (len(q), 3))))
+
+
+def correction(before, after, parents=None):
+    """World-space delta rotation after * before^-1 (as scipy Rotation)."""
+    b = R.from_quat(np.asarray(before, np.float64))
+    a = R.from_quat(np.asarray(after, np.float64))
+    if parents is not None:
+        p = R.from_quat(np.asarray(parents, np.float64))
+        b, a = p * b, p * a
+    return a * b.inv()
+
+
+def random_case(n, seed, per_bone_axes=True):
+    rng = np.random.default_rng(seed)
+    q = unit(rng.normal(size=(n, 4))).astype(F)
+    ax = unit(rng.normal(size=(n, 3))).astype(F) if per_bone_axes else UP
+    nr = (unit(rng.normal(size=(n, 3))) * rng.uniform(0.5, 2.0, (n, 1))).astype(F)
+    return rng, q, ax, nr
+
+
+def bone_at_angle(phi, n=64, seed=0):
+    """Rotations whose world axis makes exactly ``phi`` with a random normal."""
+    rng = np.random.default_rng(seed)
+    normals = unit(rng.normal(size=(n, 3)))
+    axes = unit(rng.normal(size=(n, 3)))
+    perp = unit(np.cross(normals, rng.normal(size=(n, 3))))
+    target = np.cos(phi) * normals + np.sin(phi) * perp        # world axis wanted
+    # q: shortest arc from the local axis to target, then a twist about target
+    qs = []
+    for i in range(n):
+        base = _arc(axes[i], target[i])
+        twist = R.from_rotvec(target[i] * rng.uniform(-np.pi, np.pi))
+        qs.append((twist * base).as_quat())
+    q = np.array(qs)
+    assert np.allclose(angle(world_axis(q, axes), normals), phi, atol=1e-9)
+    return q.astype(F), axes.astype(F), normals.astype(F)
+
+
+def _arc(u, v):
+    c = np.cross(u, v)
+    s = np.linalg.norm(c)
+    d = float(np.dot(u, v))
+    if s < 1e-12:
+        if d > 0:
+            return R.identity()
+        p = np.cross(u, [1.0, 0, 0] if abs(u[0]) < 0.9 else [0, 1.0, 0])
+        return R.from_rotvec(unit(p) * np.pi)
+    return R.from_rotvec(c / s * math.atan2(s, d))
+
+
+# ------------------------------------------------------------------ exactness
+@pytest.mark.parametrize("deg", [0.0, 45.0, 90.0, 135.0, 179.0, 179.9, 180.0])
+@pytest.mark.parametrize("parallel", [False, True])
+def test_exact_at_every_starting_angle(deg, parallel):
+    q, ax, nr = bone_at_angle(math.radians(deg), seed=int(deg))
+    out = align_bones(q.copy(), ax, nr, parallel=parallel)
+    err = angle(world_axis(out, ax), nr)
+    assert err.max() <= 1e-4, err.max()
+    np.testing.assert_allclose(np.linalg.norm(out.astype(np.float64), axis=1), 1.0, atol=1e-6)
+    # the correction is the shortest arc: its angle is the starting angle
+    corr = correction(q, out).magnitude()
+    np.testing.assert_allclose(corr, math.radians(deg), atol=2e-4)
+
+
+def test_opposite_axis_uses_the_documented_perpendicular():
+    q = np.array([[0, 0, 0, 1]], F)
+    out = align_bones(q.copy(), UP, np.array([[0, -1.0, 0]], F))
+    # (world axis least aligned with up = x) x up = +z: a half turn about z
+    rv = R.from_quat(out.astype(np.float64)).as_rotvec()[0]
+    np.testing.assert_allclose(np.abs(rv), [0, 0, np.pi], atol=1e-6)
+    r = ref.align_bone(q[0], UP, (0, -1, 0))
+    assert np.allclose(np.abs(R.from_quat(r).as_rotvec()), [0, 0, np.pi])
+
+
+def test_flat_foot_on_flat_ground_stays_bitwise():
+    rng = np.random.default_rng(2)
+    twist = R.from_rotvec(np.outer(rng.uniform(-3, 3, 50), [0, 1, 0])).as_quat().astype(F)
+    out = align_bones(twist.copy(), UP, np.tile(UP, (50, 1)))
+    assert angle(world_axis(out, UP), UP).max() < 1e-6
+    assert correction(twist, out).magnitude().max() < 1e-6
+
+
+# ------------------------------------------------------------------ properties
+quats = st.lists(st.floats(-1, 1, allow_nan=False), min_size=4, max_size=4).filter(
+    lambda v: np.dot(v, v) > 1e-2)
+vecs = st.lists(st.floats(-1, 1, allow_nan=False), min_size=3, max_size=3).filter(
+    lambda v: np.dot(v, v) > 1e-2)
+
+
+@settings(max_examples=150, deadline=None)
+@given(quats, vecs, vecs, st.floats(0, 1), st.floats(0, 3.5))
+def test_shortest_arc_limit_and_blend(q, axis, normal, w, limit):
+    q = unit(q)[None].astype(F)
+    axis = unit(axis).astype(F)
+    normal = np.asarray(normal, F)[None]
+    out = align_bones(q.copy(), axis, normal, strength=w, limit=limit)
+    a0 = world_axis(q, axis)[0]
+    n = unit(normal[0])
+    theta = float(angle(a0, n))
+    np.testing.assert_allclose(np.linalg.norm(out[0].astype(np.float64)), 1.0, atol=1e-6)
+    assert np.dot(out[0].astype(np.float64), q[0]) >= -1e-6          # shortest path
+    corr = correction(q, out)
+    got = float(corr.magnitude()[0])
+    want = w * min(theta, limit)
+    assert got <= min(limit, math.pi) + 2e-5                           # never past the limit
+    assert abs(got - want) <= 3e-5, (got, want)                        # clamp, then slerp
+    if want > 1e-3 and theta < math.pi - 1e-3:
+        # no twist about the normal: the correction axis is perpendicular to a and n
+        rv = unit(corr.as_rotvec()[0])
+        assert abs(np.dot(rv, a0)) < 1e-3 and abs(np.dot(rv, n)) < 1e-3
+    if w == 1.0 and theta <= limit:
+        assert float(angle(world_axis(out, axis)[0], n)) <= 1e-4
+    # the pure-Python reference agrees
+    r = np.array(ref.align_bone(q[0], axis, normal[0], w, limit))
+    assert min(np.abs(r - out[0]).max(), np.abs(r + out[0]).max()) <= 2e-5
+
+
+def test_limit_clamps_to_exactly_the_limit():
+    q, ax, nr = bone_at_angle(math.radians(120), n=32, seed=3)
+    for lim in (0.1, 0.5, 1.0, 2.0):
+        out = align_bones(q.copy(), ax, nr, limit=lim)
+        np.testing.assert_allclose(correction(q, out).magnitude(), lim, atol=2e-5)
+        # the clamped correction still turns the axis straight toward the normal
+        np.testing.assert_allclose(angle(world_axis(out, ax), nr), math.radians(120) - lim, atol=1e-4)
+    out = align_bones(q.copy(), ax, nr, limit=3.0)
+    assert angle(world_axis(out, ax), nr).max() <= 1e-4
+
+
+def test_strength_times_influence_blend():
+    q, ax, nr = bone_at_angle(math.radians(100), n=16, seed=4)
+    infl = np.linspace(0, 1, 16).astype(F)
+    out = align_bones(q.copy(), ax, nr, strength=0.5, influence=infl)
+    np.testing.assert_allclose(correction(q, out).magnitude(), 0.5 * infl * math.radians(100), atol=2e-5)
+    assert np.array_equal(out[0], q[0])                   # weight 0: bit-for-bit unchanged
+    s = np.full(16, 0.25, F)
+    out2 = align_bones(q.copy(), ax, nr, strength=s, influence=infl * 2 / 2)
+    np.testing.assert_allclose(correction(q, out2).magnitude(), 0.25 * infl * math.radians(100), atol=2e-5)
+
+
+def test_parent_frame_aligns_in_world_space():
+    rng, q, ax, nr = random_case(500, 5)
+    par = unit(rng.normal(size=(500, 4))).astype(F)
+    out = align_bones(q.copy(), ax, nr, parent_rotations=par)
+    assert angle(world_axis(out, ax, par), nr).max() <= 1e-4
+    # the same as aligning the world rotation and converting back
+    world = (R.from_quat(par.astype(np.float64)) * R.from_quat(q.astype(np.float64))).as_quat().astype(F)
+    wout = align_bones(world.copy(), ax, nr)
+    local = (R.from_quat(par.astype(np.float64)).inv() * R.from_quat(wout.astype(np.float64))).as_quat()
+    d = np.minimum(np.abs(local - out).max(1), np.abs(local + out).max(1))
+    assert d.max() < 5e-6
+
+
+# ------------------------------------------------------------------ batch / parallel / reference
+def _all_variants(n, seed):
+    rng, q, ax, nr = random_case(n, seed)
+    par = unit(rng.normal(size=(n, 4))).astype(F)
+    w = rng.uniform(0, 1, n).astype(F)
+    w[::7] = 0.0
+    lim = rng.uniform(0, 3.3, n).astype(F)
+    nr[::11] = 0.0                                        # zero normals: untouched
+    return q, ax, nr, par, w, lim
+
+
+@pytest.mark.parametrize("use_parents", [False, True])
+@pytest.mark.parametrize("shared_axis", [False, True])
+def test_parallel_equals_serial_bitwise_and_inplace_equals_out(use_parents, shared_axis):
+    q, ax, nr, par, w, lim = _all_variants(10007, 6)
+    if shared_axis:
+        ax = ax[0].copy()
+    p = par if use_parents else None
+    a = align_bones(q, ax, nr, w, None, lim, parent_rotations=p, out=np.empty_like(q))
+    b = align_bones(q, ax, nr, w, None, lim, parent_rotations=p, out=np.empty_like(q), parallel=True)
+    c = align_bones(q.copy(), ax, nr, w, None, lim, parent_rotations=p)
+    d = align_bones(q.copy(), ax, nr, w, None, lim, parent_rotations=p, parallel=True)
+    for x in (b, c, d):
+        assert np.array_equal(a.view(np.uint32), x.view(np.uint32))
+    assert np.array_equal(a[w == 0], q[w == 0])
+    assert np.array_equal(a[::11], q[::11])
+
+
+def test_batch_equals_loop_of_singles():
+    q, ax, nr, par, w, lim = _all_variants(300, 7)
+    batch = align_bones(q, ax, nr, w, None, lim, parent_rotations=par, out=np.empty_like(q))
+    for i in range(300):
+        one = align_bones(q[i:i + 1].copy(), ax[i:i + 1], nr[i:i + 1], float(w[i]), None,
+                          float(lim[i]), parent_rotations=par[i:i + 1])
+        assert np.array_equal(one[0].view(np.uint32), batch[i].view(np.uint32)), i
+
+
+def test_njit_matches_reference():
+    q, ax, nr, par, w, lim = _all_variants(2000, 8)
+    for p in (None, par):
+        got = align_bones(q, ax, nr, w, None, lim, parent_rotations=p, out=np.empty_like(q))
+        want = np.array(ref.align_bones(q.tolist(), ax.tolist(), nr.tolist(), w.tolist(),
+                                        lim.tolist(), None if p is None else p.tolist()))
+        d = np.minimum(np.abs(got - want).max(1), np.abs(got + want).max(1))
+        assert d.max() < 1e-5
+
+
+# ------------------------------------------------------------------ bad input
+def test_bad_input_rules_leave_buffers_unchanged():
+    rng, q, ax, nr = random_case(8, 9)
+    out = np.full((8, 4), 7.0, F)
+    ro = q.copy()
+    ro.flags.writeable = False
+    cases = [
+        (dict(rotations=q.astype(np.float64), axes=ax, normals=nr), TypeError, "rotations"),
+        (dict(rotations=q, axes=ax[:3], normals=nr), ValueError, "axes"),
+        (dict(rotations=q, axes=ax, normals=nr[:7]), ValueError, "normals"),
+        (dict(rotations=q, axes=ax, normals=np.asfortranarray(nr)), ValueError, "C-contiguous"),
+        (dict(rotations=q, axes=ax, normals=nr, strength=np.where(np.arange(8) == 3, np.nan, 1).astype(F)), ValueError, "strength: contains NaN"),
+        (dict(rotations=q, axes=ax, normals=nr, strength=1.5), ValueError, "strength"),
+        (dict(rotations=q, axes=ax, normals=nr, strength=np.full(8, -0.1, F)), ValueError, "strength"),
+        (dict(rotations=q, axes=ax, normals=nr, influence=np.ones(7, F)), ValueError, "influence"),
+        (dict(rotations=q, axes=ax, normals=nr, limit=-1.0), ValueError, "limit"),
+        (dict(rotations=q, axes=ax, normals=nr, limit=float("nan")), ValueError, "limit"),
+        (dict(rotations=q, axes=ax, normals=nr, parent_rotations=q[:4]), ValueError, "parent_rotations"),
+        (dict(rotations=ro, axes=ax, normals=nr), ValueError, "read-only"),
+        (dict(rotations=q, axes=ax, normals=nr, out=nr), ValueError, "out"),
+    ]
+    for kw, exc, msg in cases:
+        keep = [kw["rotations"].copy(), out.copy()]
+        with pytest.raises(exc, match=msg):
+            if "out" not in kw and kw["rotations"] is not ro:
+                kw = dict(kw, out=out)
+            align_bones(**kw)
+        np.testing.assert_array_equal(kw["rotations"], keep[0])
+        np.testing.assert_array_equal(out, keep[1])
+    # partial overlap between out and an input
+    big = np.zeros((9, 4), F)
+    big[:8] = q
+    with pytest.raises(ValueError, match="shares memory"):
+        align_bones(big[:8], ax, nr, out=big[1:])
+    # zero axis or normal: untouched, never NaN
+    z = align_bones(q.copy(), np.zeros(3, F), nr)
+    assert np.array_equal(z, q)
+    # NaN / inf in a bone's rotation, axis, normal or parent: that bone untouched, others solved
+    for field in ("rotations", "axes", "normals", "parents"):
+        qq, aa, nn = q.copy(), ax.copy(), nr.copy()
+        pp = np.tile(np.array([0, 0, 0, 1], F), (8, 1))
+        arr = dict(rotations=qq, axes=aa, normals=nn, parents=pp)[field]
+        arr[3, 0] = np.nan
+        arr[5, 1] = np.inf
+        before = qq.copy()
+        res = align_bones(qq, aa, nn, parent_rotations=pp)
+        bad = np.array([3, 5])
+        np.testing.assert_array_equal(res[bad], before[bad])
+        good = np.setdiff1d(np.arange(8), bad)
+        assert np.isfinite(res[good]).all()
+        assert angle(world_axis(res[good], aa[good]), nn[good]).max() <= 1e-4
+
+
+# ------------------------------------------------------------------ contact step
+def flat(y=0.0, n=40, spacing=0.5):
+    return Terrain.from_heightfield(np.full((n + 1, n + 1), y, F), spacing, (-10.0, 0.0, -10.0))
+
+
+def test_contact_influence_fades_linearly_and_penetration_is_full():
+    t = flat()
+    heights = np.array([0.5, 0.05, 0.0, -0.3, -0.99, 0.02, 0.08, 0.1, 0.3], F)   # limb 1 m
+    n = len(heights)
+    bone = np.zeros((n, 3), F)
+    bone[:, 0] = np.linspace(-5, 5, n)
+    bone[:, 1] = heights
+    parent = bone + np.array([0.3, 1.0, 0.0], F)
+    parent[:, 1] = np.maximum(parent[:, 1], 0.02)            # parents stay above ground
+    c = terrain_contacts(t, parent, bone, 1.0, offset=0.0, distance=(0.02, 0.1))
+    assert c.hit.all()
+    want = [ref.contact_influence(float(h), 1.0, 0.02, 0.1) for h in heights]
+    np.testing.assert_allclose(c.influence, want, atol=1e-5)
+    assert c.influence[4] == 1.0                            # 0.99 limb lengths below: corrected
+    np.testing.assert_allclose(c.point[:, 1], 0.0, atol=1e-6)
+    np.testing.assert_allclose(c.point[:, [0, 2]], bone[:, [0, 2]], atol=1e-5)   # ray 2 refines
+    np.testing.assert_allclose(c.normal, np.tile(UP, (n, 1)), atol=1e-6)
+
+
+def test_offset_is_metres_along_the_normal():
+    slope = np.tan(0.4)
+    x = np.arange(41) * 0.5 - 10
+    h = np.repeat((x * slope)[:, None], 41, axis=1).astype(F)
+    t = Terrain.from_heightfield(h, 0.5, (-10.0, 0.0, -10.0))
+    bone = np.array([[1.0, 1.0 * slope + 0.2, 0.3]], F)
+    parent = bone + np.array([[0.0, 0.8, 0.0]], F)
+    for off in (0.0, 0.05, 0.3):
+        c = terrain_contacts(t, parent, bone, 0.8, offset=off, distance=(0.0, 1.0))
+        n = np.array([-np.sin(0.4), np.cos(0.4), 0.0])
+        np.testing.assert_allclose(c.normal[0], n, atol=1e-5)
+        # point = surface + offset * normal; the surface point lies on the slope
+        s = c.point[0] - off * n
+        np.testing.assert_allclose(s[1], s[0] * slope, atol=1e-5)
+        hover = float(np.dot(bone[0] - s, n)) - off
+        np.testing.assert_allclose(c.influence[0], ref.contact_influence(hover, 0.8, 0.0, 1.0), atol=1e-5)
+
+
+def test_no_hit_leaves_the_bone_untouched_and_backends_agree():
+    t = flat()
+    q = unit(np.random.default_rng(1).normal(size=(3, 4))).astype(F)
+    bone = np.array([[0.0, 0.0, 0.0], [50.0, 0.0, 50.0], [1.0, -0.4, 1.0]], F)   # 2nd: off the map
+    parent = bone + np.array([0.0, 0.9, 0.1], F)
+    res = {}
+    for be in ("heightfield", "embree"):
+        out, c = align_bones_to_terrain(t, q.copy(), UP, parent, bone, 0.9, distance=(0.0, 0.2),
+                                        backend=be)
+        res[be] = (out, c)
+        np.testing.assert_array_equal(c.hit, [True, False, True])
+        np.testing.assert_array_equal(c.influence, [1, 0, 1])
+        assert np.array_equal(out[1], q[1])
+        assert angle(world_axis(out[[0, 2]], UP), UP).max() <= 1e-4
+    for x, y in zip(res["heightfield"][1], res["embree"][1]):
+        np.testing.assert_allclose(x, y, atol=1e-5)
+
+
+def test_feet_on_the_real_dem_align_to_the_ground_normal():
+    cbook = pytest.importorskip("matplotlib.cbook")
+    e = cbook.get_sample_data("jacksboro_fault_dem.npz")["elevation"].astype(np.float64)
+    t = Terrain.from_heightfield(((e - e.min()) * (0.5 / 74.5)).astype(F), 0.5)
+    rng = np.random.default_rng(11)
+    n = 4000
+    lo, hi = t.bounds
+    xz = rng.uniform(lo[[0, 2]] + 1, hi[[0, 2]] - 1, (n, 2))
+    down = t.raycast(np.stack([xz[:, 0], np.full(n, hi[1] + 1), xz[:, 1]], 1).astype(F),
+                     np.tile(np.array([0, -1, 0], F), (n, 1)))
+    assert down.hit.all()
+    ground = down.point.astype(np.float64)
+    bone = ground + np.array([0, 1, 0]) * rng.uniform(-0.4, 0.02, (n, 1))   # feet in / on the ground
+    parent = ground + np.array([0.0, 0.45, 0.0])
+    q = unit(rng.normal(size=(n, 4))).astype(F)
+    out, c = align_bones_to_terrain(t, q.copy(), UP, parent.astype(F), bone.astype(F), 0.45,
+                                    distance=(0.05, 0.2))
+    assert c.hit.all() and (c.influence == 1).all()
+    np.testing.assert_allclose(np.linalg.norm(c.normal.astype(np.float64), axis=1), 1, atol=1e-6)
+    assert angle(world_axis(out, UP), c.normal).max() <= 1e-4
+    # the contact lies on the ground and its normal is the ground's normal there
+    chk = t.raycast((c.point + np.array([0, 1, 0], F)).astype(F), np.tile(np.array([0, -1, 0], F), (n, 1)))
+    np.testing.assert_allclose(chk.point, c.point, atol=1e-4)
+    same_tri = np.abs(chk.normal - c.normal).max(1) < 1e-4
+    assert same_tri.mean() > 0.97          # the rest: contacts on a triangle edge
+    # ray 2 runs along the normal through the bone: the contact is near the bone
+    assert np.linalg.norm(c.point[:, [0, 2]] - bone[:, [0, 2]], axis=1).max() < 0.45 + 0.4
+
+
+def test_contact_bad_input():
+    t = flat()
+    p = np.zeros((2, 3), F)
+    with pytest.raises(ValueError, match="limb_lengths"):
+        terrain_contacts(t, p, p, 0.0)
+    with pytest.raises(ValueError, match="distance"):
+        terrain_contacts(t, p, p, 1.0, distance=(0.2, 0.1))
+    with pytest.raises(TypeError, match="distance"):
+        terrain_contacts(t, p, p, 1.0, distance=0.1)
+    with pytest.raises(ValueError, match="bone_positions"):
+        terrain_contacts(t, p, p[:1], 1.0)
+    with pytest.raises(ValueError, match="NaN"):
+        terrain_contacts(t, p, np.full((2, 3), np.nan, F), 1.0)
+
+
+def test_warmup_runs():
+    warmup()
+
+
+def test_scalar_delta_kernel_matches_the_batch():
+    """``shortest_arc_delta`` (the scalar form other kernels reuse) = the batch's inlined copy."""
+    from meep_ik._kernels.one_bone import shortest_arc_delta
+    rng, q, ax, nr = random_case(200, 12)
+    w = rng.uniform(0, 1, 200).astype(F)
+    lim = rng.uniform(0, 3.2, 200).astype(F)
+    out = align_bones(q, ax, nr, w, None, lim, out=np.empty_like(q))
+    a = world_axis(q, ax).astype(F)
+    for i in range(200):
+        d = shortest_arc_delta(*a[i], *nr[i], w[i], lim[i])
+        got = (R.from_quat(np.array(d, np.float64)) * R.from_quat(q[i].astype(np.float64))).as_quat()
+        assert min(np.abs(got - out[i]).max(), np.abs(got + out[i]).max()) < 2e-6

@@ -1,0 +1,368 @@
+"""Terrain raycasts: Embree vs the heightfield kernel, precision, edges, pickling, bad input."""
+import pickle
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from meep_ik.terrain import RayHits, Terrain, warmup
+
+F = np.float32
+
+
+def wavy(n=64, spacing=0.5, origin=(0.0, 0.0, 0.0), seed=0):
+    rng = np.random.default_rng(seed)
+    x = np.arange(n + 1) * 0.37
+    h = np.sin(x)[:, None] * np.cos(0.7 * x)[None, :] * 1.5 + rng.normal(0, 0.05, (n + 1, n + 1))
+    return Terrain.from_heightfield(h.astype(F), spacing, origin)
+
+
+def dem(vertical="scaled"):
+    """The Jacksboro fault DEM with 0.5 m cells; heights scaled like the cells ("scaled",
+    slopes as in nature, rough but walkable) or left in metres ("raw", cliffs)."""
+    cbook = pytest.importorskip("matplotlib.cbook")
+    d = cbook.get_sample_data("jacksboro_fault_dem.npz")
+    e = d["elevation"].astype(np.float64)
+    scale = 0.5 / 74.5 if vertical == "scaled" else 1.0
+    return Terrain.from_heightfield(((e - e.min()) * scale).astype(F), 0.5, (-10.0, 3.0, 20.0))
+
+
+def random_rays(t, m, seed=1, dt=F, down_bias=0.0):
+    rng = np.random.default_rng(seed)
+    lo, hi = t.bounds
+    ext = hi - lo
+    o = lo + rng.uniform(-0.1, 1.1, (m, 3)) * ext
+    o[:, 1] = lo[1] + rng.uniform(-0.2, 1.5, m) * max(ext[1], 1.0)
+    d = rng.normal(size=(m, 3))
+    d[:, 1] -= down_bias
+    return np.ascontiguousarray(o, dt), np.ascontiguousarray(d, dt)
+
+
+def off_edges(t, pts, tol=1e-3):
+    """Points not within tol (cell units) of a cell edge or diagonal (where normals jump)."""
+    u = (pts[:, 0] - t._origin[0]) / t._spacing[0]
+    w = (pts[:, 2] - t._origin[2]) / t._spacing[1]
+    fu, fw = u - np.floor(u), w - np.floor(w)
+    return ((np.minimum(fu, 1 - fu) > tol) & (np.minimum(fw, 1 - fw) > tol)
+            & (np.abs(fu - fw) > tol))
+
+
+def check_agree(t, o, d, maxd=np.inf):
+    a = t.raycast(o, d, maxd, backend="heightfield")
+    b = t.raycast(o, d, maxd, backend="embree")
+    np.testing.assert_array_equal(a.hit, b.hit)
+    h = a.hit
+    assert h.sum() > 0.1 * len(h)
+    scale = max(1.0, float(np.abs(t.bounds).max()))
+    np.testing.assert_allclose(a.distance[h], b.distance[h], atol=2e-5 * scale * 10)
+    np.testing.assert_allclose(a.point[h], b.point[h], atol=2e-5 * scale * 10)
+    for r in (a, b):
+        ln = np.linalg.norm(r.normal[h].astype(np.float64), axis=1)
+        np.testing.assert_allclose(ln, 1.0, atol=1e-6)
+        assert (np.einsum("ij,ij->i", r.normal[h].astype(np.float64), d[h].astype(np.float64)) <= 1e-6).all()
+        assert np.isfinite(r.normal).all() and np.isfinite(r.point).all()
+        assert (r.normal[~h] == 0).all() and np.isinf(r.distance[~h]).all()
+    k = h & off_edges(t, a.point)
+    assert np.abs(a.normal[k] - b.normal[k]).max() <= 1e-4
+    return a, b
+
+
+# ------------------------------------------------------------------ agreement
+@pytest.mark.parametrize("down_bias", [0.0, 3.0])
+def test_backends_agree_random_rays_synthetic(down_bias):
+    t = wavy()
+    o, d = random_rays(t, 20000, down_bias=down_bias)
+    check_agree(t, o, d)
+    check_agree(t, o, d, 2.0)
+
+
+@pytest.mark.parametrize("vertical", ["scaled", "raw"])
+def test_backends_agree_on_real_dem(vertical):
+    t = dem(vertical)
+    o, d = random_rays(t, 30000, seed=7, down_bias=1.0)
+    a, b = check_agree(t, o, d)
+    # downward foot rays everywhere on the DEM: all hit, normals up
+    rng = np.random.default_rng(3)
+    lo, hi = t.bounds
+    m = 20000
+    o2 = np.empty((m, 3), F)
+    o2[:, 0] = rng.uniform(lo[0], hi[0], m)
+    o2[:, 2] = rng.uniform(lo[2], hi[2], m)
+    o2[:, 1] = hi[1] + 1.0
+    d2 = np.zeros((m, 3), F)
+    d2[:, 1] = -1.0
+    a, b = check_agree(t, o2, d2)
+    assert a.hit.all() and (a.normal[:, 1] > 0).all()
+
+
+def test_vertical_rays_match_embree_and_heights():
+    t = wavy()
+    lo, hi = t.bounds
+    g = np.linspace(lo[0], hi[0], 101)
+    X, Z = np.meshgrid(g, g, indexing="ij")
+    o = np.stack([X.ravel(), np.full(X.size, 10.0), Z.ravel()], 1).astype(F)
+    for sign in (-1.0, 1.0):  # down from above, up from below
+        oo = o.copy()
+        oo[:, 1] = -10.0 if sign > 0 else 10.0
+        d = np.zeros_like(oo)
+        d[:, 1] = sign
+        a, b = check_agree(t, oo, d)
+        far = (X.ravel() == hi[0]) | (Z.ravel() == hi[2])  # the half-open far border
+        np.testing.assert_array_equal(a.hit, ~far)
+        assert (np.sign(a.normal[a.hit, 1]) == -sign).all()   # facing the ray
+    # at grid vertices the hit height is the sample itself
+    ii = np.arange(0, 64, 4)
+    I, K = np.meshgrid(ii, ii, indexing="ij")
+    ov = np.stack([I.ravel() * 0.5, np.full(I.size, 10.0), K.ravel() * 0.5], 1).astype(F)
+    dv = np.tile(np.array([0, -1, 0], F), (len(ov), 1))
+    for be in ("embree", "heightfield"):
+        r = t.raycast(ov, dv, backend=be)
+        assert r.hit.all()
+        np.testing.assert_allclose(r.point[:, 1], t.heights[I.ravel(), K.ravel()], atol=2e-6)
+
+
+def test_no_misses_on_shared_edges_and_vertices():
+    """Rays exactly through grid vertices, edge midpoints and diagonals, vertical and slanted."""
+    t = wavy(n=32, spacing=1.0)
+    nx = 33
+    s = np.arange(0.5, nx - 1, 0.5)               # interior vertices and edge midpoints
+    X, Z = np.meshgrid(s, s, indexing="ij")
+    pts = np.stack([X.ravel(), Z.ravel()], 1)
+    dg = np.arange(0.25, nx - 1, 1.0)              # points on cell diagonals
+    pts = np.concatenate([pts, np.stack([dg, dg], 1), np.stack([dg + 1, dg + 1], 1)[:-1]])
+    rng = np.random.default_rng(5)
+    for slope in (0.0, 0.3, 1.0):
+        m = len(pts)
+        dirs = np.zeros((m, 3))
+        dirs[:, 1] = -1.0
+        dirs[:, [0, 2]] = slope * rng.choice([-1.0, 0.0, 1.0], (m, 2))
+        # aim each ray to pass exactly over the point at the surface height there
+        h = t.raycast(np.stack([pts[:, 0], np.full(m, 10.0), pts[:, 1]], 1).astype(F),
+                      np.tile(np.array([0, -1, 0], F), (m, 1)), backend="embree")
+        assert h.hit.all()
+        target = np.stack([pts[:, 0], h.point[:, 1], pts[:, 1]], 1)
+        o = (target - 5.0 * dirs).astype(F)
+        d = dirs.astype(F)
+        for be in ("embree", "heightfield"):
+            r = t.raycast(o, d, backend=be)
+            assert r.hit.all(), f"{be}: {np.count_nonzero(~r.hit)} misses on shared edges"
+    # the same for a general mesh (trimesh's regular grid is not needed: use our own faces)
+    mesh = Terrain.from_mesh(t.vertices, t.faces)
+    o = np.stack([pts[:, 0], np.full(len(pts), 10.0), pts[:, 1]], 1).astype(F)
+    r = mesh.raycast(o, np.tile(np.array([0, -1, 0], F), (len(o), 1)))
+    assert r.hit.all()
+
+
+def test_max_distance_scalar_and_per_ray():
+    t = Terrain.from_heightfield(np.zeros((3, 3), F), 1.0)
+    o = np.array([[0.5, 2.0, 0.5], [1.5, 2.0, 1.5], [1.0, 0.5, 1.0]], F)
+    d = np.tile(np.array([0, -2.0, 0], F), (3, 1))       # not unit: distances are metres
+    for be in ("embree", "heightfield"):
+        r = t.raycast(o, d, 1.9, backend=be)
+        np.testing.assert_array_equal(r.hit, [False, False, True])
+        r = t.raycast(o, d, np.array([2.0, 1.0, 0.4], F), backend=be)
+        np.testing.assert_array_equal(r.hit, [True, False, False])
+        np.testing.assert_allclose(r.distance[0], 2.0, atol=1e-6)
+        r = t.raycast(o, d, backend=be)
+        np.testing.assert_allclose(r.distance, [2.0, 2.0, 0.5], atol=1e-6)
+
+
+def test_recentring_keeps_precision_far_from_origin():
+    far = (1.0e6, 250.0, -2.0e6)
+    t = wavy(origin=far)
+    o, d = random_rays(t, 5000, dt=np.float64, down_bias=2.0)
+    a = t.raycast(o, d, backend="heightfield")
+    b = t.raycast(o, d, backend="embree")
+    np.testing.assert_array_equal(a.hit, b.hit)
+    assert a.hit.sum() > 1000
+    assert a.point.dtype == np.float64
+    # float32 at 2e6 has 0.25 m steps: without recentring the error would be that large
+    assert np.abs(a.distance[a.hit] - b.distance[a.hit]).max() < 2e-3
+
+
+def test_from_mesh_accepts_trimesh_and_matches_heightfield():
+    trimesh = pytest.importorskip("trimesh")
+    t = wavy(n=24)
+    tm = trimesh.Trimesh(t.vertices, t.faces, process=False)
+    m = Terrain.from_mesh(tm)
+    assert m.backend == "embree" and not m.is_heightfield
+    o, d = random_rays(t, 5000, down_bias=1.0)
+    a = t.raycast(o, d)
+    b = m.raycast(o, d)
+    np.testing.assert_array_equal(a.hit, b.hit)
+    k = a.hit & off_edges(t, a.point)
+    assert np.abs(a.normal[k] - b.normal[k]).max() <= 1e-4
+    # a closed mesh from below: box, normals face the ray
+    box = trimesh.creation.box((2, 2, 2))
+    bt = Terrain.from_mesh(box)
+    r = bt.raycast(np.array([[0, 0, 0], [0, 5, 0]], F), np.array([[0, 1, 0], [0, -1, 0]], F))
+    assert r.hit.all()
+    np.testing.assert_allclose(r.normal, [[0, -1, 0], [0, 1, 0]], atol=1e-6)
+    np.testing.assert_allclose(r.distance, [1, 4], atol=1e-6)
+
+
+def test_out_buffers_written_in_place():
+    t = wavy(n=8)
+    o, d = random_rays(t, 100, down_bias=2.0)
+    out = (np.empty(100, np.bool_), np.empty((100, 3), F), np.empty((100, 3), F), np.empty(100, F))
+    r = t.raycast(o, d, out=out)
+    assert isinstance(r, RayHits)
+    for x, y in zip(r, out):
+        assert x is y
+    ref = t.raycast(o, d)
+    for x, y in zip(ref, out):
+        np.testing.assert_array_equal(x, y)
+    empty = t.raycast(np.empty((0, 3), F), np.empty((0, 3), F))
+    assert empty.hit.shape == (0,)
+
+
+# ------------------------------------------------------------------ pickling
+_CHILD = r"""
+import pickle, sys
+import numpy as np
+t, o, d = pickle.loads(sys.stdin.buffer.read())
+assert t._scene is None
+res = {be: tuple(t.raycast(o, d, backend=be)) for be in ("embree", "heightfield") if be == "embree" or t.is_heightfield}
+sys.stdout.buffer.write(pickle.dumps(res))
+"""
+
+
+@pytest.mark.parametrize("kind", ["heightfield", "mesh"])
+def test_pickle_round_trip_into_another_process(kind):
+    t = wavy(n=16)
+    if kind == "mesh":
+        t = Terrain.from_mesh(t.vertices, t.faces)
+    o, d = random_rays(t, 500, down_bias=1.0)
+    t.raycast(o, d, backend="embree")          # the scene exists here ...
+    assert t._scene is not None
+    blob = pickle.dumps((t, o, d))             # ... and is not pickled
+    p = subprocess.run([sys.executable, "-c", _CHILD], input=blob, capture_output=True, timeout=120)
+    assert p.returncode == 0, p.stderr.decode()
+    res = pickle.loads(p.stdout)
+    for be, got in res.items():
+        want = t.raycast(o, d, backend=be)
+        for x, y in zip(want, got):
+            np.testing.assert_array_equal(x, y)
+    t2 = pickle.loads(blob)[0]
+    assert t2._scene is None and t2.backend == t.backend
+
+
+# ------------------------------------------------------------------ bad input
+def test_bad_construction_rules():
+    with pytest.raises(ValueError, match="heights: contains NaN"):
+        Terrain.from_heightfield(np.array([[0, np.nan], [0, 0]], F), 1.0)
+    with pytest.raises(ValueError, match="heights: needs at least 2 x 2"):
+        Terrain.from_heightfield(np.zeros((1, 5), F), 1.0)
+    with pytest.raises(ValueError, match="heights: expected shape"):
+        Terrain.from_heightfield(np.zeros(5, F), 1.0)
+    with pytest.raises(ValueError, match="spacing"):
+        Terrain.from_heightfield(np.zeros((2, 2), F), 0.0)
+    with pytest.raises(ValueError, match="spacing"):
+        Terrain.from_heightfield(np.zeros((2, 2), F), (1.0, -1.0))
+    with pytest.raises(ValueError, match="origin"):
+        Terrain.from_heightfield(np.zeros((2, 2), F), 1.0, origin=(0, 0))
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 0, 1]], float)
+    with pytest.raises(ValueError, match="faces: the mesh is empty"):
+        Terrain.from_mesh(v, np.empty((0, 3), np.int32))
+    with pytest.raises(ValueError, match="vertices"):
+        Terrain.from_mesh(np.empty((0, 3)), np.array([[0, 1, 2]]))
+    with pytest.raises(ValueError, match="every triangle is degenerate"):
+        Terrain.from_mesh(v, np.array([[0, 1, 1], [2, 2, 2]]))
+    with pytest.raises(ValueError, match="faces: indices"):
+        Terrain.from_mesh(v, np.array([[0, 1, 3]]))
+    with pytest.raises(TypeError, match="faces: expected an integer"):
+        Terrain.from_mesh(v, np.array([[0.0, 1.0, 2.0]]))
+    with pytest.raises(ValueError, match="vertices: contains NaN"):
+        Terrain.from_mesh(np.array([[0, 0, 0], [1, np.nan, 0], [0, 0, 1]]), np.array([[0, 1, 2]]))
+    with pytest.raises(ValueError, match="backend"):
+        Terrain.from_mesh(v, np.array([[0, 1, 2]]), backend="heightfield")
+    with pytest.raises(ValueError, match="backend"):
+        Terrain.from_heightfield(np.zeros((2, 2), F), 1.0, backend="optix")
+    # degenerate triangles are dropped, the rest still works
+    v4 = np.array([[0, 0, 0], [1, 0, 0], [0, 0, 1], [2, 0, 0]], float)
+    m = Terrain.from_mesh(v4, np.array([[0, 2, 1], [0, 1, 3], [1, 1, 2]]))
+    assert m.faces.shape == (1, 3)
+    r = m.raycast(np.array([[0.2, 1, 0.2]], F), np.array([[0, -1, 0]], F))
+    assert r.hit[0] and np.isfinite(r.normal).all()
+
+
+def _buffers(n, dt=F):
+    return (np.ones(n, np.bool_), np.full((n, 3), 7, dt), np.full((n, 3), 7, dt), np.full(n, 7, dt))
+
+
+@pytest.mark.parametrize("backend", ["embree", "heightfield"])
+def test_bad_ray_rules_leave_buffers_unchanged(backend):
+    t = wavy(n=8)
+    n = 4
+    o = np.tile(np.array([1.0, 5.0, 1.0], F), (n, 1))
+    d = np.tile(np.array([0.0, -1.0, 0.0], F), (n, 1))
+    cases = [
+        (dict(origins=o.astype(np.float64), directions=d), TypeError, "directions"),
+        (dict(origins=o[:3], directions=d), ValueError, "directions: has 4 rows"),
+        (dict(origins=o[:, :2].copy(), directions=d), ValueError, "origins: expected shape"),
+        (dict(origins=np.asfortranarray(np.ones((n, 3), F))[::1, :], directions=d[::-1]), ValueError, "C-contiguous"),
+        (dict(origins=np.where(np.arange(n)[:, None] == 2, np.nan, o).astype(F), directions=d), ValueError, "NaN"),
+        (dict(origins=o, directions=np.where(np.arange(n)[:, None] == 1, np.inf, d).astype(F)), ValueError, "NaN or inf"),
+        (dict(origins=o, directions=d, max_distance=-1.0), ValueError, "max_distance"),
+        (dict(origins=o, directions=d, max_distance=np.full(n, np.nan, F)), ValueError, "NaN"),
+        (dict(origins=o, directions=d, max_distance=np.ones(3, F)), ValueError, "max_distance"),
+        (dict(origins=o, directions=d, max_distance="far"), TypeError, "max_distance"),
+    ]
+    for kw, exc, msg in cases:
+        buf = _buffers(n)
+        before = [b.copy() for b in buf]
+        with pytest.raises(exc, match=msg):
+            t.raycast(out=buf, backend=backend, **kw)
+        for b, c in zip(buf, before):
+            np.testing.assert_array_equal(b, c)
+    # bad out buffers
+    buf = _buffers(n)
+    ro = buf[1].copy()
+    ro.flags.writeable = False
+    for bad, msg in [((buf[0], ro, buf[2], buf[3]), "read-only"),
+                     ((buf[0], buf[1], buf[1], buf[3]), "shares memory"),
+                     ((buf[0], o, buf[2], buf[3]), "shares memory"),
+                     ((buf[0].astype(np.int8), buf[1], buf[2], buf[3]), "out.hit"),
+                     ((buf[0], buf[1], buf[2]), "tuple")]:
+        before = [b.copy() for b in buf]
+        with pytest.raises((TypeError, ValueError), match=msg):
+            t.raycast(o, d, out=bad, backend=backend)
+        for b, c in zip(buf, before):
+            np.testing.assert_array_equal(b, c)
+    with pytest.raises(ValueError, match="backend"):
+        t.raycast(o, d, backend="optix")
+
+
+@pytest.mark.parametrize("backend", ["embree", "heightfield"])
+def test_zero_direction_is_a_documented_miss(backend):
+    t = wavy(n=8)
+    o = np.array([[1.0, 5.0, 1.0], [1.0, 5.0, 1.0], [1.0, 0.0, 1.0]], F)
+    d = np.array([[0.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, 0.0]], F)
+    r = t.raycast(o, d, backend=backend)
+    np.testing.assert_array_equal(r.hit, [False, True, False])
+    assert (r.normal[[0, 2]] == 0).all() and np.isinf(r.distance[[0, 2]]).all()
+    assert np.isfinite(r.normal).all() and np.isfinite(r.point).all()
+
+
+def test_heightfield_backend_needs_a_heightfield():
+    t = wavy(n=4)
+    m = Terrain.from_mesh(t.vertices, t.faces)
+    with pytest.raises(ValueError, match="heightfield"):
+        m.raycast(np.zeros((1, 3), F), np.ones((1, 3), F), backend="heightfield")
+
+
+def test_missing_embreex_gives_a_clear_error(monkeypatch):
+    t = wavy(n=4)
+    monkeypatch.setitem(sys.modules, "embreex", None)
+    monkeypatch.setitem(sys.modules, "embreex.rtcore_scene", None)
+    monkeypatch.setitem(sys.modules, "embreex.mesh_construction", None)
+    o = np.zeros((1, 3), F)
+    d = np.array([[0, -1, 0]], F)
+    t.raycast(o, d)                             # the heightfield path needs no Embree
+    with pytest.raises(ImportError, match="pip install embreex"):
+        t.raycast(o, d, backend="embree")
+
+
+def test_warmup_runs():
+    warmup()

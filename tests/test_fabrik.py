@@ -4,7 +4,7 @@ import threading
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st, HealthCheck
+from hypothesis import assume, given, settings, strategies as st, HealthCheck
 
 import meep_ik.fabrik as F
 from meep_ik.reference.fabrik import fabrik_reference, fabrik_rotations_reference
@@ -126,6 +126,8 @@ def test_degenerate_input_stays_finite(case):
 @settings(max_examples=60, deadline=None)
 @given(st.integers(0, 2**31), st.integers(2, 12), st.floats(0.1, 1.5), st.booleans())
 def test_njit_agrees_with_reference(seed, n, tfrac, limited):
+    # a target at exactly full extension is reachable in one precision and not the other
+    assume(abs(tfrac - 1.0) > 1e-3)
     rng = np.random.default_rng(seed)
     pos, lengths = random_chain(rng, n)
     origin = pos[0].copy()

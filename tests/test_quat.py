@@ -74,6 +74,14 @@ def test_from_unit_vectors_opposite_is_half_turn(u):
     np.testing.assert_allclose(R.from_quat(q).apply(u), -u, atol=1e-12)
 
 
+@pytest.mark.parametrize("eps", [1e-3, 1e-5, 1e-7, 1e-9])
+def test_from_unit_vectors_nearly_opposite_is_accurate(eps):
+    u = np.array([0.0, 0.0, -1.0])
+    v = unit([0.0, eps, 1.0])
+    q = np.array(Q.q_from_unit_vectors(*u, *v))
+    np.testing.assert_allclose(R.from_quat(q).apply(u), v, atol=1e-6)  # was off by ~eps before
+
+
 def test_from_unit_vectors_float32_nearly_opposite_is_finite():
     u = np.array([0.0, 1.0, 0.0], np.float32)
     v = np.array([1e-4, -1.0, 0.0], np.float32)

@@ -97,16 +97,19 @@ def q_from_axis_angle(ax, ay, az, angle):
 def q_from_unit_vectors(ux, uy, uz, vx, vy, vz):
     """Shortest-arc rotation taking unit vector u onto unit vector v.
 
-    Opposite vectors have no unique shortest arc: a half turn about an axis perpendicular
-    to u is returned.  Built from the half-way formulation (w = 1 + u.v, xyz = u x v) then
-    normalised, which stays accurate down to tiny angles.
+    Built from the half-way vector h = (u + v) / |u + v|: q = (u x h, u . h), accurate at
+    every angle, nearly opposite vectors included.  Exactly opposite vectors (|u + v| < 1e-10)
+    have no unique shortest arc: a half turn about an axis perpendicular to u is returned.
     """
-    d = v_dot(ux, uy, uz, vx, vy, vz)
-    if d < -1.0 + 1e-6:
+    hx, hy, hz = ux + vx, uy + vy, uz + vz
+    h2 = hx * hx + hy * hy + hz * hz
+    if h2 < 1e-20:
         px, py, pz = v_any_perpendicular(ux, uy, uz)
         return px, py, pz, 0.0
-    cx, cy, cz = v_cross(ux, uy, uz, vx, vy, vz)
-    return q_normalize(cx, cy, cz, 1.0 + d)
+    inv = 1.0 / math.sqrt(h2)
+    hx, hy, hz = hx * inv, hy * inv, hz * inv
+    cx, cy, cz = v_cross(ux, uy, uz, hx, hy, hz)
+    return q_normalize(cx, cy, cz, v_dot(ux, uy, uz, hx, hy, hz))
 
 
 @jit

@@ -134,12 +134,14 @@ def _qmul(a, b):
 
 
 def _from_unit_vectors(u, v):
-    d = _dot(u, v)
-    if d < -1.0 + 1e-6:
+    """Shortest arc u -> v from the half-way vector h: q = (u x h, u . h)."""
+    h = (u[0] + v[0], u[1] + v[1], u[2] + v[2])
+    if _dot(h, h) < 1e-20:
         px, py, pz = _perpendicular(u)
         return (px, py, pz, 0.0)
-    c = (u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0])
-    q = (c[0], c[1], c[2], 1.0 + d)
+    h = _unit(h, h)
+    c = (u[1] * h[2] - u[2] * h[1], u[2] * h[0] - u[0] * h[2], u[0] * h[1] - u[1] * h[0])
+    q = (c[0], c[1], c[2], _dot(u, h))
     n = math.sqrt(sum(x * x for x in q))
     return tuple(x / n for x in q)
 

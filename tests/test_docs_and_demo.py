@@ -36,3 +36,15 @@ def test_warmup_runs():
 
     meep_ik.warmup()
     assert np.float32  # warmup compiled/loaded every kernel without raising
+
+
+def test_crowd_on_terrain_example_places_feet():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("crowd_on_terrain", ROOT / "examples" / "crowd_on_terrain.py")
+    ex = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ex)
+    err, tilt, contacts, feet = ex.main(200)
+    assert len(err) > 300 and contacts.hit.all()
+    assert err.max() < 1e-4 * 0.9          # ankles on their contacts: 1e-4 of the limb length
+    assert tilt.max() < np.degrees(1e-4)   # feet on the ground normal

@@ -3,8 +3,10 @@
 For N items (a bone C and its parent A, e.g. a foot and its shin), two raycast passes,
 each one batched call for all items:
 
-1. Ray 1 from A toward C finds the ground.  It reaches past C by ``reach`` (below) so a
-   hovering bone still finds the ground under it.
+1. Ray 1 from A toward C finds the ground.  It reaches past C by
+   ``reach = max(distance[1], 1) * limb + |offset|`` so a hovering bone still finds the
+   ground under it -- whenever the limb is within about ``acos(distance[1])`` of the ground
+   normal (84 degrees for the default ``(0, 0.1)``); a flatter limb may miss (no hit).
 2. Ray 2 starts above C along the ray-1 normal -- ``depth + limb`` above C, ``depth`` being how
    far C lies below the ray-1 contact plane -- and goes back down along the normal: it refines
    the contact on uneven ground and finds the surface over a bone that penetrates it by a full
@@ -99,7 +101,9 @@ def terrain_contacts(terrain, parent_positions, bone_positions, limb_lengths, of
         V.array("out.influence", out.influence, (n,), dt, writable=True)
         V.no_alias([("out.point", out.point), ("out.normal", out.normal), ("out.hit", out.hit),
                     ("out.influence", out.influence)],
-                   [("parent_positions", parent_positions), ("bone_positions", bone_positions)])
+                   [("parent_positions", parent_positions), ("bone_positions", bone_positions),
+                    ("limb_lengths", limb), ("offset", off), ("distance[0]", dmin),
+                    ("distance[1]", dmax)])
     if n == 0:
         return out
     # how far past the bone the rays look: enough for the fade-out band and the offset

@@ -77,6 +77,18 @@ def align_bones(rotations, axes, normals, strength=1.0, influence=None, limit=ma
     bit-identical to serial; worth it only for large batches on otherwise idle cores.
     Every check (types, shapes, ranges, aliasing) runs before anything is written.
     """
+    st, inf, lim, out, inplace = _check_align(rotations, axes, normals, strength, influence,
+                                              limit, parent_rotations, out)
+    weight = _weight(st, inf)
+    if rotations.shape[0] == 0:
+        return out
+    kernel = _K.align_parallel if parallel else _K.align_serial
+    kernel(rotations, parent_rotations, axes, normals, weight, lim, out, inplace)
+    return out
+
+
+def _check_align(rotations, axes, normals, strength, influence, limit, parent_rotations, out):
+    """Every check of :func:`align_bones`; returns ``(strength, influence, limit, out, inplace)``."""
     V.array("rotations", rotations, (None, 4), np.float32)
     n = rotations.shape[0]
     if isinstance(axes, np.ndarray) and axes.ndim == 1:
@@ -100,18 +112,16 @@ def align_bones(rotations, axes, normals, strength=1.0, influence=None, limit=ma
     if not inplace:
         inputs.append(("rotations", rotations))
     V.no_alias([("out", out)], inputs)
-    # weight = strength * influence (an array only when one of them is)
+    return st, inf, lim, out, inplace
+
+
+def _weight(st, inf):
+    """strength * influence (an array only when one of them is)."""
     if inf is None:
-        weight = st
-    elif isinstance(st, np.ndarray) or isinstance(inf, np.ndarray):
-        weight = np.multiply(st, inf, dtype=np.float32)
-    else:
-        weight = np.float32(st * inf)
-    if n == 0:
-        return out
-    kernel = _K.align_parallel if parallel else _K.align_serial
-    kernel(rotations, parent_rotations, axes, normals, weight, lim, out, inplace)
-    return out
+        return st
+    if isinstance(st, np.ndarray) or isinstance(inf, np.ndarray):
+        return np.multiply(st, inf, dtype=np.float32)
+    return np.float32(st * inf)
 
 
 def align_bones_to_terrain(terrain, rotations, axes, parent_positions, bone_positions,
@@ -120,19 +130,35 @@ def align_bones_to_terrain(terrain, rotations, axes, parent_positions, bone_posi
                            parallel=False, backend=None):
     """The 1BSA flow of SEMANTICS.md section 4: contact step, then :func:`align_bones`.
 
-    Positions are float32 (n, 3) world positions of each bone's parent (A) and the bone (C);
+    Positions are float32 (n, 3) (or both float64) world positions of each bone's parent (A)
+    and the bone (C);
     ``limb_lengths`` normalises ``distance`` (e.g. ``|C - A|``).  Bones whose ray 1 misses
     get influence 0 and stay exactly as they were.  ``contacts``: optional
     ``(point, normal, hit, influence)`` buffers for the contact step.  Returns
-    ``(out, contacts)``.
+    ``(out, contacts)``.  Every check, of the alignment arguments too, runs before the contact
+    step writes anything.
     """
+    V.array("rotations", rotations, (None, 4), np.float32)
+    n = rotations.shape[0]
+    if isinstance(parent_positions, np.ndarray) and parent_positions.ndim == 2 \
+            and parent_positions.shape[0] != n:
+        raise ValueError(f"rotations: has {n} rows but parent_positions has "
+                         f"{parent_positions.shape[0]}; pass one row per bone")
+    # the alignment's checks up front (normals and influence come from the contact step)
+    st, _, lim, out, inplace = _check_align(rotations, axes, np.zeros((n, 3), np.float32),
+                                            strength, None, limit, parent_rotations, out)
+    if isinstance(contacts, tuple) and all(isinstance(a, np.ndarray) for a in contacts):
+        V.no_alias([(f"contacts.{f}", a) for f, a in zip(Contacts._fields, contacts)],
+                   [("rotations", rotations), ("out", out), ("axes", axes),
+                    ("parent_rotations", parent_rotations)])
     c = terrain_contacts(terrain, parent_positions, bone_positions, limb_lengths, offset=offset,
                          distance=distance, out=contacts, backend=backend)
     normals = c.normal if c.normal.dtype == np.float32 else c.normal.astype(np.float32)
     infl = c.influence if c.influence.dtype == np.float32 else c.influence.astype(np.float32)
-    res = align_bones(rotations, axes, normals, strength, infl, limit,
-                      parent_rotations=parent_rotations, out=out, parallel=parallel)
-    return res, Contacts(*c)
+    if n > 0:
+        kernel = _K.align_parallel if parallel else _K.align_serial
+        kernel(rotations, parent_rotations, axes, normals, _weight(st, infl), lim, out, inplace)
+    return out, Contacts(*c)
 
 
 def warmup():

@@ -13,7 +13,7 @@ Two backends answer the same question, where does each ray first meet the ground
 Results (:class:`RayHits`), per ray: ``hit`` (bool), ``point`` (world), ``normal`` (unit,
 the geometric normal of the hit triangle turned to face the ray, ``dot(normal, dir) <= 0``),
 ``distance`` (metres along the normalised direction).  A miss -- nothing within
-``max_distance``, or a zero-length direction -- gives ``hit = False``, point and normal
+``max_distance``, or a zero-length direction (``|d| <= 1e-15``) -- gives ``hit = False``, point and normal
 ``(0, 0, 0)`` and ``distance = inf``.  Directions need not be unit length.
 
 Cost (one core of this project's shared 2-core Xeon, ``bench/bench_terrain.py``): the Embree
@@ -26,12 +26,15 @@ cell it crosses inside the terrain's height band (~130 ns for 1.5 m rays at 30 d
 Embree can let a ray through exactly at a vertex shared by several triangles even with a
 robust scene (seen here: 1 in ~4,000 rays aimed at grid vertices at 45 degrees).  Misses whose
 ray crosses the terrain's box are therefore traced once more with the origin nudged sideways
-by 2e-6 x the terrain size (the distance along the ray is unchanged); a test proves the fix.
+by 2e-6 x the terrain size; a retried hit counts only where the original ray itself meets
+that triangle (checked in float64 to one float32 ulp, its distance taken from the original
+ray), so the nudge never invents a hit near an edge.  Tests prove both.
 Both backends treat the far border of a grid as outside (Embree's edge tie-breaking there).
 
 Precision: vertices and ray origins are recentred on the terrain's bounding-box centre in
 float64 before the float32 cast Embree needs, so terrain far from the world origin keeps
-its precision (origins may be float64 for that reason).  The Embree scene is built robust,
+its precision (origins may be float64 for that reason); grid heights are stored in float32
+relative to their rounded mid-height (elevations of 1e5 m keep sub-micrometre steps).  The Embree scene is built robust,
 so rays exactly on shared triangle edges or vertices of a regular grid do not slip through.
 """
 from __future__ import annotations
@@ -115,12 +118,14 @@ class Terrain:
         if backend not in BACKENDS:
             raise ValueError(f"backend: expected one of {BACKENDS}, got {backend!r}")
         self._heights = heights          # float32 (nx, nz) relative to origin[1], or None
+        self._height_shift = 0.0         # taken out of the heights into origin[1]
         self._spacing = spacing          # (dx, dz) float64
         self._origin = origin            # float64 (3,)
         self._vertices = vertices        # float64 (v, 3)
         self._faces = faces              # int32 (f, 3)
         self._face_normals = None        # float32 (f, 3), unit
         self._scene = None
+        self._local_vertices = None      # float32 (v, 3) recentred, built with the scene
         self._lock = threading.Lock()
         if heights is None and backend == "heightfield":
             raise ValueError("backend: 'heightfield' needs a terrain built with Terrain.from_heightfield; "
@@ -175,8 +180,16 @@ class Terrain:
         if not (np.isfinite(sp).all() and (sp > 0).all()):
             raise ValueError(f"spacing: expected finite values > 0, got {sp.tolist()}")
         o = _vec3("origin", origin)
-        return cls(heights=np.ascontiguousarray(h, dtype=np.float32), spacing=sp, origin=o,
-                   backend=backend)
+        # recentre the heights too before the float32 cast: heights given as elevations
+        # (1e3 .. 1e5 m) would otherwise be rounded to 6e-5 .. 8e-3 m; the (integer, exact)
+        # offset moves into the origin
+        shift = float(np.round(0.5 * (h.min() + h.max())))
+        o = o.copy()
+        o[1] += shift
+        t = cls(heights=np.ascontiguousarray(h - shift, dtype=np.float32), spacing=sp, origin=o,
+                backend=backend)
+        t._height_shift = shift
+        return t
 
     @classmethod
     def from_mesh(cls, vertices, faces=None, backend="auto"):
@@ -262,7 +275,13 @@ class Terrain:
 
     @property
     def heights(self):
-        return self._heights
+        """(nx, nz) heights as given, relative to the ``origin[1]`` passed in: the stored
+        float32 array itself, or, for heights far from 0 (stored relative to their rounded
+        mid-height for precision), a new float64 array."""
+        shift = getattr(self, "_height_shift", 0.0)
+        if self._heights is None or shift == 0.0:
+            return self._heights
+        return self._heights.astype(np.float64) + shift
 
     def _embree(self):
         """The Embree scene, built on first use (also after unpickling)."""
@@ -273,6 +292,7 @@ class Terrain:
                     scene = EmbreeScene(robust=True)
                     local = np.ascontiguousarray((self.vertices - self.center).astype(np.float32))
                     TriangleMesh(scene, local, self.faces)
+                    self._local_vertices = local     # what Embree traces (retry checks)
                     self._scene = scene
         return self._scene
 
@@ -280,6 +300,7 @@ class Terrain:
     def __getstate__(self):
         state = self.__dict__.copy()
         state["_scene"] = None
+        state["_local_vertices"] = None     # rebuilt with the scene
         del state["_lock"]
         if self._heights is not None:       # the mesh is rebuilt from the grid on demand
             state["_vertices"] = state["_faces"] = state["_face_normals"] = None
@@ -301,7 +322,8 @@ class Terrain:
         """First hit of each ray with the ground.
 
         ``origins``, ``directions``: C-contiguous ``(n, 3)``, both float32 (default) or both
-        float64 (far from the world origin); directions need not be unit, a zero one is a miss.
+        float64 (far from the world origin); directions need not be unit, a zero one
+        (``|d| <= 1e-15``) is a miss on both backends.
         ``max_distance``: one number >= 0 (inf allowed) or an ``(n,)`` array of the rays' dtype.
         ``out``: optional ``(hit, point, normal, distance)`` buffers -- bool ``(n,)``, ``(n, 3)``,
         ``(n, 3)``, ``(n,)`` in the rays' dtype -- written in place and returned; otherwise new
@@ -374,11 +396,10 @@ class Terrain:
             _K.embree_retry_prep(*args, idx, o_r)
             sel = idx[:m]
             r2 = scene.run(o_r[:m], d32[sel], dists=tf[sel].copy(), output=1)
-            # a nudged origin within a few nudges of the surface could change sides: keep
-            # those misses (the answer without the retry)
-            ok = (r2["primID"] >= 0) & (r2["tfar"] > 16.0 * self._nudge)
-            prim[sel[ok]] = r2["primID"][ok]
-            tf[sel[ok]] = r2["tfar"][ok]
+            # the nudged ray may also hit a triangle the original ray only passes near:
+            # keep a retried hit only where the original ray meets that triangle
+            _K.embree_retry_accept(sel, r2["primID"], o32, d32, self._local_vertices,
+                                   self.faces, prim, tf)
         _K.embree_post(origins, d32, valid, tf, prim, self.face_normals, *out)
         return out
 

@@ -388,6 +388,47 @@ def test_contact_bad_input():
         terrain_contacts(t, p, np.full((2, 3), np.nan, F), 1.0)
 
 
+def test_align_bones_to_terrain_checks_everything_before_the_contact_step():
+    """Bad alignment arguments must be rejected before the contact step writes ``contacts``."""
+    t = flat()
+    rng, q, ax, nr = random_case(3, 13)
+    bone = np.array([[1, 0.1, 1], [2, 0.1, 2], [3, -0.1, 1]], F)
+    parent = bone + UP
+    ro = q.copy()
+    ro.flags.writeable = False
+    cases = [(dict(rotations=q.astype(np.float64)), TypeError, "rotations"),
+             (dict(rotations=np.zeros((4, 4), F)), ValueError, "rotations: has 4 rows"),
+             (dict(rotations=ro), ValueError, "read-only"),
+             (dict(axes=ax[:2]), ValueError, "axes"),
+             (dict(strength=2.0), ValueError, "strength"),
+             (dict(limit=-1.0), ValueError, "limit"),
+             (dict(parent_rotations=q[:2]), ValueError, "parent_rotations"),
+             (dict(out=np.empty((3, 4), np.float64)), TypeError, "out")]
+    for kw, exc, msg in cases:
+        c = (np.full((3, 3), 7, F), np.full((3, 3), 7, F), np.zeros(3, np.bool_), np.full(3, 7, F))
+        before = [a.copy() for a in c]
+        args = dict(rotations=q.copy(), axes=UP)
+        args.update(kw)
+        rot_before = args["rotations"].copy()
+        with pytest.raises(exc, match=msg):
+            align_bones_to_terrain(t, args.pop("rotations"), args.pop("axes"), parent, bone, 1.0,
+                                   contacts=c, **args)
+        for a, b in zip(c, before):
+            np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(kw.get("rotations", q), rot_before)
+    # a contacts buffer that is the rotations' memory is refused, not written
+    r = q.copy()
+    c = (r[:, :3].copy(), np.zeros((3, 3), F), np.zeros(3, np.bool_), r.reshape(-1)[:3])
+    with pytest.raises(ValueError, match="contacts.influence: shares memory"):
+        align_bones_to_terrain(t, r, UP, parent, bone, 1.0, contacts=c)
+    np.testing.assert_array_equal(r, q)
+    # limb / offset arrays that alias an output buffer
+    infl = np.ones(3, F)
+    with pytest.raises(ValueError, match="out.influence: shares memory with limb_lengths"):
+        terrain_contacts(t, parent, bone, infl, out=(np.zeros((3, 3), F), np.zeros((3, 3), F),
+                                                     np.zeros(3, np.bool_), infl))
+
+
 def test_warmup_runs():
     warmup()
 

@@ -96,6 +96,62 @@ def test_backends_agree_on_real_dem(vertical):
     assert a.hit.all() and (a.normal[:, 1] > 0).all()
 
 
+def _brute_first_hit(t, o, d, tmax):
+    """Float64 Moller-Trumbore against every triangle of ``t`` (the slow, obvious truth).
+    Returns the first-hit distance (inf: none) and a mask of rays that pass within 1e-6
+    (barycentric) of some triangle's edge, where either answer is right."""
+    V, Fc = t.vertices, t.faces
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    v0 = V[Fc[:, 0]]
+    e1, e2 = V[Fc[:, 1]] - v0, V[Fc[:, 2]] - v0
+    p = np.cross(d[:, None], e2[None])
+    with np.errstate(all="ignore"):
+        inv = 1.0 / np.einsum("fj,nfj->nf", e1, p)
+        s = o[:, None] - v0[None]
+        u = np.einsum("nfj,nfj->nf", s, p) * inv
+        q = np.cross(s, e1[None])
+        v = np.einsum("nfj,nj->nf", q, d) * inv
+        tt = np.einsum("nfj,fj->nf", q, e2) * inv
+    m = np.minimum(np.minimum(u, v), 1 - u - v)
+    in_range = (tt >= -1e-9) & (tt <= tmax[:, None] + 1e-9)
+    first = np.where((m >= 0) & in_range, tt, np.inf).min(1)
+    return first, ((np.abs(m) < 1e-6) & in_range).any(1)
+
+
+def test_both_backends_match_a_float64_brute_force():
+    """Random small grids and rays (axis-aligned components, rays along grid lines, short
+    max distances included) against the brute force: an independent truth for both."""
+    rng = np.random.default_rng(21)
+    for trial in range(12):
+        nx, nz = rng.integers(2, 9, 2)
+        h = rng.normal(0, rng.uniform(0.01, 3), (nx, nz))
+        sp = rng.uniform(0.2, 2.0, 2)
+        t = Terrain.from_heightfield(h, sp, rng.uniform(-5, 5, 3))
+        lo, hi = t.bounds
+        m = 1500
+        o = lo + rng.uniform(-0.3, 1.3, (m, 3)) * np.maximum(hi - lo, 1.0)
+        d = rng.normal(size=(m, 3))
+        kind = rng.integers(0, 5, m)
+        d[kind == 1, 0] = 0.0
+        d[kind == 2, 2] = 0.0
+        d[kind == 3, 1] = 0.0
+        d[kind == 4, 0] = 0.0                       # along a grid line x = const
+        o[kind == 4, 0] = lo[0] + rng.integers(0, nx, np.count_nonzero(kind == 4)) * sp[0]
+        tmax = np.where(rng.random(m) < 0.5, np.inf, rng.uniform(0, 10, m))
+        dt = F if trial % 2 else np.float64           # both ray dtypes
+        o, d, tmax = o.astype(dt), d.astype(dt), tmax.astype(dt)
+        want, edge = _brute_first_hit(t, o.astype(np.float64), d.astype(np.float64),
+                                      tmax.astype(np.float64))
+        for be in ("heightfield", "embree"):
+            r = t.raycast(o, d, tmax, backend=be)
+            got = np.where(r.hit, r.distance, np.inf)
+            ok = ~edge
+            np.testing.assert_array_equal(np.isinf(got[ok]), np.isinf(want[ok]), err_msg=be)
+            both = ok & np.isfinite(want)
+            assert both.sum() > 100
+            np.testing.assert_allclose(got[both], want[both], rtol=1e-4, atol=1e-4, err_msg=be)
+
+
 def test_vertical_rays_match_embree_and_heights():
     t = wavy()
     lo, hi = t.bounds
@@ -154,6 +210,32 @@ def test_no_misses_on_shared_edges_and_vertices():
     assert r.hit.all()
 
 
+def test_vertex_retry_never_invents_a_hit():
+    """The nudged second Embree look (for rays slipping through shared vertices) must not
+    turn a ray that passes *near* the ground into a hit: the heightfield says miss, so must
+    Embree.  A ray descending over a flat grid that leaves it 6 um above the far edge: the
+    2e-6 x size sideways nudge (18 um here) would drop it below that edge."""
+    t = Terrain.from_heightfield(np.zeros((10, 10), F), 1.0)
+    o = np.array([[4.5, 8.5e-3 + 6e-6, 8.5]], F)
+    d = np.array([[0.0, -1e-3, -1.0]], F)
+    for be in ("heightfield", "embree"):
+        r = t.raycast(o, d, backend=be)
+        assert not r.hit[0], (be, r.distance[0])
+    # and rays that really pass through grid vertices still hit (the retry's purpose)
+    r = t.raycast(np.array([[3.0, 1.0, 3.0]], F), np.array([[1.0, -1.0, 1.0]], F), backend="embree")
+    assert r.hit[0] and abs(r.distance[0] - np.sqrt(3.0)) < 1e-5
+
+
+def test_backends_agree_on_real_dem_many_random_rays():
+    """Rare disagreements show only in large batches (seen: 1 in ~300,000 random rays, the
+    Embree retry hitting a triangle the ray misses by 2-700 float32 ulps)."""
+    t = dem("scaled")
+    o, d = random_rays(t, 300000, seed=0)
+    a = t.raycast(o, d, backend="heightfield")
+    b = t.raycast(o, d, backend="embree")
+    assert np.count_nonzero(a.hit != b.hit) == 0
+
+
 def test_max_distance_scalar_and_per_ray():
     t = Terrain.from_heightfield(np.zeros((3, 3), F), 1.0)
     o = np.array([[0.5, 2.0, 0.5], [1.5, 2.0, 1.5], [1.0, 0.5, 1.0]], F)
@@ -179,6 +261,25 @@ def test_recentring_keeps_precision_far_from_origin():
     assert a.point.dtype == np.float64
     # float32 at 2e6 has 0.25 m steps: without recentring the error would be that large
     assert np.abs(a.distance[a.hit] - b.distance[a.hit]).max() < 2e-3
+
+
+def test_heights_far_from_zero_are_recentred_before_the_float32_cast():
+    """Elevations of 1e5 m would round to 8 mm in float32; hits at grid vertices must land on
+    the given (float64) heights on both backends."""
+    x = np.arange(33) * 0.37
+    h = np.sin(x)[:, None] * np.cos(0.7 * x)[None, :] * 1.5
+    for base in (1.0e3, 1.0e5):
+        t = Terrain.from_heightfield(h + base, 0.5, (1.0e5, 0.0, -1.0e5))
+        I, K = np.meshgrid(np.arange(0, 32, 3), np.arange(0, 32, 3), indexing="ij")
+        o = np.stack([1.0e5 + I.ravel() * 0.5, np.full(I.size, base + 10.0),
+                      -1.0e5 + K.ravel() * 0.5], 1)
+        d = np.tile([0.0, -1.0, 0.0], (len(o), 1))
+        for be in ("heightfield", "embree"):
+            r = t.raycast(o, d, backend=be)
+            assert r.hit.all()
+            np.testing.assert_allclose(r.point[:, 1], h[I.ravel(), K.ravel()] + base, atol=1e-5)
+        np.testing.assert_allclose(t.heights, h + base, atol=1e-6)
+        assert np.isclose(t.bounds[0, 1], h.min() + base)
 
 
 def test_from_mesh_accepts_trimesh_and_matches_heightfield():
@@ -343,6 +444,12 @@ def test_zero_direction_is_a_documented_miss(backend):
     np.testing.assert_array_equal(r.hit, [False, True, False])
     assert (r.normal[[0, 2]] == 0).all() and np.isinf(r.distance[[0, 2]]).all()
     assert np.isfinite(r.normal).all() and np.isfinite(r.point).all()
+    # |d| <= 1e-15 counts as zero on both backends (the heightfield used to trace tiny
+    # vertical directions that Embree's path drops)
+    for dt in (F, np.float64):
+        tiny = np.array([[0.0, -1e-20, 0.0], [0.0, -1e-38, 0.0], [0.0, -1e-14, 0.0]], dt)
+        r = t.raycast(np.tile(o[1].astype(dt), (3, 1)), tiny, backend=backend)
+        np.testing.assert_array_equal(r.hit, [False, False, True])
 
 
 def test_heightfield_backend_needs_a_heightfield():

@@ -186,6 +186,96 @@ def embree_retry_prep(valid, prim, o32, d32, tfar, lo, hi, eps, idx, o_out):
 
 
 @jit
+def _seg_dist2(px, py, pz, ax, ay, az, bx, by, bz):
+    """Squared distance from point p to the segment [a, b] (float64)."""
+    ex = bx - ax
+    ey = by - ay
+    ez = bz - az
+    l2 = ex * ex + ey * ey + ez * ez
+    s = 0.0
+    if l2 > 0.0:
+        s = min(max(((px - ax) * ex + (py - ay) * ey + (pz - az) * ez) / l2, 0.0), 1.0)
+    qx = px - (ax + s * ex)
+    qy = py - (ay + s * ey)
+    qz = pz - (az + s * ez)
+    return qx * qx + qy * qy + qz * qz
+
+
+@jit
+def embree_retry_accept(sel, prim2, o32, d32, verts, faces, prim, tfar):
+    """Keep a retried hit only if the *original* ray meets that triangle.
+
+    The nudged ray of ``embree_retry_prep`` can also hit a triangle that the original ray
+    passes near but misses (seen: 1 in ~300,000 random rays on the DEM, 2-700 float32 ulps
+    away).  Per retried ray ``sel[j]`` with a hit ``prim2[j]``: the original ray's crossing
+    of the triangle's plane (float64, on the float32 data Embree traced) must lie in
+    ``[0, tfar]`` and within one float32 ulp of the ray's scale (``2**-23 (|o|_max + t)``)
+    of the triangle (vertex leaks measured: <= 0.25 ulp).  Accepted: ``prim`` and ``tfar``
+    (that plane distance) are updated in place.
+    """
+    for j in range(sel.shape[0]):
+        p = prim2[j]
+        if p < 0:
+            continue
+        i = sel[j]
+        ox = np.float64(o32[i, 0])
+        oy = np.float64(o32[i, 1])
+        oz = np.float64(o32[i, 2])
+        dx = np.float64(d32[i, 0])
+        dy = np.float64(d32[i, 1])
+        dz = np.float64(d32[i, 2])
+        f0 = faces[p, 0]
+        f1 = faces[p, 1]
+        f2 = faces[p, 2]
+        ax = np.float64(verts[f0, 0])
+        ay = np.float64(verts[f0, 1])
+        az = np.float64(verts[f0, 2])
+        bx = np.float64(verts[f1, 0])
+        by = np.float64(verts[f1, 1])
+        bz = np.float64(verts[f1, 2])
+        cx = np.float64(verts[f2, 0])
+        cy = np.float64(verts[f2, 1])
+        cz = np.float64(verts[f2, 2])
+        e1x = bx - ax
+        e1y = by - ay
+        e1z = bz - az
+        e2x = cx - ax
+        e2y = cy - ay
+        e2z = cz - az
+        nx = e1y * e2z - e1z * e2y
+        ny = e1z * e2x - e1x * e2z
+        nz = e1x * e2y - e1y * e2x
+        den = dx * nx + dy * ny + dz * nz
+        if den == 0.0:
+            continue
+        t = ((ax - ox) * nx + (ay - oy) * ny + (az - oz) * nz) / den
+        if not (t >= 0.0 and t <= np.float64(tfar[i])):
+            continue
+        px = ox + t * dx
+        py = oy + t * dy
+        pz = oz + t * dz
+        # inside: the three edge functions agree in sign with the normal
+        s0 = ((by - ay) * (pz - az) - (bz - az) * (py - ay)) * nx \
+            + ((bz - az) * (px - ax) - (bx - ax) * (pz - az)) * ny \
+            + ((bx - ax) * (py - ay) - (by - ay) * (px - ax)) * nz
+        s1 = ((cy - by) * (pz - bz) - (cz - bz) * (py - by)) * nx \
+            + ((cz - bz) * (px - bx) - (cx - bx) * (pz - bz)) * ny \
+            + ((cx - bx) * (py - by) - (cy - by) * (px - bx)) * nz
+        s2 = ((ay - cy) * (pz - cz) - (az - cz) * (py - cy)) * nx \
+            + ((az - cz) * (px - cx) - (ax - cx) * (pz - cz)) * ny \
+            + ((ax - cx) * (py - cy) - (ay - cy) * (px - cx)) * nz
+        if not (s0 >= 0.0 and s1 >= 0.0 and s2 >= 0.0):
+            d2 = min(_seg_dist2(px, py, pz, ax, ay, az, bx, by, bz),
+                     _seg_dist2(px, py, pz, bx, by, bz, cx, cy, cz),
+                     _seg_dist2(px, py, pz, cx, cy, cz, ax, ay, az))
+            tol = (max(abs(ox), abs(oy), abs(oz)) + t) * (2.0 ** -23)
+            if not (d2 <= tol * tol):
+                continue
+        prim[i] = p
+        tfar[i] = np.float32(t)
+
+
+@jit
 def embree_post(origins, d32, valid, tfar, prim, face_normals, hit, point, normal, dist):
     """Turn Embree's (tfar, primID) into hit mask, world point, unit normal facing the ray."""
     n = origins.shape[0]
@@ -402,17 +492,17 @@ def hf_raycast(heights, grid, origins, dirs, maxd, hit, point, normal, dist):
         dy = np.float64(dirs[i, 1])
         dz = np.float64(dirs[i, 2])
         tmax = np.float64(pick(maxd, i))
-        if dx == 0.0 and dz == 0.0:
-            dy = 1.0 if dy > 0.0 else (-1.0 if dy < 0.0 else 0.0)
-            if dy != 0.0:
-                t, gu, gw = _hf_vertical(heights, (ox - x0) * idx, (oz - z0) * idz, oy - y0,
-                                         dy > 0.0, tmax)
-                gu *= idx
-                gw *= idz
-            else:
-                t, gu, gw = -1.0, 0.0, 0.0
+        l2 = dx * dx + dy * dy + dz * dz
+        if not (l2 > 1e-30):               # |d| <= 1e-15: a zero direction, as in ray_prep
+            t, gu, gw = -1.0, 0.0, 0.0
+        elif dx == 0.0 and dz == 0.0:
+            dy = 1.0 if dy > 0.0 else -1.0
+            t, gu, gw = _hf_vertical(heights, (ox - x0) * idx, (oz - z0) * idz, oy - y0,
+                                     dy > 0.0, tmax)
+            gu *= idx
+            gw *= idz
         else:
-            inv = 1.0 / math.sqrt(dx * dx + dy * dy + dz * dz)
+            inv = 1.0 / math.sqrt(l2)
             dx *= inv
             dy *= inv
             dz *= inv

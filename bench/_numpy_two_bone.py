@@ -4,7 +4,7 @@ limbs, ``np.where`` for every branch; no numba.
 """
 import numpy as np
 
-from meep_ik.two_bone import (DEGENERATE_PLANE, MISSED, NON_UNIT_QUATERNION, PARTIAL_WEIGHT,
+from meep_ik.two_bone import (DEGENERATE_PLANE, MISSED, NON_FINITE, NON_UNIT_QUATERNION, PARTIAL_WEIGHT,
                               SOFTENED, TARGET_AT_ROOT, UNREACHABLE, ZERO_LENGTH_BONE)
 
 F = np.float32
@@ -50,20 +50,22 @@ def two_bone_ik_numpy(a, b, c, t, eps, a_gr, b_gr, a_lr, b_lr, pole=None, weight
     ag, bg, al, bl = a_gr.T, b_gr.T, a_lr.T, b_lr.T
     st = np.zeros(a.shape[1], np.int64)
     n2 = [q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3] for q in (ag, bg, al, bl)]
-    st |= np.where(np.any([np.abs(x - 1) > UNIT_TOL for x in n2], axis=0), NON_UNIT_QUATERNION, 0)
-    ga2, gb2 = n2[0], n2[1]
-    ok = ga2 > TINY
-    ag = (np.where(ok, ag[0], 0), np.where(ok, ag[1], 0), np.where(ok, ag[2], 0), np.where(ok, ag[3], 1))
-    ga2 = np.where(ok, ga2, 1)
-    ok = gb2 > TINY
-    bg = (np.where(ok, bg[0], 0), np.where(ok, bg[1], 0), np.where(ok, bg[2], 0), np.where(ok, bg[3], 1))
-    gb2 = np.where(ok, gb2, 1)
+    st |= np.where(np.all([np.abs(x - 1) <= UNIT_TOL for x in n2], axis=0), 0, NON_UNIT_QUATERNION)
+    # every quaternion at unit length (as the kernel): zero -> identity, non-finite -> kept below
+    unit = []
+    for q, q2 in zip((ag, bg, al, bl), n2):
+        ok = (q2 > TINY) & (q2 < np.inf)
+        inv = 1 / np.sqrt(np.where(ok, q2, 1))
+        unit.append(tuple(np.where(ok, q[i] * inv, F(1) if i == 3 else F(0)) for i in range(4)))
+    ag, bg, al_n, bl_n = unit
+    ga2 = gb2 = F(1)
 
     ab = (b[0] - a[0], b[1] - a[1], b[2] - a[2])
     bc = (c[0] - b[0], c[1] - b[1], c[2] - b[2])
     at = (t[0] - a[0], t[1] - a[1], t[2] - a[2])
     lab2, lbc2, dt2 = _dot(ab, ab), _dot(bc, bc), _dot(at, at)
     bones_ok = (lab2 > TINY) & (lbc2 > TINY)
+    finite = np.all([x < np.inf for x in n2 + [lab2 * lbc2, dt2]], axis=0)
     lab2 = np.where(bones_ok, lab2, 1)
     lbc2 = np.where(bones_ok, lbc2, 1)
     lab, lbc, dt = np.sqrt(lab2), np.sqrt(lbc2), np.sqrt(dt2)
@@ -120,7 +122,9 @@ def two_bone_ik_numpy(a, b, c, t, eps, a_gr, b_gr, a_lr, b_lr, pole=None, weight
         pt = pole.T
         q = (pt[0] - a[0], pt[1] - a[1], pt[2] - a[2])
         o = _cross(q, u2)
-        par = _dot(o, o) <= PAR2 * _dot(q, q)
+        qq2 = _dot(q, q)
+        finite &= qq2 < np.inf
+        par = _dot(o, o) <= PAR2 * qq2
         bad = par
         m = tuple(np.where(par, m[i], o[i]) for i in range(3))
     st |= np.where(bad, DEGENERATE_PLANE, 0)
@@ -150,18 +154,19 @@ def two_bone_ik_numpy(a, b, c, t, eps, a_gr, b_gr, a_lr, b_lr, pole=None, weight
     w = np.broadcast_to(np.asarray(weight, F), lab.shape)
     w = np.minimum(np.where(w > 0, w, 0), 1)
     st |= np.where(w < 1, PARTIAL_WEIGHT, 0)
-    keep = ~bones_ok | (w <= 0)
+    keep = ~bones_ok | (w <= 0) | ~finite
     out = []
-    for local, delta, scale in ((al, dA, sa), (bl, dB, sb)):
+    for local, unit_local, delta, scale in ((al, al_n, dA, sa), (bl, bl_n, dB, sb)):
         s = np.where(delta[3] >= 0, w, -w)
         blended = (s * delta[0], s * delta[1], s * delta[2], s * delta[3] + (1 - w) * scale)
-        o = _qmul(tuple(local), blended)
+        o = _qmul(unit_local, blended)
         o2 = sum(x * x for x in o)
         ok = o2 > TINY
         inv = 1 / np.sqrt(np.where(ok, o2, 1))
         o = [np.where(ok, o[i] * inv, 0 if i < 3 else 1) for i in range(4)]
         out.append([np.where(keep, local[i], o[i]) for i in range(4)])
     st = np.where(bones_ok, st, ZERO_LENGTH_BONE | (st & NON_UNIT_QUATERNION))
+    st = np.where(finite, st, NON_FINITE)
     a_lr[:] = np.stack(out[0], axis=1)
     b_lr[:] = np.stack(out[1], axis=1)
     return st.astype(np.uint8)

@@ -9,7 +9,7 @@ Status codes are bit flags (combine with ``|``, test with ``&``); ``reached`` is
 
 =====================  ====  ==========================================================
 ``OK``                 0     solved; the effector is on the target
-``UNREACHABLE``        1     target distance outside ``[|ab|-|bc| + eps, |ab|+|bc| - eps]``;
+``UNREACHABLE``        1     target distance outside ``[||ab|-|bc|| + eps, |ab|+|bc| - eps]``;
                              the limb points at the target at the clamped distance
 ``SOFTENED``           2     soft IK held the effector short of the target
 ``TARGET_AT_ROOT``     4     ``t == a``: no direction; bone A's current direction is used
@@ -18,8 +18,11 @@ Status codes are bit flags (combine with ``|``, test with ``&``); ``reached`` is
                              pole on the root-target line, target along the plane normal):
                              a fallback plane is used, the target is still reached
 ``NON_UNIT_QUATERNION`` 32   an input quaternion was not unit length; it is used normalised
-                             (a zero world rotation counts as identity) and the outputs are unit
+                             (a zero quaternion counts as identity) and the outputs are unit
 ``PARTIAL_WEIGHT``     64    ``weight < 1``: blended short of the solution
+``NON_FINITE``         128   NaN/inf in the limb's input (batch only: the single call raises),
+                             or finite values whose squared lengths / norms overflow the float
+                             type: rotations left exactly as they were
 =====================  ====  ==========================================================
 
 A target directly behind the root is not degenerate here: the limb swings round in its bend
@@ -32,6 +35,7 @@ from ._kernels import two_bone as K
 from ._kernels.two_bone import (  # noqa: F401  (re-exported constants)
     DEGENERATE_PLANE,
     MISSED,
+    NON_FINITE,
     NON_UNIT_QUATERNION,
     OK,
     PARTIAL_WEIGHT,
@@ -44,13 +48,14 @@ from ._kernels.two_bone import (  # noqa: F401  (re-exported constants)
 __all__ = [
     "two_joint_ik", "two_bone_ik_batch", "warmup", "status_names",
     "OK", "UNREACHABLE", "SOFTENED", "TARGET_AT_ROOT", "ZERO_LENGTH_BONE",
-    "DEGENERATE_PLANE", "NON_UNIT_QUATERNION", "PARTIAL_WEIGHT", "MISSED",
+    "DEGENERATE_PLANE", "NON_UNIT_QUATERNION", "PARTIAL_WEIGHT", "NON_FINITE", "MISSED",
 ]
 
 _NAMES = (
     (UNREACHABLE, "UNREACHABLE"), (SOFTENED, "SOFTENED"), (TARGET_AT_ROOT, "TARGET_AT_ROOT"),
     (ZERO_LENGTH_BONE, "ZERO_LENGTH_BONE"), (DEGENERATE_PLANE, "DEGENERATE_PLANE"),
     (NON_UNIT_QUATERNION, "NON_UNIT_QUATERNION"), (PARTIAL_WEIGHT, "PARTIAL_WEIGHT"),
+    (NON_FINITE, "NON_FINITE"),
 )
 
 _NO_WEIGHT = np.ones(1, np.float32)          # placeholder, never indexed
@@ -95,9 +100,10 @@ def two_joint_ik(a, b, c, t, eps, a_gr, b_gr, a_lr, b_lr, pole=None, weight=1.0,
 
     a, b, c : (3,) world positions of the root A, the mid joint B and the effector C.
     t : (3,) world target.   pole : optional (3,) world point the knee/elbow bends toward;
-        without one the limb keeps its current bend plane (a straight limb bends toward
-        bone B's local -Z axis).
-    eps : float >= 0, keeps the limb off full extension (and off full fold).
+        without one the limb keeps its current bend plane, turned the least that makes it
+        contain the target (a straight limb bends toward bone B's local -Z axis).
+    eps : float >= 0, keeps the limb off full extension and off full fold: the target
+        distance is clamped to ``[||ab|-|bc|| + eps, |ab|+|bc| - eps]``.
     a_gr, b_gr : (4,) current world rotations of bones A and B (x, y, z, w).
     a_lr, b_lr : (4,) local rotations of A and B, written in place (unit length on output).
     weight : float, 0 = unchanged, 1 = full solve; a shortest-path normalised blend between.
@@ -106,8 +112,9 @@ def two_joint_ik(a, b, c, t, eps, a_gr, b_gr, a_lr, b_lr, pole=None, weight=1.0,
 
     All arrays are one dtype, float32 or float64 (C-contiguous); float64 computes in float64.
     Returns ``True`` when the effector reached the target (``status & MISSED == 0``), or the
-    int status bit set when ``return_status=True``.  Rejected input raises TypeError /
-    ValueError before anything is written.
+    int status bit set when ``return_status=True``.  Rejected input (wrong dtype, shape or
+    layout, read-only or aliased outputs, NaN/inf in any array, options out of range) raises
+    TypeError / ValueError before anything is written.
     """
     dt = _float_dtype("a", a)
     _arrays((("a", a, (3,)), ("b", b, (3,)), ("c", c, (3,)), ("t", t, (3,)),
@@ -149,8 +156,9 @@ def two_bone_ik_batch(a, b, c, t, eps, a_gr, b_gr, a_lr, b_lr, pole=None, weight
 
     Returns ``status``.  Every limb gives the same bits as ``two_joint_ik`` on float32 rows.
     Nothing is raised from inside the batch: a degenerate limb is reported in ``status``.
-    Non-finite positions/rotations are not checked; they give non-finite rotations for that
-    limb only.
+    Non-finite input is not rejected: a limb with NaN/inf anywhere in its positions, pole or
+    rotations keeps its rotations exactly as they were and gets status ``NON_FINITE``
+    (not reached); the other limbs are unaffected.
     """
     for name, x, k in (("a", a, 3), ("b", b, 3), ("c", c, 3), ("t", t, 3),
                        ("a_gr", a_gr, 4), ("b_gr", b_gr, 4)):

@@ -124,6 +124,9 @@ def test_in_plane_target_gives_plain_in_plane_rotation():
     for new, old in ((a_gr2, limb["a_gr"]), (b_gr2, limb["b_gr"])):
         rv = (new * R.from_quat(old).inv()).as_rotvec()
         assert abs(rv[0]) < 1e-9 and abs(rv[1]) < 1e-9 and abs(rv[2]) > 1e-3
+    # the knee stays on the side it bent to (the in-plane solution, not its mirror image)
+    b2, a, b, c = fk(limb, a_lr, b_lr)[0], limb["a"], limb["b"], limb["c"]
+    assert np.cross(b - a, c - a)[2] * np.cross(b2 - a, t - a)[2] > 0
 
 
 def test_unreachable_target_extends_limb_toward_it():
@@ -214,6 +217,26 @@ def test_straight_limb_bends_toward_bone_b_local_minus_z():
     b2, c2, _, _ = fk(limb, a_lr, b_lr)
     np.testing.assert_allclose(c2, t, atol=1e-9)
     assert b2[2] < -0.5 and abs(b2[0]) < 1e-9
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_straight_limb_bends_toward_rotated_bone_b_local_minus_z(seed):
+    # a_gr, b_gr and the limb direction all random: the hint is B's -Z, not A's, not world -Z
+    rots = R.random(3, random_state=300 + seed)
+    limb = make_limb(rots[0], rots[1], rots[2], np.zeros(3), np.array([0.0, -1.0, 0.0]),
+                     rots[2].inv().apply([0.0, -1.3, 0.0]))
+    a, b, c = limb["a"], limb["b"], limb["c"]
+    e = (b - a) / np.linalg.norm(b - a)
+    assert np.linalg.norm(np.cross(e, c - b)) < 1e-9            # straight
+    t = a + e * 1.6                                              # on the limb line, folds it
+    a_lr, b_lr, status = solve(limb, t)
+    assert status == OK
+    b2, c2, _, _ = fk(limb, a_lr, b_lr)
+    np.testing.assert_allclose(c2, t, atol=1e-9)
+    hint = R.from_quat(limb["b_gr"]).apply([0.0, 0.0, -1.0])
+    hint = hint - np.dot(hint, e) * e
+    knee = (b2 - a) - np.dot(b2 - a, e) * e
+    assert np.dot(knee / np.linalg.norm(knee), hint / np.linalg.norm(hint)) > 1 - 1e-9
 
 
 # ---------------------------------------------------------------- weight
@@ -388,7 +411,27 @@ def test_degenerate_input_is_finite_with_readable_status(case, dtype):
     pp = None if pole is None else np.ascontiguousarray(np.asarray(pole, F32)[None])
     s = two_bone_ik_batch(b["a"], b["b"], b["c"], tt, 0.01, b["a_gr"], b["b_gr"], b["a_lr"], b["b_lr"], pole=pp)
     assert np.isfinite(b["a_lr"]).all() and np.isfinite(b["b_lr"]).all()
-    assert s[0] & expect or expect == OK
+    assert s[0] & expect if expect != OK else s[0] == OK, status_names(s[0])
+
+
+@pytest.mark.parametrize("dtype, scale", [(F32, 1e19), (F32, 1e-12), (np.float64, 1e150),
+                                          (np.float64, 1e-12)])
+@pytest.mark.parametrize("which", ["a_gr", "b_gr", "a_lr", "b_lr"])
+def test_far_from_unit_quaternions_are_used_normalised(which, dtype, scale):
+    # finite quaternions of any norm whose square is a normal float: never NaN, never a zero
+    # output, and the same rotations as for the unit-length input (the squared norms used to
+    # overflow / underflow inside the kernel: NaN in float32 from |a_gr| ~ 3e9)
+    limb = random_limb(21, dtype)
+    t = reachable_target(limb, [0.3, -0.5, 0.8], 0.5, 0.01).astype(dtype)
+    a0, b0, s0 = solve(limb, t)
+    scaled = dict(limb, **{which: (limb[which] * dtype(scale)).astype(dtype)})
+    assert np.isfinite(scaled[which]).all()
+    a_lr, b_lr, s = solve(scaled, t)
+    assert s == s0 | NON_UNIT_QUATERNION, status_names(s)
+    tol = 1e-5 if dtype == F32 else 1e-12
+    for q, q0 in ((a_lr, a0), (b_lr, b0)):
+        assert np.isfinite(q).all() and abs(np.linalg.norm(q) - 1) < tol
+        assert min(np.abs(q - q0).max(), np.abs(q + q0).max()) < tol
 
 
 def test_target_at_root_with_zero_eps_and_equal_bones_folds_onto_root():
@@ -398,6 +441,50 @@ def test_target_at_root_with_zero_eps_and_equal_bones_folds_onto_root():
     assert status & TARGET_AT_ROOT and not status & MISSED
     _, c2, _, _ = fk(limb, a_lr, b_lr)
     assert np.linalg.norm(c2 - limb["a"]) < 1e-9
+
+
+@pytest.mark.parametrize("parallel", [False, True])
+def test_batch_non_finite_limb_is_left_unchanged_and_not_reached(parallel):
+    # a NaN target (a failed raycast) used to report OK / TARGET_AT_ROOT, reached=True, and
+    # write a folded or identity pose; now the limb is kept and flagged, the others unaffected
+    n = 40
+    a, b, c, t, p, q, w = batch_inputs(n, 13, degenerate=False)
+    fields = dict(a=a, b=b, c=c, t=t, pole=p, a_gr=q[0], b_gr=q[1], a_lr=q[2], b_lr=q[3])
+    clean = {k: v.copy() for k, v in fields.items()}
+    bad_rows = {}
+    for i, (k, v) in enumerate(fields.items()):
+        for j, bad in enumerate((np.nan, np.inf, -np.inf)):
+            row = 3 * i + j
+            v[row, row % v.shape[1]] = bad
+            bad_rows[row] = k
+    big = max(bad_rows) + 1
+    t[big] = a[big] + F32(1e20)                 # finite, but its squared distance overflows
+    bad_rows[big] = "t (overflow)"
+
+    def run(d):
+        al, bl = d["a_lr"].copy(), d["b_lr"].copy()
+        reached = np.ones(n, bool)
+        s = two_bone_ik_batch(d["a"], d["b"], d["c"], d["t"], 0.01, d["a_gr"], d["b_gr"], al, bl,
+                              pole=d["pole"], weight=w, reached=reached, parallel=parallel)
+        return al, bl, s, reached
+
+    al, bl, s, reached = run(fields)
+    al0, bl0, s0, _ = run(clean)
+    for row, k in bad_rows.items():
+        assert s[row] == tb.NON_FINITE and not reached[row], (k, status_names(s[row]))
+        assert al[row].tobytes() == fields["a_lr"][row].tobytes(), k
+        assert bl[row].tobytes() == fields["b_lr"][row].tobytes(), k
+    good = np.setdiff1d(np.arange(n), list(bad_rows))
+    assert al[good].tobytes() == al0[good].tobytes() and bl[good].tobytes() == bl0[good].tobytes()
+    assert (s[good] == s0[good]).all()
+
+
+def test_single_call_with_overflowing_squares_is_left_unchanged():
+    limb = random_limb(4, F32)
+    t = (limb["a"] + F32(1e20)).astype(F32)     # finite input; |t - a|^2 overflows float32
+    a_lr, b_lr, status = solve(limb, t)
+    assert status == tb.NON_FINITE and status & MISSED
+    assert a_lr.tobytes() == limb["a_lr"].tobytes() and b_lr.tobytes() == limb["b_lr"].tobytes()
 
 
 def test_batch_of_degenerate_limbs_never_raises():
@@ -530,5 +617,6 @@ def test_batch_allocates_status_when_none_and_returns_it():
 def test_status_names_and_warmup():
     assert status_names(OK) == ["OK"]
     assert status_names(UNREACHABLE | TARGET_AT_ROOT) == ["UNREACHABLE", "TARGET_AT_ROOT"]
-    assert status_names(MISSED) == ["UNREACHABLE", "SOFTENED", "ZERO_LENGTH_BONE", "PARTIAL_WEIGHT"]
+    assert status_names(MISSED) == ["UNREACHABLE", "SOFTENED", "ZERO_LENGTH_BONE", "PARTIAL_WEIGHT",
+                                    "NON_FINITE"]
     tb.warmup()

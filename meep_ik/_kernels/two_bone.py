@@ -7,6 +7,8 @@ gives the same bits.
 
 Algorithm (exact for every reachable target):
 
+0. Non-finite input (or squares that overflow the float type): keep the rotations, status
+   ``NON_FINITE``.  Every input quaternion is scaled to unit length (zero -> identity).
 1. Bone lengths ``lab``, ``lbc``; target distance ``dt`` clamped to
    ``[|lab - lbc| + eps, lab + lbc - eps]`` (optionally softened near full extension).
 2. Final bend plane: normal ``n2`` perpendicular to the target direction ``u2``; from the pole
@@ -44,7 +46,8 @@ ZERO_LENGTH_BONE = 8     # a bone has no length: rotations left exactly as they 
 DEGENERATE_PLANE = 16    # bend plane undefined (hint/pole on the limb line): fallback used
 NON_UNIT_QUATERNION = 32  # an input quaternion was not unit length (normalised / identity)
 PARTIAL_WEIGHT = 64      # weight < 1: blended short of the solution
-MISSED = UNREACHABLE | SOFTENED | ZERO_LENGTH_BONE | PARTIAL_WEIGHT
+NON_FINITE = 128         # NaN/inf input, or squared lengths/norms overflow: rotations kept
+MISSED = UNREACHABLE | SOFTENED | ZERO_LENGTH_BONE | PARTIAL_WEIGHT | NON_FINITE
 
 # The per-limb helpers are inlined at numba-IR level into each loop (``jit_inline``): a call
 # left in the loop body stops vectorisation (measured: 119 ns/limb scalar with the call).
@@ -52,16 +55,18 @@ MISSED = UNREACHABLE | SOFTENED | ZERO_LENGTH_BONE | PARTIAL_WEIGHT
 # quat's type-preserving helpers, the same Python code compiled for inlining: LLVM's inliner
 # stops inlining calls inside a function this large, and a leftover call (q_mul was one)
 # keeps the loop scalar.
-q_mul = jit_inline(_quat.q_mul.py_func)
-q_conj = jit_inline(_quat.q_conj.py_func)
-v_cross = jit_inline(_quat.v_cross.py_func)
-v_dot = jit_inline(_quat.v_dot.py_func)
+# (``getattr``: with NUMBA_DISABLE_JIT=1, used for coverage, they are plain functions.)
+q_mul = jit_inline(getattr(_quat.q_mul, "py_func", _quat.q_mul))
+q_conj = jit_inline(getattr(_quat.q_conj, "py_func", _quat.q_conj))
+v_cross = jit_inline(getattr(_quat.v_cross, "py_func", _quat.v_cross))
+v_dot = jit_inline(getattr(_quat.v_dot, "py_func", _quat.v_dot))
 
 _Z = np.float32(0.0)
 _H = np.float32(0.5)
 _1 = np.float32(1.0)
 _2 = np.float32(2.0)
 _TINY = np.float32(1e-30)        # squared lengths below this are zero
+_INF = np.float32(np.inf)
 _PAR2 = np.float32(1e-10)        # sin^2 below this: vectors treated as parallel
 _UNIT_TOL = np.float32(1e-3)     # | |q|^2 - 1 | above this flags NON_UNIT_QUATERNION
 _U1, _U2, _U3, _U4 = np.uint64(1), np.uint64(2), np.uint64(3), np.uint64(4)
@@ -160,22 +165,54 @@ def solve_limb(a, b, c, t, p, has_pole, eps, soften, w, a_gr, b_gr, a_lr, b_lr):
     gb2 = bgx * bgx + bgy * bgy + bgz * bgz + bgw * bgw
     la2 = alx * alx + aly * aly + alz * alz + alw * alw
     lb2 = blx * blx + bly * bly + blz * blz + blw * blw
-    nonunit = ((abs(ga2 - _1) > _UNIT_TOL) | (abs(gb2 - _1) > _UNIT_TOL)
-               | (abs(la2 - _1) > _UNIT_TOL) | (abs(lb2 - _1) > _UNIT_TOL))
+    # written as "not within tolerance" so that a NaN norm is flagged too
+    nonunit = not ((abs(ga2 - _1) <= _UNIT_TOL) & (abs(gb2 - _1) <= _UNIT_TOL)
+                   & (abs(la2 - _1) <= _UNIT_TOL) & (abs(lb2 - _1) <= _UNIT_TOL))
     if nonunit:
         st |= NON_UNIT_QUATERNION
-    ga_ok = ga2 > _TINY
-    gb_ok = gb2 > _TINY
-    agx = agx if ga_ok else _Z
-    agy = agy if ga_ok else _Z
-    agz = agz if ga_ok else _Z
-    agw = agw if ga_ok else _1
-    ga2 = ga2 if ga_ok else _1
-    bgx = bgx if gb_ok else _Z
-    bgy = bgy if gb_ok else _Z
-    bgz = bgz if gb_ok else _Z
-    bgw = bgw if gb_ok else _1
-    gb2 = gb2 if gb_ok else _1
+    # Scale every quaternion to unit length here, before any product: carrying |q|^2 through
+    # the sandwiches and products overflows or underflows float32 for |q| beyond ~1e9 or
+    # below ~1e-8 (NaN, or a silent identity).  A squared norm <= _TINY counts as identity;
+    # a non-finite one makes the limb NON_FINITE (kept).  Pairs share one division (the
+    # product of two such norms stays a normal float).
+    ga_fin = ga2 < _INF                # False for NaN too
+    gb_fin = gb2 < _INF
+    la_fin = la2 < _INF
+    lb_fin = lb2 < _INF
+    finite = ga_fin & gb_fin & la_fin & lb_fin
+    ga_ok = (ga2 > _TINY) & ga_fin
+    gb_ok = (gb2 > _TINY) & gb_fin
+    la_ok = (la2 > _TINY) & la_fin
+    lb_ok = (lb2 > _TINY) & lb_fin
+    sga = math.sqrt(ga2 if ga_ok else _1)
+    sgb = math.sqrt(gb2 if gb_ok else _1)
+    sla = math.sqrt(la2 if la_ok else _1)
+    slb = math.sqrt(lb2 if lb_ok else _1)
+    rg = _1 / (sga * sgb)
+    rl = _1 / (sla * slb)
+    iga = rg * sgb
+    igb = rg * sga
+    ila = rl * slb
+    ilb = rl * sla
+    agx = agx * iga if ga_ok else _Z
+    agy = agy * iga if ga_ok else _Z
+    agz = agz * iga if ga_ok else _Z
+    agw = agw * iga if ga_ok else _1
+    bgx = bgx * igb if gb_ok else _Z
+    bgy = bgy * igb if gb_ok else _Z
+    bgz = bgz * igb if gb_ok else _Z
+    bgw = bgw * igb if gb_ok else _1
+    # normalised copies of the local rotations (alx.. stay the input, returned when kept)
+    nlx = alx * ila if la_ok else _Z
+    nly = aly * ila if la_ok else _Z
+    nlz = alz * ila if la_ok else _Z
+    nlw = alw * ila if la_ok else _1
+    mlx = blx * ilb if lb_ok else _Z
+    mly = bly * ilb if lb_ok else _Z
+    mlz = blz * ilb if lb_ok else _Z
+    mlw = blw * ilb if lb_ok else _1
+    ga2 = _1
+    gb2 = _1
 
     # ---- bones and target ----
     abx = bx - ax
@@ -191,6 +228,8 @@ def solve_limb(a, b, c, t, p, has_pole, eps, soften, w, a_gr, b_gr, a_lr, b_lr):
     lbc2 = v_dot(bcx, bcy, bcz, bcx, bcy, bcz)
     dt2 = v_dot(atx, aty, atz, atx, aty, atz)
     bones_ok = (lab2 > _TINY) & (lbc2 > _TINY)
+    # NaN/inf positions give NaN/inf here; so do squares too large for the float type
+    finite = finite & (lab2 * lbc2 < _INF) & (dt2 < _INF)
     lab2s = lab2 if bones_ok else _1
     lbc2s = lbc2 if bones_ok else _1
     lab = math.sqrt(lab2s)
@@ -277,7 +316,9 @@ def solve_limb(a, b, c, t, p, has_pole, eps, soften, w, a_gr, b_gr, a_lr, b_lr):
         qz = pz - az
         ox, oy, oz = v_cross(qx, qy, qz, u2x, u2y, u2z)
         oo2 = v_dot(ox, oy, oz, ox, oy, oz)
-        pole_par = oo2 <= _PAR2 * v_dot(qx, qy, qz, qx, qy, qz)
+        qq2 = v_dot(qx, qy, qz, qx, qy, qz)
+        finite = finite & (qq2 < _INF)
+        pole_par = oo2 <= _PAR2 * qq2
         plane_bad = pole_par
         mx = mx if pole_par else ox
         my = my if pole_par else oy
@@ -357,8 +398,8 @@ def solve_limb(a, b, c, t, p, has_pole, eps, soften, w, a_gr, b_gr, a_lr, b_lr):
     dby = wb * dby
     dbz = wb * dbz
     dbw = wb * dbw + iw * sb
-    oax, oay, oaz, oaw = q_mul(alx, aly, alz, alw, dax, day, daz, daw)
-    obx, oby, obz, obw = q_mul(blx, bly, blz, blw, dbx, dby, dbz, dbw)
+    oax, oay, oaz, oaw = q_mul(nlx, nly, nlz, nlw, dax, day, daz, daw)
+    obx, oby, obz, obw = q_mul(mlx, mly, mlz, mlw, dbx, dby, dbz, dbw)
     oa2 = oax * oax + oay * oay + oaz * oaz + oaw * oaw
     ob2 = obx * obx + oby * oby + obz * obz + obw * obw
     oa_ok = oa2 > _TINY
@@ -377,10 +418,12 @@ def solve_limb(a, b, c, t, p, has_pole, eps, soften, w, a_gr, b_gr, a_lr, b_lr):
     obz = obz * ib if ob_ok else _Z
     obw = obw * ib if ob_ok else _1
 
-    # ---- zero-length bone or zero weight: leave the rotations exactly as they were ----
-    keep = (lab2 <= _TINY) | (lbc2 <= _TINY) | (w <= _Z)
+    # ---- zero-length bone, zero weight or non-finite input: rotations exactly as they were ----
+    keep = (lab2 <= _TINY) | (lbc2 <= _TINY) | (w <= _Z) | (not finite)
     if not bones_ok:
         st = ZERO_LENGTH_BONE | (st & NON_UNIT_QUATERNION)
+    if not finite:
+        st = NON_FINITE
     oax = alx if keep else oax
     oay = aly if keep else oay
     oaz = alz if keep else oaz

@@ -3,6 +3,7 @@
 Plain floats, tuples and ``math``; no numba, no numpy.  Same algorithm, same status bits and the
 same fallbacks as the njit kernel, written for reading:
 
+0. non-finite input: rotations kept, ``NON_FINITE``; every quaternion used at unit length;
 1. clamp the target distance to ``[|lab - lbc| + eps, lab + lbc - eps]`` (optionally soften it);
 2. choose the final bend plane (pole, else the current plane turned as little as possible; a
    straight limb bends toward bone B's local -Z);
@@ -15,7 +16,7 @@ import math
 __all__ = [
     "two_joint_ik", "solve_limb", "two_bone_ik_batch",
     "OK", "UNREACHABLE", "SOFTENED", "TARGET_AT_ROOT", "ZERO_LENGTH_BONE",
-    "DEGENERATE_PLANE", "NON_UNIT_QUATERNION", "PARTIAL_WEIGHT", "MISSED",
+    "DEGENERATE_PLANE", "NON_UNIT_QUATERNION", "PARTIAL_WEIGHT", "NON_FINITE", "MISSED",
 ]
 
 OK = 0
@@ -26,7 +27,8 @@ ZERO_LENGTH_BONE = 8
 DEGENERATE_PLANE = 16
 NON_UNIT_QUATERNION = 32
 PARTIAL_WEIGHT = 64
-MISSED = UNREACHABLE | SOFTENED | ZERO_LENGTH_BONE | PARTIAL_WEIGHT
+NON_FINITE = 128
+MISSED = UNREACHABLE | SOFTENED | ZERO_LENGTH_BONE | PARTIAL_WEIGHT | NON_FINITE
 
 TINY = 1e-30     # squared lengths below this are zero
 PAR2 = 1e-10     # sin^2 below this: parallel
@@ -91,6 +93,14 @@ def _qnorm2(q):
     return q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]
 
 
+def _qunit(q):
+    n2 = _qnorm2(q)
+    if not n2 > TINY:
+        return (0.0, 0.0, 0.0, 1.0)
+    inv = 1.0 / math.sqrt(n2)
+    return tuple(v * inv for v in q)
+
+
 def _frame_quat(e1, e2, f1, f2):
     """Unnormalised quaternion of the rotation taking frame (e1, e2, e1 x e2) onto
     (f1, f2, f1 x f2): rotation matrix M = sum f_k e_k^T, then Shepperd's method."""
@@ -120,16 +130,21 @@ def solve_limb(a, b, c, t, eps, a_gr, b_gr, a_lr, b_lr, pole=None, weight=1.0, s
     a, b, c, t = tuple(a), tuple(b), tuple(c), tuple(t)
     a_gr, b_gr, a_lr, b_lr = tuple(a_gr), tuple(b_gr), tuple(a_lr), tuple(b_lr)
     status = OK
-    if any(abs(_qnorm2(q) - 1.0) > UNIT_TOL for q in (a_gr, b_gr, a_lr, b_lr)):
+    if not all(abs(_qnorm2(q) - 1.0) <= UNIT_TOL for q in (a_gr, b_gr, a_lr, b_lr)):  # NaN too
         status |= NON_UNIT_QUATERNION
-    ga2, gb2 = _qnorm2(a_gr), _qnorm2(b_gr)
-    if ga2 <= TINY:
-        a_gr, ga2 = (0.0, 0.0, 0.0, 1.0), 1.0
-    if gb2 <= TINY:
-        b_gr, gb2 = (0.0, 0.0, 0.0, 1.0), 1.0
+    # every quaternion is used at unit length; a squared norm <= TINY -> identity
+    squares = [_qnorm2(q) for q in (a_gr, b_gr, a_lr, b_lr)]
+    a_gr, b_gr, a_lr_n, b_lr_n = (_qunit(q) for q in (a_gr, b_gr, a_lr, b_lr))
 
     ab, bc, at = _sub(b, a), _sub(c, b), _sub(t, a)
     lab2, lbc2, dt2 = _dot(ab, ab), _dot(bc, bc), _dot(at, at)
+    # NaN/inf anywhere (or squares too large for a float): leave the rotations as they were
+    squares += [lab2 * lbc2, dt2]
+    if pole is not None:
+        q = _sub(tuple(pole), a)
+        squares.append(_dot(q, q))
+    if not all(x < math.inf for x in squares):
+        return a_lr, b_lr, NON_FINITE
     if lab2 <= TINY or lbc2 <= TINY:
         return a_lr, b_lr, ZERO_LENGTH_BONE | (status & NON_UNIT_QUATERNION)
     lab, lbc, dt = math.sqrt(lab2), math.sqrt(lbc2), math.sqrt(dt2)
@@ -165,7 +180,7 @@ def solve_limb(a, b, c, t, eps, a_gr, b_gr, a_lr, b_lr, pole=None, weight=1.0, s
              -2.0 * (b_gr[1] * b_gr[2] - b_gr[0] * b_gr[3]),
              -(b_gr[3] ** 2 + b_gr[2] ** 2 - b_gr[0] ** 2 - b_gr[1] ** 2))
         n = _cross(k, e_ab)
-        if _dot(n, n) <= PAR2 * gb2 * gb2:
+        if _dot(n, n) <= PAR2:
             n = _perp(e_ab)
             status |= DEGENERATE_PLANE
     n = _unit(n)
@@ -201,7 +216,7 @@ def solve_limb(a, b, c, t, eps, a_gr, b_gr, a_lr, b_lr, pole=None, weight=1.0, s
     # local deltas: a_gr^-1 dA a_gr and b_gr^-1 dA^-1 dB b_gr (unnormalised; scales sa, sb)
     da_ = _qmul(_qmul(_qconj(a_gr), qa), a_gr)
     db_ = _qmul(_qmul(_qconj(b_gr), _qmul(_qconj(qa), qb)), b_gr)
-    sa, sb = sqa * ga2, sqa * sqb * gb2
+    sa, sb = sqa, sqa * sqb
 
     w = weight if weight > 0.0 else 0.0
     w = min(w, 1.0)
@@ -220,7 +235,7 @@ def solve_limb(a, b, c, t, eps, a_gr, b_gr, a_lr, b_lr, pole=None, weight=1.0, s
         inv = 1.0 / math.sqrt(n2)
         return tuple(v * inv for v in out)
 
-    return blend(a_lr, da_, sa), blend(b_lr, db_, sb), status
+    return blend(a_lr_n, da_, sa), blend(b_lr_n, db_, sb), status
 
 
 def two_joint_ik(a, b, c, t, eps, a_gr, b_gr, a_lr, b_lr, pole=None, weight=1.0, soften=0.0,

@@ -5,40 +5,13 @@ throughout (Python floats), so agreement with the float32 kernels is to float32 
 """
 import math
 
+from . import _vec as _v
+
 __all__ = ["fabrik_reference", "fabrik_rotations_reference"]
 
-TINY2 = 1e-30
-
-
-def _sub(a, b):
-    return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
-
-
-def _add_scaled(a, d, s):
-    return (a[0] + d[0] * s, a[1] + d[1] * s, a[2] + d[2] * s)
-
-
-def _dot(a, b):
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-
-
-def _unit(v, fallback):
-    l2 = _dot(v, v)
-    if l2 <= TINY2:
-        return fallback
-    inv = 1.0 / math.sqrt(l2)
-    return (v[0] * inv, v[1] * inv, v[2] * inv)
-
-
-def _perpendicular(v):
-    ax, ay, az = abs(v[0]), abs(v[1]), abs(v[2])
-    if ax <= ay and ax <= az:
-        p = (0.0, -v[2], v[1])
-    elif ay <= az:
-        p = (v[2], 0.0, -v[0])
-    else:
-        p = (-v[1], v[0], 0.0)
-    return _unit(p, (1.0, 0.0, 0.0))
+TINY2 = _v.TINY2
+_sub, _add_scaled, _dot = _v.sub, _v.add_scaled, _v.dot
+_unit, _perpendicular, _qmul = _v.unit, _v.perpendicular, _v.qmul
 
 
 def _constrain(d, r, cone, h):
@@ -122,15 +95,6 @@ def fabrik_reference(joints, lengths, origin, target, max_iterations=4, distance
         if err() <= distance_tolerance:
             break
     return p, iterations, err()
-
-
-def _qmul(a, b):
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
-    return (aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-            aw * bw - ax * bx - ay * by - az * bz)
 
 
 def _from_unit_vectors(u, v):

@@ -13,6 +13,10 @@ same fallbacks as the njit kernel, written for reading:
 """
 import math
 
+from ._vec import add as _add, cross as _cross, dot as _dot, perpendicular as _perp  # noqa: F401
+from ._vec import qconj as _qconj, qmul as _qmul, qnorm2 as _qnorm2, scale as _scale, sub as _sub  # noqa: F401
+from ._vec import qnormalize as _qunit, unit as _unit
+
 __all__ = [
     "two_joint_ik", "solve_limb", "two_bone_ik_batch",
     "OK", "UNREACHABLE", "SOFTENED", "TARGET_AT_ROOT", "ZERO_LENGTH_BONE",
@@ -35,70 +39,9 @@ PAR2 = 1e-10     # sin^2 below this: parallel
 UNIT_TOL = 1e-3  # | |q|^2 - 1 | above this: non-unit quaternion
 
 
-def _sub(u, v):
-    return (u[0] - v[0], u[1] - v[1], u[2] - v[2])
-
-
-def _add(u, v):
-    return (u[0] + v[0], u[1] + v[1], u[2] + v[2])
-
-
-def _scale(u, s):
-    return (u[0] * s, u[1] * s, u[2] * s)
-
-
-def _dot(u, v):
-    return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
-
-
-def _cross(u, v):
-    return (u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0])
-
-
-def _unit(u):
-    return _scale(u, 1.0 / math.sqrt(_dot(u, u)))
-
-
 def _reject(u, axis):
     """u minus its component along the unit vector axis."""
     return _sub(u, _scale(axis, _dot(u, axis)))
-
-
-def _perp(u):
-    """A unit vector perpendicular to the unit vector u (cross with the least aligned axis)."""
-    ax, ay, az = abs(u[0]), abs(u[1]), abs(u[2])
-    if ax <= ay and ax <= az:
-        p = (0.0, -u[2], u[1])
-    elif ay <= az:
-        p = (u[2], 0.0, -u[0])
-    else:
-        p = (-u[1], u[0], 0.0)
-    return _unit(p)
-
-
-def _qmul(a, b):
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
-    return (aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-            aw * bw - ax * bx - ay * by - az * bz)
-
-
-def _qconj(q):
-    return (-q[0], -q[1], -q[2], q[3])
-
-
-def _qnorm2(q):
-    return q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]
-
-
-def _qunit(q):
-    n2 = _qnorm2(q)
-    if not n2 > TINY:
-        return (0.0, 0.0, 0.0, 1.0)
-    inv = 1.0 / math.sqrt(n2)
-    return tuple(v * inv for v in q)
 
 
 def _frame_quat(e1, e2, f1, f2):

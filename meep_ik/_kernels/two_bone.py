@@ -493,6 +493,34 @@ def two_joint_ik_kernel(a, b, c, t, eps, a_gr, b_gr, a_lr, b_lr, pole, has_pole,
 # unsigned indices spare numba's negative-index wraparound, which LLVM cannot vectorise.
 
 
+@jit_inline
+def _solve_row(i, a, b, c, t, pole, has_pole, eps, soften, weight, has_weight, w0,
+               a_gr, b_gr, a_lr, b_lr, status, reached, has_reached):
+    """Limb i of flat (3N,) / (4N,) rows: the loop body of both batch kernels (inlined)."""
+    u = np.uint64(i)
+    j = _U3 * u
+    k = _U4 * u
+    w = weight[u] if has_weight else w0
+    o = solve_limb((a[j], a[j + _U1], a[j + _U2]), (b[j], b[j + _U1], b[j + _U2]),
+                   (c[j], c[j + _U1], c[j + _U2]), (t[j], t[j + _U1], t[j + _U2]),
+                   (pole[j], pole[j + _U1], pole[j + _U2]), has_pole, eps, soften, w,
+                   (a_gr[k], a_gr[k + _U1], a_gr[k + _U2], a_gr[k + _U3]),
+                   (b_gr[k], b_gr[k + _U1], b_gr[k + _U2], b_gr[k + _U3]),
+                   (a_lr[k], a_lr[k + _U1], a_lr[k + _U2], a_lr[k + _U3]),
+                   (b_lr[k], b_lr[k + _U1], b_lr[k + _U2], b_lr[k + _U3]))
+    a_lr[k] = o[0]
+    a_lr[k + _U1] = o[1]
+    a_lr[k + _U2] = o[2]
+    a_lr[k + _U3] = o[3]
+    b_lr[k] = o[4]
+    b_lr[k + _U1] = o[5]
+    b_lr[k + _U2] = o[6]
+    b_lr[k + _U3] = o[7]
+    status[u] = o[8]
+    if has_reached:
+        reached[u] = (o[8] & MISSED) == 0
+
+
 @jit
 def two_bone_batch(a, b, c, t, pole, has_pole, eps, soften, weight, has_weight, w0,
                    a_gr, b_gr, a_lr, b_lr, status, reached, has_reached):
@@ -506,28 +534,8 @@ def two_bone_batch(a, b, c, t, pole, has_pole, eps, soften, weight, has_weight, 
     a, b, c, t, pole = a.reshape(-1), b.reshape(-1), c.reshape(-1), t.reshape(-1), pole.reshape(-1)
     a_gr, b_gr, a_lr, b_lr = a_gr.reshape(-1), b_gr.reshape(-1), a_lr.reshape(-1), b_lr.reshape(-1)
     for i in range(n):
-        u = np.uint64(i)
-        j = _U3 * u
-        k = _U4 * u
-        w = weight[u] if has_weight else w0
-        o = solve_limb((a[j], a[j + _U1], a[j + _U2]), (b[j], b[j + _U1], b[j + _U2]),
-                       (c[j], c[j + _U1], c[j + _U2]), (t[j], t[j + _U1], t[j + _U2]),
-                       (pole[j], pole[j + _U1], pole[j + _U2]), has_pole, eps, soften, w,
-                       (a_gr[k], a_gr[k + _U1], a_gr[k + _U2], a_gr[k + _U3]),
-                       (b_gr[k], b_gr[k + _U1], b_gr[k + _U2], b_gr[k + _U3]),
-                       (a_lr[k], a_lr[k + _U1], a_lr[k + _U2], a_lr[k + _U3]),
-                       (b_lr[k], b_lr[k + _U1], b_lr[k + _U2], b_lr[k + _U3]))
-        a_lr[k] = o[0]
-        a_lr[k + _U1] = o[1]
-        a_lr[k + _U2] = o[2]
-        a_lr[k + _U3] = o[3]
-        b_lr[k] = o[4]
-        b_lr[k + _U1] = o[5]
-        b_lr[k + _U2] = o[6]
-        b_lr[k + _U3] = o[7]
-        status[u] = o[8]
-        if has_reached:
-            reached[u] = (o[8] & MISSED) == 0
+        _solve_row(i, a, b, c, t, pole, has_pole, eps, soften, weight, has_weight, w0,
+                   a_gr, b_gr, a_lr, b_lr, status, reached, has_reached)
 
 
 @jit_parallel
@@ -538,25 +546,5 @@ def two_bone_batch_parallel(a, b, c, t, pole, has_pole, eps, soften, weight, has
     a, b, c, t, pole = a.reshape(-1), b.reshape(-1), c.reshape(-1), t.reshape(-1), pole.reshape(-1)
     a_gr, b_gr, a_lr, b_lr = a_gr.reshape(-1), b_gr.reshape(-1), a_lr.reshape(-1), b_lr.reshape(-1)
     for i in prange(n):
-        u = np.uint64(i)
-        j = _U3 * u
-        k = _U4 * u
-        w = weight[u] if has_weight else w0
-        o = solve_limb((a[j], a[j + _U1], a[j + _U2]), (b[j], b[j + _U1], b[j + _U2]),
-                       (c[j], c[j + _U1], c[j + _U2]), (t[j], t[j + _U1], t[j + _U2]),
-                       (pole[j], pole[j + _U1], pole[j + _U2]), has_pole, eps, soften, w,
-                       (a_gr[k], a_gr[k + _U1], a_gr[k + _U2], a_gr[k + _U3]),
-                       (b_gr[k], b_gr[k + _U1], b_gr[k + _U2], b_gr[k + _U3]),
-                       (a_lr[k], a_lr[k + _U1], a_lr[k + _U2], a_lr[k + _U3]),
-                       (b_lr[k], b_lr[k + _U1], b_lr[k + _U2], b_lr[k + _U3]))
-        a_lr[k] = o[0]
-        a_lr[k + _U1] = o[1]
-        a_lr[k + _U2] = o[2]
-        a_lr[k + _U3] = o[3]
-        b_lr[k] = o[4]
-        b_lr[k + _U1] = o[5]
-        b_lr[k + _U2] = o[6]
-        b_lr[k + _U3] = o[7]
-        status[u] = o[8]
-        if has_reached:
-            reached[u] = (o[8] & MISSED) == 0
+        _solve_row(i, a, b, c, t, pole, has_pole, eps, soften, weight, has_weight, w0,
+                   a_gr, b_gr, a_lr, b_lr, status, reached, has_reached)

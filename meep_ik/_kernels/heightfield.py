@@ -276,6 +276,34 @@ def embree_retry_accept(sel, prim2, o32, d32, verts, faces, prim, tfar):
 
 
 @jit
+def _write_hit(i, hit, point, normal, dist, ox, oy, oz, dx, dy, dz, t, nx, ny, nz):
+    """Row i of the outputs for a hit at ``o + t d``; the normal is flipped to face the ray."""
+    if nx * dx + ny * dy + nz * dz > 0.0:
+        nx, ny, nz = -nx, -ny, -nz
+    hit[i] = True
+    point[i, 0] = ox + t * dx
+    point[i, 1] = oy + t * dy
+    point[i, 2] = oz + t * dz
+    normal[i, 0] = nx
+    normal[i, 1] = ny
+    normal[i, 2] = nz
+    dist[i] = t
+
+
+@jit
+def _write_miss(i, hit, point, normal, dist):
+    """Row i of the outputs for a miss: zeros, distance inf."""
+    hit[i] = False
+    point[i, 0] = 0.0
+    point[i, 1] = 0.0
+    point[i, 2] = 0.0
+    normal[i, 0] = 0.0
+    normal[i, 1] = 0.0
+    normal[i, 2] = 0.0
+    dist[i] = _INF
+
+
+@jit
 def embree_post(origins, d32, valid, tfar, prim, face_normals, hit, point, normal, dist):
     """Turn Embree's (tfar, primID) into hit mask, world point, unit normal facing the ray."""
     n = origins.shape[0]
@@ -289,25 +317,10 @@ def embree_post(origins, d32, valid, tfar, prim, face_normals, hit, point, norma
             nx = face_normals[p, 0]
             ny = face_normals[p, 1]
             nz = face_normals[p, 2]
-            if nx * dx + ny * dy + nz * dz > 0.0:
-                nx, ny, nz = -nx, -ny, -nz
-            hit[i] = True
-            point[i, 0] = origins[i, 0] + t * dx
-            point[i, 1] = origins[i, 1] + t * dy
-            point[i, 2] = origins[i, 2] + t * dz
-            normal[i, 0] = nx
-            normal[i, 1] = ny
-            normal[i, 2] = nz
-            dist[i] = t
+            _write_hit(i, hit, point, normal, dist, origins[i, 0], origins[i, 1], origins[i, 2],
+                       dx, dy, dz, t, nx, ny, nz)
         else:
-            hit[i] = False
-            point[i, 0] = 0.0
-            point[i, 1] = 0.0
-            point[i, 2] = 0.0
-            normal[i, 0] = 0.0
-            normal[i, 1] = 0.0
-            normal[i, 2] = 0.0
-            dist[i] = _INF
+            _write_miss(i, hit, point, normal, dist)
 
 
 @jit
@@ -513,22 +526,6 @@ def hf_raycast(heights, grid, origins, dirs, maxd, hit, point, normal, dist):
             nx = -gu * il
             ny = il
             nz = -gw * il
-            if nx * dx + ny * dy + nz * dz > 0.0:
-                nx, ny, nz = -nx, -ny, -nz
-            hit[i] = True
-            point[i, 0] = ox + t * dx
-            point[i, 1] = oy + t * dy
-            point[i, 2] = oz + t * dz
-            normal[i, 0] = nx
-            normal[i, 1] = ny
-            normal[i, 2] = nz
-            dist[i] = t
+            _write_hit(i, hit, point, normal, dist, ox, oy, oz, dx, dy, dz, t, nx, ny, nz)
         else:
-            hit[i] = False
-            point[i, 0] = 0.0
-            point[i, 1] = 0.0
-            point[i, 2] = 0.0
-            normal[i, 0] = 0.0
-            normal[i, 1] = 0.0
-            normal[i, 2] = 0.0
-            dist[i] = _INF
+            _write_miss(i, hit, point, normal, dist)

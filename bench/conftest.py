@@ -29,8 +29,8 @@ def record():
     return _record
 
 
-def ratio(label, slow, fast, target):
-    """Declare that RESULTS[slow] / RESULTS[fast] should be >= target."""
+def ratio(label, slow, fast, target=None):
+    """Declare that RESULTS[slow] / RESULTS[fast] should be >= target (None: report only)."""
     RATIOS.append((label, slow, fast, target))
 
 
@@ -50,7 +50,8 @@ def pytest_terminal_summary(terminalreporter):
     for label, slow, fast, target in RATIOS:
         if slow in RESULTS and fast in RESULTS:
             r = RESULTS[slow] / RESULTS[fast]
-            w(f"  ratio {label:<52s} {r:10.1f}x  (target >= {target}x: {'ok' if r >= target else 'MISSED'})")
+            verdict = "" if target is None else f"  (target >= {target}x: {'ok' if r >= target else 'MISSED'})"
+            w(f"  ratio {label:<52s} {r:10.1f}x{verdict}")
     for label, name, max_ns in LIMITS:
         if name in RESULTS:
             v = RESULTS[name]

@@ -20,7 +20,7 @@ def test_readme_python_blocks_run():
 
 
 def test_main_job_reports_reach_and_kept_lengths():
-    from meep_ik.__main__ import main
+    from meep_ik.demo import main
 
     lines = []
     assert main([], out=lines.append) == 0
@@ -29,6 +29,8 @@ def test_main_job_reports_reach_and_kept_lengths():
     err_mm = float(re.search(r"tip error ([0-9.]+) mm", text).group(1))
     assert err_mm < 0.5
     assert "0 passes: True" in text
+    feet = re.search(r"ankle-to-contact error by forward kinematics: median ([0-9.]+) mm, max ([0-9.]+) mm", text)
+    assert feet and float(feet.group(2)) < 0.09  # 1e-4 of the 0.9 m leg
 
 
 def test_warmup_runs():

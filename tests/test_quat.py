@@ -128,3 +128,20 @@ def test_normalize_zero_is_identity_and_vectors_fall_back():
     for v in [(1.0, 0, 0), (0, 1.0, 0), (0, 0, 1.0), unit([1, 2, 3])]:
         p = np.array(Q.v_any_perpendicular(*v))
         assert abs(np.dot(p, v)) < 1e-12 and abs(np.linalg.norm(p) - 1) < 1e-12
+
+
+def test_numpy_quaternion_helpers_match_scipy():
+    from meep_ik import quat as NQ
+
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(50, 4))
+    b = rng.normal(size=(50, 4))
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    b /= np.linalg.norm(b, axis=1, keepdims=True)
+    v = rng.normal(size=(50, 3))
+    ab = NQ.q_mul(a, b)
+    want = (R.from_quat(a) * R.from_quat(b)).as_quat()
+    assert all(same_rotation(x, y) for x, y in zip(ab, want))
+    np.testing.assert_allclose(NQ.q_rotate(a, v), R.from_quat(a).apply(v), atol=1e-12)
+    assert all(same_rotation(x, y) for x, y in zip(NQ.q_conj(a), R.from_quat(a).inv().as_quat()))
+    assert NQ.q_mul(a.astype(np.float32), b.astype(np.float32)).dtype == np.float32

@@ -1,0 +1,157 @@
+"""The main job (``python -m meep_ik``) on an embedded default scene, and its pieces.
+
+1. A 6-joint arm reaching a target with FABRIK (positions and rotations).
+2. A crowd of 10,000 identical 8-joint chains solved in one batched FABRIK call.
+3. A crowd's legs on rolling procedural ground: one frame of batched contact raycasts,
+   two-bone legs and one-bone foot alignment, checked by forward kinematics.
+
+``legs_on_terrain`` is reusable with any height grid (``examples/crowd_on_terrain.py`` runs it
+on a real elevation model).
+"""
+import time
+
+import numpy as np
+
+
+def _r(a, nd=3):
+    return [round(float(v), nd) for v in np.ravel(a)]
+
+
+def _arm_demo(out):
+    from meep_ik import fabrik_solve
+
+    f = np.float32
+    lengths = np.array([0.30, 0.28, 0.25, 0.20, 0.12], f)           # metres, root first
+    positions = np.zeros((6, 3), f)
+    positions[1:, 1] = np.cumsum(lengths)                          # straight up along +Y
+    rotations = np.tile(np.array([0, 0, 0, 1], f), (6, 1))         # identity, x y z w
+    origin = positions[0].copy()
+    target = np.array([0.55, 0.60, 0.35], f)
+    before = positions.copy()
+    res = fabrik_solve(positions, rotations, lengths, origin, target, max_iterations=20)
+    out(f"FABRIK arm: {len(positions)} joints, bone lengths {_r(lengths)} m")
+    out(f"  target {_r(target)}  reached in {res.iterations} passes, "
+        f"tip error {np.sqrt(res.distance_sq) * 1000:.3f} mm")
+    for j, (p0, p1, q) in enumerate(zip(before, positions, rotations)):
+        out(f"  joint {j}: {_r(p0)} -> {_r(p1)}  rotation {_r(q)}")
+    kept = np.linalg.norm(np.diff(positions, axis=0), axis=1)
+    out(f"  bone lengths after: {_r(kept, 5)} (kept: {bool(np.allclose(kept, lengths, rtol=1e-5))})")
+
+
+def _crowd_demo(out):
+    from meep_ik import fabrik_solve_batch
+
+    f = np.float32
+    rng = np.random.default_rng(7)
+    m, n = 10_000, 8
+    lengths = np.full(n - 1, 0.25, f)
+    positions = np.zeros((m, n, 3), f)
+    positions[:, :, 1] = np.arange(n) * 0.25
+    origins = np.zeros((m, 3), f)
+    d = rng.normal(size=(m, 3))
+    targets = (d / np.linalg.norm(d, axis=1, keepdims=True) * rng.uniform(0.3, 2.0, (m, 1))).astype(f)
+    start = positions.copy()
+    fabrik_solve_batch(positions, lengths, origins, targets, 10)   # first call loads the kernel
+    positions[:] = start
+    t0 = time.perf_counter()
+    res = fabrik_solve_batch(positions, lengths, origins, targets, 10)
+    dt = time.perf_counter() - t0
+    reach = lengths.sum()
+    reachable = np.linalg.norm(targets, axis=1) <= reach
+    err = np.sqrt(res.distance_sq)
+    out(f"FABRIK crowd: {m} chains x {n} joints, one batched call, {dt * 1e3:.2f} ms "
+        f"({dt / m * 1e9:.0f} ns per chain)")
+    out(f"  reachable targets: {int(reachable.sum())}, median tip error {np.median(err[reachable]) * 1000:.4f} mm, "
+        f"mean passes {res.iterations[reachable].mean():.2f}")
+    out(f"  unreachable targets: {int((~reachable).sum())}, chains laid straight toward them "
+        f"(0 passes: {bool((res.iterations[~reachable] == 0).all())})")
+
+
+def legs_on_terrain(heights, spacing, characters, out=print, label="procedural ground"):
+    """One frame of feet on the ground for ``characters`` two-legged characters.
+
+    ``heights`` (nx, nz) float32 grid, ``heights[i, k]`` at x = i * spacing, z = k * spacing.
+    Each leg (hip A, knee B, ankle C) starts in a straight-down rest pose with the hips 0.9 m
+    above the ground under them; the frame is ``terrain_contacts`` (ray 1 hip -> ankle, ray 2
+    back along the normal, contact lifted by the ankle height), ``two_bone_ik_batch`` (knee
+    toward a pole in front, blended by the contact influence) and ``align_bones`` (foot up axis
+    onto the ground normal).  Prints what it did; returns (ankle errors of the reaching legs,
+    foot tilts in degrees of the placed legs, contacts, foot rotations).
+    """
+    from meep_ik import Terrain, align_bones, terrain_contacts, two_bone_ik_batch
+    from meep_ik.quat import q_conj, q_mul, q_rotate
+
+    f32 = np.float32
+    ground = Terrain.from_heightfield(heights, spacing=spacing)
+    rng = np.random.default_rng(3)
+    n = 2 * characters
+    thigh, shin, ankle_height = 0.45, 0.45, 0.08
+    size_x, size_z = spacing * (heights.shape[0] - 1), spacing * (heights.shape[1] - 1)
+    xz = rng.uniform([5.0, 5.0], [size_x - 5.0, size_z - 5.0], (characters, 2)).astype(f32)
+    xz = np.repeat(xz, 2, axis=0)
+    xz[0::2, 0] -= 0.1                                  # hips 0.2 m apart
+    xz[1::2, 0] += 0.1
+    down = np.tile(np.array([0, -1, 0], f32), (n, 1))
+    top = float(heights.max()) + 10.0
+    under = ground.raycast(np.column_stack([xz[:, 0], np.full(n, top, f32), xz[:, 1]]).astype(f32), down)
+    A = np.column_stack([xz[:, 0], under.point[:, 1] + f32(0.9), xz[:, 1]]).astype(f32)
+    B = A - np.array([0, thigh, -0.02], f32)            # knees a little forward: a bend plane
+    C = A - np.array([0, thigh + shin, 0], f32)
+    pole = A + np.array([0, -0.4, 1.0], f32)            # knees point forward (+Z)
+    ident = np.tile(np.array([0, 0, 0, 1], f32), (n, 1))
+    a_gr, b_gr = ident.copy(), ident.copy()             # rest pose: world rotations identity
+    a_lr, b_lr, feet = ident.copy(), ident.copy(), ident.copy()
+    up = np.array([0, 1, 0], f32)
+    parent = q_mul(a_gr, q_conj(a_lr))                 # world rotation of each hip's parent
+
+    def frame():
+        # IK post-processes the animated pose: every frame starts from it (here the rest pose)
+        a_lr[:], b_lr[:], feet[:] = ident, ident, ident
+        c = terrain_contacts(ground, A, C, f32(thigh + shin), offset=ankle_height, distance=(0.0, 0.1))
+        s = two_bone_ik_batch(A, B, C, c.point, 0.001, a_gr, b_gr, a_lr, b_lr, pole=pole, weight=c.influence)
+        align_bones(feet, up, c.normal, strength=1.0, influence=c.influence, limit=0.6 * np.pi)
+        return c, s
+
+    t0 = time.perf_counter()
+    frame()                                             # first frame: loads the kernels
+    t1 = time.perf_counter()
+    contacts, status = frame()
+    dt = time.perf_counter() - t1
+
+    # forward kinematics of the local rotations that were written
+    A_w = q_mul(parent, a_lr)
+    B_w = q_mul(A_w, b_lr)
+    B2 = A + q_rotate(A_w, q_rotate(q_conj(a_gr), B - A))
+    C2 = B2 + q_rotate(B_w, q_rotate(q_conj(b_gr), C - B))
+    placed = contacts.hit & (contacts.influence > 0.999)
+    reached = placed & ((status & 1) == 0)
+    err = np.linalg.norm(C2 - contacts.point, axis=1)
+    foot_up = q_rotate(feet.astype(float), np.broadcast_to(up, (n, 3)).astype(float))
+    nrm = contacts.normal.astype(float)                 # angle by atan2 in float64
+    tilt = np.degrees(np.arctan2(np.linalg.norm(np.cross(foot_up, nrm), axis=1), np.sum(foot_up * nrm, axis=1)))
+    slope = np.degrees(np.arccos(np.clip(nrm[:, 1], -1, 1)))
+    out(f"Feet on {label} ({heights.shape[0]} x {heights.shape[1]} samples, {spacing} m): "
+        f"{characters} characters, {n} legs, one frame in {dt * 1e3:.2f} ms ({dt / n * 1e9:.0f} ns per leg; "
+        f"first frame {(t1 - t0) * 1e3:.0f} ms)")
+    hit = contacts.hit
+    out(f"  contacts: {int(hit.sum())} hits, full influence on {int(placed.sum())} legs; ground slope "
+        f"under the feet: median {np.median(slope[hit]):.1f} deg, max {slope[hit].max():.1f} deg")
+    out(f"  legs reaching their contact: {int(reached.sum())}; ankle-to-contact error by forward kinematics: "
+        f"median {np.median(err[reached]) * 1e3:.4f} mm, max {err[reached].max() * 1e3:.4f} mm")
+    out(f"  feet on the ground normal: median tilt {np.median(tilt[placed]):.2e} deg, max {tilt[placed].max():.2e} deg")
+    return err[reached], tilt[placed], contacts, feet
+
+
+def procedural_heights(nx=240, nz=240, spacing=0.5):
+    """Rolling hills, float32 (nx, nz): slopes up to ~20 degrees, no data needed."""
+    x = np.arange(nx)[:, None] * spacing
+    z = np.arange(nz)[None, :] * spacing
+    h = 1.6 * np.sin(0.21 * x) * np.cos(0.17 * z) + 0.8 * np.sin(0.05 * x + 0.09 * z)
+    return h.astype(np.float32)
+
+
+def main(argv=None, out=print):
+    _arm_demo(out)
+    _crowd_demo(out)
+    legs_on_terrain(procedural_heights(), 0.5, 1000, out)
+    return 0

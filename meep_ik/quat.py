@@ -1,0 +1,34 @@
+"""NumPy helpers for arrays of quaternions (x, y, z, w) and vectors, for setup and checks.
+
+Vectorised over leading axes, any float dtype; Hamilton product, ``q_mul(a, b)`` applies ``b``
+first.  These are conveniences around the solvers (forward kinematics of a solved pose, say),
+not part of any per-frame kernel.
+"""
+import numpy as np
+
+__all__ = ["q_mul", "q_conj", "q_rotate"]
+
+
+def q_mul(a, b):
+    """Hamilton product ``a * b`` of (..., 4) arrays."""
+    a, b = np.asarray(a), np.asarray(b)
+    ax, ay, az, aw = np.moveaxis(a, -1, 0)
+    bx, by, bz, bw = np.moveaxis(b, -1, 0)
+    return np.stack([aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw,
+                     aw * bw - ax * bx - ay * by - az * bz], axis=-1)
+
+
+def q_conj(q):
+    """Conjugate (the inverse of a unit quaternion) of a (..., 4) array."""
+    q = np.asarray(q)
+    return q * np.array([-1, -1, -1, 1], q.dtype)
+
+
+def q_rotate(q, v):
+    """Rotate (..., 3) vectors ``v`` by unit quaternions ``q`` (..., 4)."""
+    q, v = np.asarray(q), np.asarray(v)
+    u, w = q[..., :3], q[..., 3:]
+    t = 2 * np.cross(u, v)
+    return v + w * t + np.cross(u, t)

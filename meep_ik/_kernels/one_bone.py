@@ -28,9 +28,9 @@ import math
 
 import numpy as np
 from numba import prange, types
-from numba.extending import intrinsic, overload
+from numba.extending import overload
 
-from ._jit import jit, jit_inline, jit_parallel
+from ._jit import jit, jit_parallel
 
 F = np.float32
 _ONE = F(1.0)
@@ -43,32 +43,26 @@ _TAN_PI8 = F(0.41421356237309503)
 _PI4 = F(math.pi / 4)
 _PI2 = F(math.pi / 2)
 _PI = F(math.pi)
-# unsigned indices: numba adds no negative-index wraparound for them, which keeps the
-# addresses affine for LLVM (a signed ``b + i`` index leaves the loop scalar: "cannot
-# identify array bounds")
-U = np.uint64
-_U1 = U(1)
-_U2 = U(2)
-_U3 = U(3)
-_U4 = U(4)
-# minimax polynomials (fitted in float64, rounded to float32; errors measured in float32
-# by tests/test_one_bone.py::test_polynomials_match_the_exact_functions)
-# atan(z) = z + z^3 P(z^2) on |z| <= tan(pi/8)
-_AT0 = F(-0.3333333186439138)
-_AT1 = F(0.19999559530746697)
-_AT2 = F(-0.14264507754728056)
-_AT3 = F(0.10748863399054369)
-_AT4 = F(-0.06466848705108043)
-# sin(g) = g + g^3 P(g^2), cos(g) = 1 + g^2 Q(g^2) on [0, pi/2]
-_SN0 = F(-0.16666665969680725)
-_SN1 = F(0.008333242549544121)
-_SN2 = F(-0.0001982278399212101)
-_SN3 = F(2.6348762965247568e-06)
-_CS0 = F(-0.49999999965127306)
-_CS1 = F(0.041666659442043605)
-_CS2 = F(-0.0013888653024166984)
-_CS3 = F(2.4774661101253063e-05)
-_CS4 = F(-2.6299076711305347e-07)
+# atan series coefficients 1, -1/3, 1/5, ... (|z| <= tan(pi/8): error < 3e-9)
+_A17 = F(1 / 17)
+_A15 = F(1 / 15)
+_A13 = F(1 / 13)
+_A11 = F(1 / 11)
+_A9 = F(1 / 9)
+_A7 = F(1 / 7)
+_A5 = F(1 / 5)
+_A3 = F(1 / 3)
+# Taylor sin / cos on [0, pi/2]
+_S11 = F(1 / 39916800)
+_S9 = F(1 / 362880)
+_S7 = F(1 / 5040)
+_S5 = F(1 / 120)
+_S3 = F(1 / 6)
+_C12 = F(1 / 479001600)
+_C10 = F(1 / 3628800)
+_C8 = F(1 / 40320)
+_C6 = F(1 / 720)
+_C4 = F(1 / 24)
 
 
 # --------------------------------------------------------------------- argument picking
@@ -86,95 +80,78 @@ def _pick_impl(x, i):
     return None
 
 
-def pick3(a, af, j):  # pragma: no cover
-    """The row of an (n, 3) array ``a`` that starts at flat index ``j`` (uint64, = 3 * row)
-    of its flat view ``af``, or the single row of a (3,) array."""
+def pick3(a, af, i):  # pragma: no cover
+    """Row ``i`` of an (n, 3) array ``a`` (read from its flat view ``af``), or the single
+    row of a (3,) array."""
     raise NotImplementedError
 
 
 @overload(pick3, jit_options=dict(cache=True))
-def _pick3_impl(a, af, j):
+def _pick3_impl(a, af, i):
     if isinstance(a, types.Array) and a.ndim == 1:
-        return lambda a, af, j: (af[0], af[1], af[2])
+        return lambda a, af, i: (af[0], af[1], af[2])
     if isinstance(a, types.Array) and a.ndim == 2:
-        return lambda a, af, j: (af[j], af[j + _U1], af[j + _U2])
+        return lambda a, af, i: (af[3 * i], af[3 * i + 1], af[3 * i + 2])
     return None
 
 
 # --------------------------------------------------------------------- float32 math
-@intrinsic
-def fma(typingctx, a, b, c):
-    """``a * b + c`` rounded once (``llvm.fma``: a single ``vfmadd`` on an FMA CPU, a libm
-    call elsewhere).  Exact by definition, so the scalar and SIMD code give the same bits,
-    unlike ``fastmath`` contraction, which LLVM may apply to one and not the other."""
-    if isinstance(a, types.Float) and a == b and b == c:
-        def codegen(context, builder, sig, args):
-            return builder.fma(*args)
-        return a(a, b, c), codegen
-    return None
+@jit
+def _sincos(b):
+    """(sin b, cos b) for b in [0, pi/2], float32 Taylor polynomials."""
+    b2 = b * b
+    s = -_S11
+    s = s * b2 + _S9
+    s = s * b2 - _S7
+    s = s * b2 + _S5
+    s = s * b2 - _S3
+    s = s * b2 + _ONE
+    c = _C12
+    c = c * b2 - _C10
+    c = c * b2 + _C8
+    c = c * b2 - _C6
+    c = c * b2 + _C4
+    c = c * b2 - _HALF
+    c = c * b2 + _ONE
+    return s * b, c
 
 
-@jit_inline
-def _dot3(ax, ay, az, bx, by, bz):
-    return fma(ax, bx, fma(ay, by, az * bz))
-
-
-@jit_inline
-def _cross(ax, ay, az, bx, by, bz):
-    return (fma(ay, bz, -(az * by)), fma(az, bx, -(ax * bz)), fma(ax, by, -(ay * bx)))
-
-
-@jit_inline
+@jit
 def _qmul(ax, ay, az, aw, bx, by, bz, bw):
-    return (fma(aw, bx, fma(ax, bw, fma(ay, bz, -(az * by)))),
-            fma(aw, by, fma(-ax, bz, fma(ay, bw, az * bx))),
-            fma(aw, bz, fma(ax, by, fma(-ay, bx, az * bw))),
-            fma(aw, bw, fma(-ax, bx, fma(-ay, by, -(az * bz)))))
+    return (aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz)
 
 
-@jit_inline
+@jit
 def _rotate(qx, qy, qz, qw, vx, vy, vz):
-    """q v q* for a unit q: v + 2 (w t + q_v x t), t = q_v x v."""
-    tx, ty, tz = _cross(qx, qy, qz, vx, vy, vz)
-    ux, uy, uz = _cross(qx, qy, qz, tx, ty, tz)
-    return (fma(_TWO, fma(qw, tx, ux), vx), fma(_TWO, fma(qw, ty, uy), vy),
-            fma(_TWO, fma(qw, tz, uz), vz))
+    tx = _TWO * (qy * vz - qz * vy)
+    ty = _TWO * (qz * vx - qx * vz)
+    tz = _TWO * (qx * vy - qy * vx)
+    return (vx + qw * tx + (qy * tz - qz * ty),
+            vy + qw * ty + (qz * tx - qx * tz),
+            vz + qw * tz + (qx * ty - qy * tx))
 
 
-@jit_inline
-def _clamp_w(w):
-    return min(w if w > _ZERO else _ZERO, _ONE)       # NaN -> 0
+@jit
+def _delta(ax, ay, az, nx, ny, nz, w, lim):
+    """Shortest-arc delta turning a toward n, clamped to ``lim``, scaled by ``w`` in [0, 1].
 
-
-@jit_inline
-def _half_limit(lim):
-    return _HALF * min(lim if lim > _ZERO else _ZERO, _PI)
-
-
-@jit_inline
-def _arc_axis(ax, ay, az, nx, ny, nz, w):
-    """Step 1 of the shortest arc turning a toward n (neither needs unit length).
-
-    Returns ``(cx, cy, cz, xs, ym, wa)``: the rotation axis (not unit), ``xs = (a . n) |a|^2``
-    (on the axis' scale), ``ym`` = 0 for (near) parallel or opposite vectors, else 1, and the
-    weight ``wa`` (0 for an inactive bone: w == 0, a zero vector, or NaN / inf anywhere).
+    a and n need not be unit.  theta = atan2(|a x n|, a . n) by a range-reduced float32
+    polynomial, with one sqrt and one division in all (they dominate the batch cost).
+    Returns (dx, dy, dz, dw, active); inactive (w == 0 or a zero vector) gives identity.
     """
-    la = _dot3(ax, ay, az, ax, ay, az)
-    ln = _dot3(nx, ny, nz, nx, ny, nz)
-    cx, cy, cz = _cross(ax, ay, az, nx, ny, nz)
-    cc = _dot3(cx, cy, cz, cx, cy, cz)
-    d = _dot3(ax, ay, az, nx, ny, nz)
+    la = ax * ax + ay * ay + az * az
+    ln = nx * nx + ny * ny + nz * nz
+    cx = ay * nz - az * ny
+    cy = az * nx - ax * nz
+    cz = ax * ny - ay * nx
+    cc = cx * cx + cy * cy + cz * cz
+    d = ax * nx + ay * ny + az * nz
     active = ((w > _ZERO) & (la > F(1e-12)) & (ln > F(1e-12))
               & (la < _BIG) & (ln < _BIG))      # NaN / inf anywhere: inactive
-    # make the axis exactly perpendicular to a: near 180 degrees a x n is tiny and its
-    # rounding tilts it toward a, and a half turn about a tilted axis misses by twice the
-    # tilt (measured 0.1 rad at 180 - 1e-5 degrees without this).  Axis * |a|^2.
-    ca = _dot3(cx, cy, cz, ax, ay, az)
-    cx = fma(cx, la, -(ca * ax))
-    cy = fma(cy, la, -(ca * ay))
-    cz = fma(cz, la, -(ca * az))
-    # (near) parallel or opposite: axis e x a, e the world axis least aligned with a (the
-    # rule of quat.v_any_perpendicular); exactly perpendicular to a already
+    # (near) parallel or opposite: axis e x a, e the world axis least aligned with a
     bx = abs(ax)
     by = abs(ay)
     bz = abs(az)
@@ -187,78 +164,43 @@ def _arc_axis(ax, ay, az, nx, ny, nz, w):
     cx = px if degenerate else cx
     cy = py if degenerate else cy
     cz = pz if degenerate else cz
-    ym = _ZERO if degenerate else _ONE
-    wa = w if active else _ZERO
-    return cx, cy, cz, d * la, ym, wa
-
-
-@jit_inline
-def _arc_angle(cx, cy, cz, xs, ym):
-    """Step 2: ``(ux, uy, uz, z, b2, s2)``, the unit axis and the half angle as
-    ``theta / 2 = b2 + s2 * atan(z)`` with ``|z| <= tan(pi/8)``.
-
-    ``theta = atan2(|a x n|, a . n)`` is reduced as ``atan(y / x)``, swapped into
-    ``pi/2 - atan(x / y)`` when ``y > x``, then ``atan(r) = pi/4 + atan((r - 1) / (r + 1))``
-    for ``r > tan(pi/8)``: one sqrt and one division in all.
-    """
-    L = math.sqrt(_dot3(cx, cy, cz, cx, cy, cz))  # |a x n| * |a|^2 (or the fallback's length)
-    y = L * ym
-    x = abs(xs)                                   # |a . n| * |a|^2: same scale as y
+    # make the axis exactly perpendicular to a: near 180 degrees a x n is tiny and its
+    # rounding tilts it toward a, and a half turn about a tilted axis misses by twice the
+    # tilt (measured 0.1 rad at 180 - 1e-5 degrees without this)
+    ca = cx * ax + cy * ay + cz * az
+    cx = cx * la - ca * ax
+    cy = cy * la - ca * ay
+    cz = cz * la - ca * az
+    cc = cx * cx + cy * cy + cz * cz
+    L = math.sqrt(cc)                         # |a x n| * |a|^2 (or the fallback's length)
+    y = _ZERO if degenerate else L
+    x = abs(d) * la                           # |a . n| * |a|^2: same scale as y
     swap = y > x
     ymin = x if swap else y
     xmax = y if swap else x
     big = ymin > _TAN_PI8 * xmax
     num = (ymin - xmax) if big else ymin
     den = (ymin + xmax) if big else xmax
-    inv = _ONE / max(den * L, _TINY)              # the one division
-    z = num * L * inv                             # atan argument, |z| <= tan(pi/8)
-    inv_l = den * inv                             # 1 / |axis|
-    # theta = B + S atan(z): at = (pi/4 if big) + atan(z); phi = pi/2 - at if swap else at;
-    # theta = pi - phi if a . n < 0 else phi.  Halved here (exact).
-    at0 = _PI4 if big else _ZERO
-    b1 = (_PI2 - at0) if swap else at0
-    s1 = -_HALF if swap else _HALF
-    neg = xs < _ZERO
-    b2 = _HALF * ((_PI - b1) if neg else b1)
-    s2 = -s1 if neg else s1
-    return cx * inv_l, cy * inv_l, cz * inv_l, z, b2, s2
-
-
-@jit_inline
-def _atan_small(z):
-    """atan(z) for |z| <= tan(pi/8): z + z^3 P(z^2), P minimax of degree 4 (error < 2e-9
-    in float64; below float32 rounding)."""
+    inv = _ONE / max(den * L, _TINY)          # the one division
+    z = num * L * inv                         # atan argument, |z| <= tan(pi/8)
+    inv_l = den * inv                         # 1 / |axis|
     z2 = z * z
-    p = fma(_AT4, z2, _AT3)
-    p = fma(p, z2, _AT2)
-    p = fma(p, z2, _AT1)
-    p = fma(p, z2, _AT0)
-    return fma(z * z2, p, z)
-
-
-@jit_inline
-def _sincos(g):
-    """(sin g, cos g) for g in [0, pi/2]: minimax polynomials (sin: g + g^3 P3(g^2), error
-    < 3e-8; cos: 1 + g^2 P4(g^2), error < 1e-9; float32 rounding ~6e-8)."""
-    g2 = g * g
-    s = fma(_SN3, g2, _SN2)
-    s = fma(s, g2, _SN1)
-    s = fma(s, g2, _SN0)
-    c = fma(_CS4, g2, _CS3)
-    c = fma(c, g2, _CS2)
-    c = fma(c, g2, _CS1)
-    c = fma(c, g2, _CS0)
-    return fma(g * g2, s, g), fma(g2, c, _ONE)
-
-
-@jit_inline
-def _arc_rotation(ux, uy, uz, z, b2, s2, wa, hl):
-    """Stage 2: the delta ``(u sin g, cos g)``, ``g = wa * min(theta / 2, hl)``: the clamped
-    arc (``hl`` = limit / 2) slerped from identity by ``wa``."""
-    h = fma(s2, _atan_small(z), b2)               # theta / 2 in [0, pi/2]
-    g = wa * min(h, hl)
-    s, c = _sincos(g)
-    return ux * s, uy * s, uz * s, c
+    p = _A17
+    p = p * z2 - _A15
+    p = p * z2 + _A13
+    p = p * z2 - _A11
+    p = p * z2 + _A9
+    p = p * z2 - _A7
+    p = p * z2 + _A5
+    p = p * z2 - _A3
+    p = p * z2 + _ONE
+    at = (_PI4 if big else _ZERO) + z * p     # atan(ymin / xmax) in [0, pi/4]
+    phi = (_PI2 - at) if swap else at         # atan(y / x) in [0, pi/2]
+    theta = (_PI - phi) if d < _ZERO else phi
+    wa = w if active else _ZERO
+    s, c = _sincos(wa * min(_HALF * theta, _HALF * lim))
+    s = s * inv_l
+    return cx * s, cy * s, cz * s, c, active
 
 
 def rows(x, a, b):  # pragma: no cover
@@ -294,108 +236,118 @@ def shortest_arc_delta(ax, ay, az, nx, ny, nz, weight, limit):
     """World-space delta rotation (x, y, z, w) turning ``a`` toward ``n`` (scalar form).
 
     The shortest arc clamped to ``limit`` radians, then scaled by ``weight`` (slerp from
-    identity); identity for weight 0.  For other kernels (2BIK) and tests.  The same inline
-    helpers as the batch loops, so the same bits.
+    identity); identity for weight 0.  For other kernels (2BIK) and tests.
     """
-    w = _clamp_w(F(weight))
-    cx, cy, cz, xs, ym, wa = _arc_axis(F(ax), F(ay), F(az), F(nx), F(ny), F(nz), w)
-    ux, uy, uz, z, b2, s2 = _arc_angle(cx, cy, cz, xs, ym)
-    return _arc_rotation(ux, uy, uz, z, b2, s2, wa, _half_limit(F(limit)))
-
-
-BLOCK = 128
-# rows of the stage buffer (structure of arrays, BLOCK floats each)
-NBUF = 11
-_QX, _QY, _QZ, _QW, _UX, _UY, _UZ, _Z, _B2, _S2, _WA = (U(r * BLOCK) for r in range(NBUF))
+    w = min(max(weight, _ZERO), _ONE)
+    lim = min(max(limit, _ZERO), _PI)
+    dx, dy, dz, dw, active = _delta(F(ax), F(ay), F(az), F(nx), F(ny), F(nz), F(w), F(lim))
+    return dx, dy, dz, dw
 
 
 @jit
-def align_range(rot, axes, normals, weight, limit, out, buf):
-    """1BSA for a range of bones, world rotations: ``out[i]`` = ``rot[i]`` turned so that its
+def align_range(rot, axes, normals, weight, limit, out):
+    """1BSA for a block of bones, world rotations: ``out[i]`` = ``rot[i]`` turned so that its
     axis meets ``normals[i]``.
 
     ``axes`` (3,) (shared) or (m, 3) bone-local unit axes; ``weight`` (strength x influence)
-    and ``limit`` (radians): scalars or (m,) arrays; ``out`` (m, 4) may be ``rot`` itself;
-    ``buf``: float32 scratch of ``NBUF * BLOCK``.
-
-    Two loops per block of ``BLOCK`` bones, joined by ``buf`` (struct of arrays, in L1):
-    geometry (rotate the axis, cross product, the one sqrt and division) then the
-    polynomials and the product.  One loop with all of it is one long dependency chain per
-    bone, longer than the CPU's reorder window can overlap (latency-bound: measured ~7 ns
-    per bone); two shorter loop bodies let consecutive bones overlap.  Stage 2 reads the
-    rotation from ``buf``, so in place (``out`` is ``rot``) needs no copy, and no loop reads
-    and writes the same array (which would keep LLVM's runtime alias check from running
-    it SIMD).  Arrays are walked flat, indexed from 0 (so LLVM knows no index is
-    negative), and every helper is inlined: so written, both loops run SIMD.
+    and ``limit`` (radians): scalars or (m,) arrays; ``out`` (m, 4) must not overlap ``rot``.
+    The drivers below pass row slices (indexed from 0, so LLVM knows no index is negative).
+    Arrays are walked flat and the per-bone math (``_delta``) is spelled out in the loop,
+    because LLVM neither vectorises 2-D strided indexing nor inlines a helper this big, nor
+    vectorises a loop whose output may overlap its input: so written, the loop runs SIMD.
     """
     rf = rot.reshape(rot.size)
     nf = normals.reshape(normals.size)
     af = axes.reshape(axes.size)
     of = out.reshape(out.size)
-    n = rot.shape[0]
-    for b in range(0, n, BLOCK):
-        m = U(min(BLOCK, n - b))
-        ub = U(b)
-        u4 = _U4 * ub
-        u3 = _U3 * ub
-        for i in range(m):
-            k = ub + i
-            j = u4 + _U4 * i
-            qx = rf[j]
-            qy = rf[j + _U1]
-            qz = rf[j + _U2]
-            qw = rf[j + _U3]
-            j3 = u3 + _U3 * i
-            vx, vy, vz = pick3(axes, af, j3)
-            ax, ay, az = _rotate(qx, qy, qz, qw, vx, vy, vz)     # the axis in world space
-            w = _clamp_w(pick(weight, k))
-            cx, cy, cz, xs, ym, wa = _arc_axis(ax, ay, az, nf[j3], nf[j3 + _U1],
-                                               nf[j3 + _U2], w)
-            buf[_QX + i] = qx
-            buf[_QY + i] = qy
-            buf[_QZ + i] = qz
-            buf[_QW + i] = qw
-            buf[_UX + i] = cx
-            buf[_UY + i] = cy
-            buf[_UZ + i] = cz
-            buf[_Z + i] = xs
-            buf[_B2 + i] = ym
-            buf[_WA + i] = wa
-        for i in range(m):
-            ux, uy, uz, z, b2, s2 = _arc_angle(buf[_UX + i], buf[_UY + i], buf[_UZ + i],
-                                               buf[_Z + i], buf[_B2 + i])
-            buf[_UX + i] = ux
-            buf[_UY + i] = uy
-            buf[_UZ + i] = uz
-            buf[_Z + i] = z
-            buf[_B2 + i] = b2
-            buf[_S2 + i] = s2
-        for i in range(m):
-            k = ub + i
-            qx = buf[_QX + i]
-            qy = buf[_QY + i]
-            qz = buf[_QZ + i]
-            qw = buf[_QW + i]
-            wa = buf[_WA + i]
-            dx, dy, dz, dw = _arc_rotation(buf[_UX + i], buf[_UY + i],
-                                           buf[_UZ + i], buf[_Z + i],
-                                           buf[_B2 + i], buf[_S2 + i], wa,
-                                           _half_limit(pick(limit, k)))
-            ox, oy, oz, ow = _qmul(dx, dy, dz, dw, qx, qy, qz, qw)
-            # renormalise to first order, il = 1 / sqrt(l2) ~ (3 - l2) / 2: removes the
-            # float32 drift of a unit input (|l2 - 1| ~ 1e-7 -> error ~ 1e-14) without a
-            # sqrt / division
-            il = _HALF * (F(3.0) - fma(ox, ox, fma(oy, oy, fma(oz, oz, ow * ow))))
-            active = wa > _ZERO
-            ox = ox * il if active else qx
-            oy = oy * il if active else qy
-            oz = oz * il if active else qz
-            ow = ow * il if active else qw
-            j = u4 + _U4 * i
-            of[j] = ox
-            of[j + _U1] = oy
-            of[j + _U2] = oz
-            of[j + _U3] = ow
+    for i in range(rot.shape[0]):
+        qx = rf[4 * i]
+        qy = rf[4 * i + 1]
+        qz = rf[4 * i + 2]
+        qw = rf[4 * i + 3]
+        nx = nf[3 * i]
+        ny = nf[3 * i + 1]
+        nz = nf[3 * i + 2]
+        vx, vy, vz = pick3(axes, af, i)
+        ax, ay, az = _rotate(qx, qy, qz, qw, vx, vy, vz)      # the axis in world space
+        w = pick(weight, i)
+        w = min(w if w > _ZERO else _ZERO, _ONE)       # NaN -> 0
+        lim = pick(limit, i)
+        lim = min(lim if lim > _ZERO else _ZERO, _PI)
+        # ---- _delta(ax, ay, az, nx, ny, nz, w, lim), inlined
+        la = ax * ax + ay * ay + az * az
+        ln = nx * nx + ny * ny + nz * nz
+        cx = ay * nz - az * ny
+        cy = az * nx - ax * nz
+        cz = ax * ny - ay * nx
+        cc = cx * cx + cy * cy + cz * cz
+        d = ax * nx + ay * ny + az * nz
+        active = ((w > _ZERO) & (la > F(1e-12)) & (ln > F(1e-12))
+                  & (la < _BIG) & (ln < _BIG))      # NaN / inf anywhere: inactive
+        # (near) parallel or opposite: axis e x a, e the world axis least aligned with a
+        bx = abs(ax)
+        by = abs(ay)
+        bz = abs(az)
+        use_x = (bx <= by) & (bx <= bz)
+        use_y = by <= bz              # only consulted when not use_x
+        px = _ZERO if use_x else (az if use_y else -ay)
+        py = -az if use_x else (_ZERO if use_y else ax)
+        pz = ay if use_x else (-ax if use_y else _ZERO)
+        degenerate = cc <= F(1e-14) * la * ln
+        cx = px if degenerate else cx
+        cy = py if degenerate else cy
+        cz = pz if degenerate else cz
+        # make the axis exactly perpendicular to a: near 180 degrees a x n is tiny and its
+        # rounding tilts it toward a, and a half turn about a tilted axis misses by twice the
+        # tilt (measured 0.1 rad at 180 - 1e-5 degrees without this)
+        ca = cx * ax + cy * ay + cz * az
+        cx = cx * la - ca * ax
+        cy = cy * la - ca * ay
+        cz = cz * la - ca * az
+        cc = cx * cx + cy * cy + cz * cz
+        L = math.sqrt(cc)                         # |a x n| * |a|^2 (or the fallback's length)
+        y = _ZERO if degenerate else L
+        x = abs(d) * la                           # |a . n| * |a|^2: same scale as y
+        swap = y > x
+        ymin = x if swap else y
+        xmax = y if swap else x
+        big = ymin > _TAN_PI8 * xmax
+        num = (ymin - xmax) if big else ymin
+        den = (ymin + xmax) if big else xmax
+        inv = _ONE / max(den * L, _TINY)          # the one division
+        z = num * L * inv                         # atan argument, |z| <= tan(pi/8)
+        inv_l = den * inv                         # 1 / |axis|
+        z2 = z * z
+        p = _A17
+        p = p * z2 - _A15
+        p = p * z2 + _A13
+        p = p * z2 - _A11
+        p = p * z2 + _A9
+        p = p * z2 - _A7
+        p = p * z2 + _A5
+        p = p * z2 - _A3
+        p = p * z2 + _ONE
+        at = (_PI4 if big else _ZERO) + z * p     # atan(ymin / xmax) in [0, pi/4]
+        phi = (_PI2 - at) if swap else at         # atan(y / x) in [0, pi/2]
+        theta = (_PI - phi) if d < _ZERO else phi
+        wa = w if active else _ZERO
+        s, c = _sincos(wa * min(_HALF * theta, _HALF * lim))
+        s = s * inv_l
+        dx = cx * s
+        dy = cy * s
+        dz = cz * s
+        ox, oy, oz, ow = _qmul(dx, dy, dz, c, qx, qy, qz, qw)
+        # renormalise to first order, il = 1 / sqrt(l2) ~ (3 - l2) / 2: removes the float32
+        # drift of a unit input (|l2 - 1| ~ 1e-7 -> error ~ 1e-14) without a sqrt / division
+        il = _HALF * (F(3.0) - (ox * ox + oy * oy + oz * oz + ow * ow))
+        j = 4 * i
+        of[j] = ox * il if active else qx
+        of[j + 1] = oy * il if active else qy
+        of[j + 2] = oz * il if active else qz
+        of[j + 3] = ow * il if active else qw
+
+
+BLOCK = 256
 
 
 @jit
@@ -425,7 +377,7 @@ def _to_local(rot, parents, tw, to, res):
     for i in range(rot.shape[0]):
         j = 4 * i
         x, y, z, w = _qmul(-pf[j], -pf[j + 1], -pf[j + 2], pf[j + 3], of[j], of[j + 1], of[j + 2], of[j + 3])
-        l2 = fma(x, x, fma(y, y, fma(z, z, w * w)))
+        l2 = x * x + y * y + z * z + w * w
         il = _HALF * (F(3.0) - l2)
         same = ((of[j] == wf[j]) & (of[j + 1] == wf[j + 1]) & (of[j + 2] == wf[j + 2])
                 & (of[j + 3] == wf[j + 3])) | ~(l2 < _BIG)     # unchanged, or NaN / inf
@@ -445,30 +397,35 @@ def _copy_rows(src, dst):
 
 @jit
 def align_blocks(rot, parents, axes, normals, weight, limit, out, start, stop, inplace):
-    """1BSA for bones [start, stop).
+    """1BSA for bones [start, stop) in blocks of ``BLOCK``.
 
     ``rot`` (n, 4): world rotations, or local ones under ``parents`` (n, 4) world rotations
-    (None: no parents).  Without parents one ``align_range`` call does the whole range (in
-    place included: see there).  With parents, blocks of ``BLOCK`` go world = P * L ->
-    align -> conj(P) * new through block buffers, so that no SIMD loop reads and writes the
-    same memory (measured 6 -> 40 ns per bone otherwise).
+    (None: no parents).  With parents a block goes world = P * L -> align -> conj(P) * new.
+    In place (``inplace``: out is rot) or with parents, results go through block buffers
+    first, so that no SIMD loop reads and writes the same memory (measured 6 -> 40 ns per
+    bone otherwise).
     """
-    buf = np.empty(NBUF * BLOCK, np.float32)
-    if parents is None:
-        align_range(rot[start:stop], rows3(axes, start, stop), normals[start:stop],
-                    rows(weight, start, stop), rows(limit, start, stop), out[start:stop], buf)
-        return
     tw = np.empty((BLOCK, 4), np.float32)
     to = np.empty((BLOCK, 4), np.float32)
     tr = np.empty((BLOCK, 4), np.float32)
     for b in range(start, stop, BLOCK):
         e = min(stop, b + BLOCK)
         m = e - b
-        _to_world(rot[b:e], parents[b:e], tw[:m])
-        align_range(tw[:m], rows3(axes, b, e), normals[b:e], rows(weight, b, e),
-                    rows(limit, b, e), to[:m], buf)
-        _to_local(rot[b:e], parents[b:e], tw[:m], to[:m], tr[:m])
-        _copy_rows(tr[:m], out[b:e])
+        ax = rows3(axes, b, e)
+        nb = normals[b:e]
+        wb = rows(weight, b, e)
+        lb = rows(limit, b, e)
+        if parents is None:
+            if inplace:
+                align_range(rot[b:e], ax, nb, wb, lb, to[:m])
+                _copy_rows(to[:m], out[b:e])
+            else:
+                align_range(rot[b:e], ax, nb, wb, lb, out[b:e])
+        else:
+            _to_world(rot[b:e], parents[b:e], tw[:m])
+            align_range(tw[:m], ax, nb, wb, lb, to[:m])
+            _to_local(rot[b:e], parents[b:e], tw[:m], to[:m], tr[:m])
+            _copy_rows(tr[:m], out[b:e])
 
 
 @jit
@@ -485,7 +442,7 @@ def align_parallel(rot, parents, axes, normals, weight, limit, out, inplace):
     """1BSA over the batch in chunks of ``CHUNK`` bones across threads.
 
     Every bone goes through the same ``align_range`` code as in ``align_serial``, with no
-    shared scratch (each chunk has its own buffers) and no reduction: identical bits.
+    shared scratch (each chunk has its own block buffers) and no reduction: identical bits.
     """
     n = rot.shape[0]
     nchunks = (n + CHUNK - 1) // CHUNK
@@ -493,6 +450,7 @@ def align_parallel(rot, parents, axes, normals, weight, limit, out, inplace):
         s0 = c * CHUNK
         align_blocks(rot, parents, axes, normals, weight, limit, out, s0, min(n, s0 + CHUNK),
                      inplace)
+
 
 # --------------------------------------------------------------------- contact step
 @jit

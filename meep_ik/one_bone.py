@@ -17,9 +17,12 @@ Exactly opposite axis and normal have no unique shortest arc: the half turn is a
   bones whose ray finds no ground are left exactly as they were.
 * :func:`warmup` -- compile / load every kernel up front.
 
-Cost (one core of this project's shared 2-core Xeon, ``bench/bench_one_bone.py``): 100,000
-bones take 6-9 ns per bone (shared axis; per-bone axes/weights/limits ~1 ns more; with parent
-rotations about twice), ~10 us per call (argument checks); ~800x the pure-Python reference.
+Cost (one core of this project's shared 2-core Xeon, ``bench/bench_one_bone.py``, noisy by
++-15%): 100,000 bones take ~2.5 ns per bone with a shared axis and scalar weight, ~3.5 ns
+with per-bone axes / weights / limits, ~5 ns with parent rotations too (in place costs the
+same); ~8 us per call (argument checks); ~2000x the pure-Python reference.  The kernel is
+compute-bound (the same per bone on a 4,096-bone batch that stays in cache); the issue's
+2 ns target is not reached (see ``meep_ik._kernels.one_bone``).
 """
 from __future__ import annotations
 
@@ -47,6 +50,11 @@ def _scalar_or_array(name, x, n, lo=None, hi=None):
     """A number (returned as np.float32) or a float32 C-contiguous (n,) array (returned as is)."""
     if isinstance(x, np.ndarray) and x.ndim > 0:
         V.array(name, x, (n,), np.float32)
+        # one SIMD pass for the common, valid case (the numpy checks below cost ~0.4 ns per
+        # bone on a 100k batch of per-bone weights and limits); they name the error otherwise
+        if _K.all_in_range(x, np.float32(-np.inf if lo is None else lo),
+                           np.float32(np.inf if hi is None else hi)):
+            return x
         _all_finite(name, x)
         if lo is not None and (x < lo).any():
             raise ValueError(f"{name}: expected values >= {lo}, got min {x.min()}")

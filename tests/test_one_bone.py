@@ -434,7 +434,8 @@ def test_warmup_runs():
 
 
 def test_scalar_delta_kernel_matches_the_batch():
-    """``shortest_arc_delta`` (the scalar form other kernels reuse) = the batch's inlined copy."""
+    """``shortest_arc_delta`` (the scalar form other kernels reuse) = the batch (the same
+    inline helpers)."""
     from meep_ik._kernels.one_bone import shortest_arc_delta
     rng, q, ax, nr = random_case(200, 12)
     w = rng.uniform(0, 1, 200).astype(F)
@@ -445,3 +446,74 @@ def test_scalar_delta_kernel_matches_the_batch():
         d = shortest_arc_delta(*a[i], *nr[i], w[i], lim[i])
         got = (R.from_quat(np.array(d, np.float64)) * R.from_quat(q[i].astype(np.float64))).as_quat()
         assert min(np.abs(got - out[i]).max(), np.abs(got + out[i]).max()) < 2e-6
+
+
+# ------------------------------------------------------------------ polynomial math
+def test_polynomials_match_the_exact_functions():
+    """The float32 polynomials that stand in for atan / sin / cos in the kernel, against
+    float64 libm over their whole input range (atan: |z| <= tan(pi/8); sin, cos: [0, pi/2])."""
+    from meep_ik._kernels import one_bone as K
+    t8 = math.tan(math.pi / 8)
+    z = np.linspace(-t8, t8, 2001).astype(F)
+    at = np.array([K._atan_small(v) for v in z], np.float64)
+    assert np.abs(at - np.arctan(z.astype(np.float64))).max() <= 5e-8      # measured 1.6e-8
+    g = np.linspace(0, math.pi / 2, 2001).astype(F)
+    sc = np.array([K._sincos(v) for v in g], np.float64)
+    g64 = g.astype(np.float64)
+    assert np.abs(sc[:, 0] - np.sin(g64)).max() <= 1.5e-7                    # measured 9e-8
+    assert np.abs(sc[:, 1] - np.cos(g64)).max() <= 1.5e-7                    # measured 9e-8
+    assert np.abs(sc[:, 0] ** 2 + sc[:, 1] ** 2 - 1).max() <= 3e-7           # measured 1.8e-7
+
+
+def _plane_case():
+    """Identity rotations, axis +x, normals in the x-y plane at every angle in [0, pi)
+    (and close to pi): the delta is exactly (0, 0, sin(h), cos(h)), h = w min(theta, lim) / 2."""
+    th = np.concatenate([np.linspace(0, math.pi, 3601)[:-1], math.pi - np.logspace(-6, -1, 60)])
+    n = np.stack([np.cos(th), np.sin(th), np.zeros_like(th)], 1).astype(F)
+    th = np.arctan2(n[:, 1].astype(np.float64), n[:, 0].astype(np.float64))   # of the f32 normal
+    q = np.tile(np.array([0, 0, 0, 1], F), (len(th), 1))
+    return th, n, q, np.array([1, 0, 0], F)
+
+
+@pytest.mark.parametrize("parallel", [False, True])
+def test_clamped_slerp_matches_the_exact_formula_over_the_whole_range(parallel):
+    """The batch's polynomial atan2 / half-angle / slerp power against the exact float64
+    formula for starting angles 0..pi, weights 0..1 and several limits."""
+    th, n, q, x = _plane_case()
+    for lim in (math.pi, 2.0, 0.5, 0.0):
+        for w in list(np.linspace(0, 1, 11)) + [1e-3, 0.999]:
+            out = align_bones(q.copy(), x, n, strength=float(w), limit=lim, parallel=parallel)
+            h = float(np.float32(w)) * np.minimum(th, np.float32(lim)) / 2
+            want = np.stack([0 * h, 0 * h, np.sin(h), np.cos(h)], 1)
+            err = np.abs(out.astype(np.float64) - want).max()
+            assert err <= 4e-7, (lim, w, err)                               # measured 2.1e-7
+
+
+def test_scalar_delta_matches_the_exact_formula():
+    """``shortest_arc_delta`` (other kernels' entry point) on the same exact cases."""
+    from meep_ik._kernels.one_bone import shortest_arc_delta
+    th, n, _, _ = _plane_case()
+    for i in range(0, len(th), 7):
+        for w, lim in ((1.0, math.pi), (0.37, math.pi), (1.0, 1.2), (0.8, 2.5)):
+            h = w * min(th[i], float(np.float32(lim))) / 2
+            d = shortest_arc_delta(1.0, 0.0, 0.0, *n[i], w, lim)
+            assert max(abs(d[0]), abs(d[1]), abs(d[2] - math.sin(h)), abs(d[3] - math.cos(h))) \
+                <= 4e-7, (th[i], w, lim, d)
+
+
+def test_parallel_and_opposite_bones_mixed_into_a_batch():
+    """Parallel and opposite bones among ordinary ones, across several blocks:
+    the opposite ones turn half a turn about the documented perpendicular, the reference
+    agrees everywhere, and parallel == serial bit for bit."""
+    rng, q, ax, nr = random_case(1300, 14)
+    q[::7] = q[3::11] = (0, 0, 0, 1)                     # world axis = local axis, exactly
+    nr[::7] = -2 * ax[::7]                               # exactly opposite
+    nr[3::11] = 0.5 * ax[3::11]                          # exactly parallel
+    out = align_bones(q, ax, nr, out=np.empty_like(q))
+    par = align_bones(q, ax, nr, out=np.empty_like(q), parallel=True)
+    assert np.array_equal(out.view(np.uint32), par.view(np.uint32))
+    assert angle(world_axis(out, ax), nr).max() <= 1e-4
+    want = np.array(ref.align_bones(q.tolist(), ax.tolist(), nr.tolist(), [1.0] * 1300,
+                                    [math.pi] * 1300))
+    d = np.minimum(np.abs(out - want).max(1), np.abs(out + want).max(1))
+    assert d.max() < 1e-5

@@ -1,36 +1,51 @@
 """njit kernels for one-bone surface alignment (1BSA) and the terrain contact step.
 
-Alignment, per bone (all float32, branch-free so the batch loop vectorises):
+Alignment, per bone (all float32, branch-free so the batch loops vectorise):
 
 * ``a`` = the bone-local ``axis`` turned into world space, ``n`` = the contact normal (neither
   needs unit length).
-* ``theta = atan2(|a x n|, a . n)``: accurate at every angle from 0 to 180 degrees (no
-  ``acos`` of a rounded dot product).  Rotation axis ``a x n``, or, for (near) parallel and
-  opposite vectors, ``e x a`` with ``e`` the world axis least aligned with ``a`` (the rule of
+* The half angle ``theta / 2`` by half-angle formulas, accurate at every angle from 0 to 180
+  degrees (no ``acos`` of a rounded dot product, no cancellation near 180): with
+  ``y = |a x n|``, ``x = a . n``, ``m = |a| |n|``, ``theta / 2 = atan(y / (m + x))`` for
+  ``x >= 0`` and ``pi/2 - atan(y / (m - x))`` for ``x < 0`` (see ``_arc_angle``).  Rotation
+  axis ``a x n`` made exactly perpendicular to ``a``, or, for (near) parallel and opposite
+  vectors, ``e x a`` with ``e`` the world axis least aligned with ``a`` (the rule of
   ``quat.v_any_perpendicular``).  That is the shortest arc: no twist about the normal.
-* Clamp and blend: ``beta = w * min(theta, limit) / 2`` with ``w = strength * influence`` in
-  [0, 1]; ``delta = (u sin beta, cos beta)`` is exactly ``slerp(identity, clamped arc, w)``,
-  so ``delta * q`` is ``slerp(q, aligned, w)`` on the shortest path
-  (``dot(q, delta * q) = cos beta >= 0``), renormalised.
-* ``atan``, ``sin`` and ``cos`` are float32 polynomials (atan series to degree 17 after
-  reduction to |z| <= tan(pi/8); Taylor sin / cos to degree 11 / 12 on [0, pi/2]); error
-  < 1e-7 rad, below float32 rounding.  numba has no vector libm here: polynomials keep the
-  loop SIMD.  One sqrt and one division per bone in the angle, none in the renormalisation.
+* Clamp and blend: ``g = w * min(theta / 2, limit / 2)`` with ``w = strength * influence``
+  in [0, 1]; ``delta = (u sin g, cos g)`` is exactly ``slerp(identity, clamped arc, w)`` (the
+  ``w``-th power of the arc's quaternion), so ``delta * q`` is ``slerp(q, aligned, w)`` on
+  the shortest path (``dot(q, delta * q) = cos g >= 0``), renormalised to first order.
+* No libm call (numba has no vector libm here; a call keeps a loop scalar): ``atan`` on
+  ``|z| <= tan(pi/8)`` (after ``atan(r) = pi/4 + atan((r-1)/(r+1))``), ``sin`` and ``cos`` on
+  [0, pi/2] are float32 minimax polynomials of degree 11, 9 and 10 (errors 2e-8, 9e-8, 9e-8:
+  float32 rounding; ``test_polynomials_match_the_exact_functions``; the whole clamped slerp
+  agrees with the float64 formula to 2e-7 over 0..pi and w in 0..1).  One sqrt for
+  ``|a| |n|``, one for ``|a x n|``, one division (shared by the atan argument and the axis
+  normalisation), none in the renormalisation.  Products and sums go through ``fma``
+  (``llvm.fma``: one rounding, the same bits in scalar and SIMD code, unlike fastmath).
 
 A weight <= 0 (or NaN), a zero normal or axis, or any NaN / inf in the bone's rotation, axis,
 normal or parent leaves the bone's quaternion bit-for-bit unchanged (finite in, finite out).
-The batch kernel (``align_range``) spells the per-bone math out in its loop: LLVM neither
-inlines a helper that big nor vectorises 2-D strided or possibly-negative indexing, and the
-loop must not read and write the same memory (in place goes through a block buffer).
-Measured: 6.0 ns per bone serial (100,000 bones), 40+ ns for any of those three mistakes.
+
+The batch kernel (``align_range``) runs four short loops per block of ``BLOCK`` bones, joined
+by a struct-of-arrays scratch buffer that stays in L1 (see there): one loop with all the math
+is one dependency chain per bone longer than the CPU's reorder window (measured 7 ns per
+bone, latency-bound); split, 3.1 ns with 256-bit and 2.5 ns with 512-bit vectors
+(``prefer_512_bit_vectors``), 100,000 bones on one core of this project's Xeon.  What keeps
+those loops SIMD (each measured to fall back to scalar code, 4-10x slower, otherwise): flat
+1-D indexing with unsigned indices (a signed ``b + i`` gets a negative-index fix-up that LLVM
+cannot see through), every helper inlined (``jit_inline``), selects computed into variables
+before an unconditional store (a ternary inside the store became masked scatters), no int64
+reduction in a float32 loop (halves the width), no loop that reads and writes the same
+caller array (in place works because the last loop reads the rotations from the buffer).
 """
 import math
 
 import numpy as np
 from numba import prange, types
-from numba.extending import overload
+from numba.extending import intrinsic, overload
 
-from ._jit import jit, jit_parallel
+from ._jit import jit, jit_inline, jit_parallel
 
 F = np.float32
 _ONE = F(1.0)
@@ -39,30 +54,37 @@ _HALF = F(0.5)
 _ZERO = F(0.0)
 _TINY = F(1e-30)
 _BIG = F(1e30)
+_INF = F(np.inf)
 _TAN_PI8 = F(0.41421356237309503)
 _PI4 = F(math.pi / 4)
 _PI2 = F(math.pi / 2)
 _PI = F(math.pi)
-# atan series coefficients 1, -1/3, 1/5, ... (|z| <= tan(pi/8): error < 3e-9)
-_A17 = F(1 / 17)
-_A15 = F(1 / 15)
-_A13 = F(1 / 13)
-_A11 = F(1 / 11)
-_A9 = F(1 / 9)
-_A7 = F(1 / 7)
-_A5 = F(1 / 5)
-_A3 = F(1 / 3)
-# Taylor sin / cos on [0, pi/2]
-_S11 = F(1 / 39916800)
-_S9 = F(1 / 362880)
-_S7 = F(1 / 5040)
-_S5 = F(1 / 120)
-_S3 = F(1 / 6)
-_C12 = F(1 / 479001600)
-_C10 = F(1 / 3628800)
-_C8 = F(1 / 40320)
-_C6 = F(1 / 720)
-_C4 = F(1 / 24)
+# unsigned indices: numba adds no negative-index wraparound for them, which keeps the
+# addresses affine for LLVM (a signed ``b + i`` index leaves the loop scalar: "cannot
+# identify array bounds")
+U = np.uint64
+_U1 = U(1)
+_U2 = U(2)
+_U3 = U(3)
+_U4 = U(4)
+# minimax polynomials (fitted in float64, rounded to float32; errors measured in float32
+# by tests/test_one_bone.py::test_polynomials_match_the_exact_functions)
+# atan(z) = z + z^3 P(z^2) on |z| <= tan(pi/8)
+_AT0 = F(-0.3333333186439138)
+_AT1 = F(0.19999559530746697)
+_AT2 = F(-0.14264507754728056)
+_AT3 = F(0.10748863399054369)
+_AT4 = F(-0.06466848705108043)
+# sin(g) = g + g^3 P(g^2), cos(g) = 1 + g^2 Q(g^2) on [0, pi/2]
+_SN0 = F(-0.16666665969680725)
+_SN1 = F(0.008333242549544121)
+_SN2 = F(-0.0001982278399212101)
+_SN3 = F(2.6348762965247568e-06)
+_CS0 = F(-0.49999999965127306)
+_CS1 = F(0.041666659442043605)
+_CS2 = F(-0.0013888653024166984)
+_CS3 = F(2.4774661101253063e-05)
+_CS4 = F(-2.6299076711305347e-07)
 
 
 # --------------------------------------------------------------------- argument picking
@@ -80,78 +102,127 @@ def _pick_impl(x, i):
     return None
 
 
-def pick3(a, af, i):  # pragma: no cover
-    """Row ``i`` of an (n, 3) array ``a`` (read from its flat view ``af``), or the single
-    row of a (3,) array."""
+def pick3(a, af, j):  # pragma: no cover
+    """The row of an (n, 3) array ``a`` that starts at flat index ``j`` (uint64, = 3 * row)
+    of its flat view ``af``, or the single row of a (3,) array."""
     raise NotImplementedError
 
 
 @overload(pick3, jit_options=dict(cache=True))
-def _pick3_impl(a, af, i):
+def _pick3_impl(a, af, j):
     if isinstance(a, types.Array) and a.ndim == 1:
-        return lambda a, af, i: (af[0], af[1], af[2])
+        return lambda a, af, j: (af[0], af[1], af[2])
     if isinstance(a, types.Array) and a.ndim == 2:
-        return lambda a, af, i: (af[3 * i], af[3 * i + 1], af[3 * i + 2])
+        return lambda a, af, j: (af[j], af[j + _U1], af[j + _U2])
     return None
 
 
 # --------------------------------------------------------------------- float32 math
-@jit
-def _sincos(b):
-    """(sin b, cos b) for b in [0, pi/2], float32 Taylor polynomials."""
-    b2 = b * b
-    s = -_S11
-    s = s * b2 + _S9
-    s = s * b2 - _S7
-    s = s * b2 + _S5
-    s = s * b2 - _S3
-    s = s * b2 + _ONE
-    c = _C12
-    c = c * b2 - _C10
-    c = c * b2 + _C8
-    c = c * b2 - _C6
-    c = c * b2 + _C4
-    c = c * b2 - _HALF
-    c = c * b2 + _ONE
-    return s * b, c
+@intrinsic
+def fma(typingctx, a, b, c):
+    """``a * b + c`` rounded once (``llvm.fma``: a single ``vfmadd`` on an FMA CPU, a libm
+    call elsewhere).  Exact by definition, so the scalar and SIMD code give the same bits,
+    unlike ``fastmath`` contraction, which LLVM may apply to one and not the other."""
+    if isinstance(a, types.Float) and a == b and b == c:
+        def codegen(context, builder, sig, args):
+            return builder.fma(*args)
+        return a(a, b, c), codegen
+    return None
 
 
-@jit
-def _qmul(ax, ay, az, aw, bx, by, bz, bw):
-    return (aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-            aw * bw - ax * bx - ay * by - az * bz)
+@intrinsic
+def prefer_512_bit_vectors(typingctx):
+    """Mark the calling njit function ``"prefer-vector-width"="512"`` (a no-op call).
 
-
-@jit
-def _rotate(qx, qy, qz, qw, vx, vy, vz):
-    tx = _TWO * (qy * vz - qz * vy)
-    ty = _TWO * (qz * vx - qx * vz)
-    tz = _TWO * (qx * vy - qy * vx)
-    return (vx + qw * tx + (qy * tz - qz * ty),
-            vy + qw * ty + (qz * tx - qx * tz),
-            vz + qw * tz + (qx * ty - qy * tx))
-
-
-@jit
-def _delta(ax, ay, az, nx, ny, nz, w, lim):
-    """Shortest-arc delta turning a toward n, clamped to ``lim``, scaled by ``w`` in [0, 1].
-
-    a and n need not be unit.  theta = atan2(|a x n|, a . n) by a range-reduced float32
-    polynomial, with one sqrt and one division in all (they dominate the batch cost).
-    Returns (dx, dy, dz, dw, active); inactive (w == 0 or a zero vector) gives identity.
+    LLVM's tuning for this project's Xeon (and every AVX-512 CPU since Skylake-X) prefers
+    256-bit vectors; this per-function attribute (clang's ``-mprefer-vector-width=512``)
+    lets the batch loops below run 16 bones per instruction instead of 8: measured 3.1 ->
+    2.5 ns per bone.  Only the cost model changes: the same IEEE operations lane by lane,
+    so the same bits as the scalar and 256-bit code, and nothing on CPUs without AVX-512.
+    llvmlite whitelists attribute names, hence ``set.add``; if that ever fails the
+    attribute is skipped (256-bit code, same results).
     """
-    la = ax * ax + ay * ay + az * az
-    ln = nx * nx + ny * ny + nz * nz
-    cx = ay * nz - az * ny
-    cy = az * nx - ax * nz
-    cz = ax * ny - ay * nx
-    cc = cx * cx + cy * cy + cz * cz
-    d = ax * nx + ay * ny + az * nz
+    def codegen(context, builder, sig, args):
+        try:
+            set.add(builder.function.attributes, '"prefer-vector-width"="512"')
+        except Exception:  # pragma: no cover - a future llvmlite: keep the default width
+            pass
+        return context.get_dummy_value()
+    return types.none(), codegen
+
+
+@jit_inline
+def _dot3(ax, ay, az, bx, by, bz):
+    return fma(ax, bx, fma(ay, by, az * bz))
+
+
+@jit_inline
+def _cross(ax, ay, az, bx, by, bz):
+    return (fma(ay, bz, -(az * by)), fma(az, bx, -(ax * bz)), fma(ax, by, -(ay * bx)))
+
+
+@jit_inline
+def _qmul(ax, ay, az, aw, bx, by, bz, bw):
+    return (fma(aw, bx, fma(ax, bw, fma(ay, bz, -(az * by)))),
+            fma(aw, by, fma(-ax, bz, fma(ay, bw, az * bx))),
+            fma(aw, bz, fma(ax, by, fma(-ay, bx, az * bw))),
+            fma(aw, bw, fma(-ax, bx, fma(-ay, by, -(az * bz)))))
+
+
+@jit_inline
+def _rotate(qx, qy, qz, qw, vx, vy, vz):
+    """q v q* for a unit q: v + 2 (w t + q_v x t), t = q_v x v."""
+    tx, ty, tz = _cross(qx, qy, qz, vx, vy, vz)
+    ux, uy, uz = _cross(qx, qy, qz, tx, ty, tz)
+    return (fma(_TWO, fma(qw, tx, ux), vx), fma(_TWO, fma(qw, ty, uy), vy),
+            fma(_TWO, fma(qw, tz, uz), vz))
+
+
+@jit_inline
+def _clamp_w(w):
+    return min(w if w > _ZERO else _ZERO, _ONE)       # NaN -> 0
+
+
+@jit_inline
+def _half_limit(lim):
+    return _HALF * min(lim if lim > _ZERO else _ZERO, _PI)
+
+
+@jit_inline
+def _arc_axis(ax, ay, az, nx, ny, nz, w):
+    """Step 1 of the shortest arc turning a toward n (neither needs unit length).
+
+    Returns ``(cx, cy, cz, xs, ms, ym, wa)``: the rotation axis ``a x n`` made exactly
+    perpendicular to ``a`` and scaled by ``|a|^2``, ``xs = (a . n) |a|^2`` and
+    ``ms = |a| |n| |a|^2`` (the same scale), ``ym`` = 0 for (near) parallel or opposite
+    vectors (then the caller replaces the axis by ``_perpendicular(a)``), else 1, and the
+    weight ``wa`` (0 for an inactive bone: w == 0, a zero vector, or NaN / inf anywhere).
+    """
+    la = _dot3(ax, ay, az, ax, ay, az)
+    ln = _dot3(nx, ny, nz, nx, ny, nz)
+    cx, cy, cz = _cross(ax, ay, az, nx, ny, nz)
+    cc = _dot3(cx, cy, cz, cx, cy, cz)
+    d = _dot3(ax, ay, az, nx, ny, nz)
     active = ((w > _ZERO) & (la > F(1e-12)) & (ln > F(1e-12))
               & (la < _BIG) & (ln < _BIG))      # NaN / inf anywhere: inactive
-    # (near) parallel or opposite: axis e x a, e the world axis least aligned with a
+    # make the axis exactly perpendicular to a: near 180 degrees a x n is tiny and its
+    # rounding tilts it toward a, and a half turn about a tilted axis misses by twice the
+    # tilt (measured 0.1 rad at 180 - 1e-5 degrees without this)
+    ca = _dot3(cx, cy, cz, ax, ay, az)
+    cx = fma(cx, la, -(ca * ax))
+    cy = fma(cy, la, -(ca * ay))
+    cz = fma(cz, la, -(ca * az))
+    lal = la * ln
+    ym = _ZERO if cc <= F(1e-14) * lal else _ONE
+    wa = w if active else _ZERO
+    return cx, cy, cz, d * la, la * math.sqrt(lal), ym, wa
+
+
+@jit_inline
+def _perpendicular(ax, ay, az):
+    """``e x a``, ``e`` the world axis least aligned with ``a`` (the rule of
+    ``quat.v_any_perpendicular``): the axis of the half turn between opposite vectors.
+    Exactly perpendicular to ``a`` (its components are ``a``'s, swapped)."""
     bx = abs(ax)
     by = abs(ay)
     bz = abs(az)
@@ -160,47 +231,72 @@ def _delta(ax, ay, az, nx, ny, nz, w, lim):
     px = _ZERO if use_x else (az if use_y else -ay)
     py = -az if use_x else (_ZERO if use_y else ax)
     pz = ay if use_x else (-ax if use_y else _ZERO)
-    degenerate = cc <= F(1e-14) * la * ln
-    cx = px if degenerate else cx
-    cy = py if degenerate else cy
-    cz = pz if degenerate else cz
-    # make the axis exactly perpendicular to a: near 180 degrees a x n is tiny and its
-    # rounding tilts it toward a, and a half turn about a tilted axis misses by twice the
-    # tilt (measured 0.1 rad at 180 - 1e-5 degrees without this)
-    ca = cx * ax + cy * ay + cz * az
-    cx = cx * la - ca * ax
-    cy = cy * la - ca * ay
-    cz = cz * la - ca * az
-    cc = cx * cx + cy * cy + cz * cz
-    L = math.sqrt(cc)                         # |a x n| * |a|^2 (or the fallback's length)
-    y = _ZERO if degenerate else L
-    x = abs(d) * la                           # |a . n| * |a|^2: same scale as y
-    swap = y > x
-    ymin = x if swap else y
-    xmax = y if swap else x
-    big = ymin > _TAN_PI8 * xmax
-    num = (ymin - xmax) if big else ymin
-    den = (ymin + xmax) if big else xmax
-    inv = _ONE / max(den * L, _TINY)          # the one division
-    z = num * L * inv                         # atan argument, |z| <= tan(pi/8)
-    inv_l = den * inv                         # 1 / |axis|
+    return px, py, pz
+
+
+@jit_inline
+def _arc_angle(cx, cy, cz, xs, ms, ym):
+    """Step 2: ``(ux, uy, uz, z, b2, s2)``, the unit axis and the half angle of the arc as
+    ``theta / 2 = b2 + s2 * atan(z)`` with ``|z| <= tan(pi/8)``.
+
+    Half-angle formulas, free of cancellation at every angle: with ``y = |a x n|``,
+    ``x = a . n``, ``m = |a| |n|`` (all times ``|a|^2``), ``tan(theta/2) = y / (m + x)`` for
+    ``x >= 0`` and ``cot(theta/2) = y / (m - x)`` for ``x < 0``: so ``r = y / (m + |x|)`` in
+    [0, 1] and ``theta/2 = atan(r)`` or ``pi/2 - atan(r)``; then ``atan(r) = pi/4 +
+    atan((r - 1) / (r + 1))`` for ``r > tan(pi/8)``.  One sqrt and one division (shared by
+    ``z`` and ``1 / |axis|``).
+    """
+    L = math.sqrt(_dot3(cx, cy, cz, cx, cy, cz))  # |a x n| * |a|^2 (or the fallback's length)
+    y = L * ym                                    # 0 for parallel / opposite
+    den = ms + abs(xs)                            # (m + |x|) * |a|^2
+    big = y > _TAN_PI8 * den
+    num = (y - den) if big else y
+    dd = (y + den) if big else den
+    inv = _ONE / max(dd * L, _TINY)               # the one division
+    z = num * L * inv                             # atan argument, |z| <= tan(pi/8)
+    inv_l = dd * inv                              # 1 / |axis|
+    at0 = _PI4 if big else _ZERO
+    neg = xs < _ZERO
+    b2 = (_PI2 - at0) if neg else at0
+    s2 = -_ONE if neg else _ONE
+    return cx * inv_l, cy * inv_l, cz * inv_l, z, b2, s2
+
+
+@jit_inline
+def _atan_small(z):
+    """atan(z) for |z| <= tan(pi/8): z + z^3 P(z^2), P minimax of degree 4 (fit error 1e-9;
+    2e-8 evaluated in float32, below float32 rounding of the result)."""
     z2 = z * z
-    p = _A17
-    p = p * z2 - _A15
-    p = p * z2 + _A13
-    p = p * z2 - _A11
-    p = p * z2 + _A9
-    p = p * z2 - _A7
-    p = p * z2 + _A5
-    p = p * z2 - _A3
-    p = p * z2 + _ONE
-    at = (_PI4 if big else _ZERO) + z * p     # atan(ymin / xmax) in [0, pi/4]
-    phi = (_PI2 - at) if swap else at         # atan(y / x) in [0, pi/2]
-    theta = (_PI - phi) if d < _ZERO else phi
-    wa = w if active else _ZERO
-    s, c = _sincos(wa * min(_HALF * theta, _HALF * lim))
-    s = s * inv_l
-    return cx * s, cy * s, cz * s, c, active
+    p = fma(_AT4, z2, _AT3)
+    p = fma(p, z2, _AT2)
+    p = fma(p, z2, _AT1)
+    p = fma(p, z2, _AT0)
+    return fma(z * z2, p, z)
+
+
+@jit_inline
+def _sincos(g):
+    """(sin g, cos g) for g in [0, pi/2]: minimax polynomials (sin: g + g^3 P3(g^2), fit
+    error 3e-8; cos: 1 + g^2 P4(g^2), fit error 1e-9; 9e-8 each evaluated in float32, i.e.
+    float32 rounding; sin^2 + cos^2 - 1 within 2e-7, removed by the renormalisation)."""
+    g2 = g * g
+    s = fma(_SN3, g2, _SN2)
+    s = fma(s, g2, _SN1)
+    s = fma(s, g2, _SN0)
+    c = fma(_CS4, g2, _CS3)
+    c = fma(c, g2, _CS2)
+    c = fma(c, g2, _CS1)
+    c = fma(c, g2, _CS0)
+    return fma(g * g2, s, g), fma(g2, c, _ONE)
+
+
+@jit_inline
+def _arc_sincos(z, b2, s2, wa, hl):
+    """Step 3: ``(sin g, cos g)``, ``g = wa * min(theta / 2, hl)``: the half angle of the
+    clamped arc (``hl`` = limit / 2) slerped from identity by ``wa``; the delta rotation is
+    ``(u sin g, cos g)``."""
+    h = fma(s2, _atan_small(z), b2)               # theta / 2 in [0, pi/2]
+    return _sincos(wa * min(h, hl))
 
 
 def rows(x, a, b):  # pragma: no cover
@@ -236,196 +332,225 @@ def shortest_arc_delta(ax, ay, az, nx, ny, nz, weight, limit):
     """World-space delta rotation (x, y, z, w) turning ``a`` toward ``n`` (scalar form).
 
     The shortest arc clamped to ``limit`` radians, then scaled by ``weight`` (slerp from
-    identity); identity for weight 0.  For other kernels (2BIK) and tests.
+    identity); identity for weight 0.  For other kernels (2BIK) and tests.  The same inline
+    helpers as the batch loops, so the same bits.
     """
-    w = min(max(weight, _ZERO), _ONE)
-    lim = min(max(limit, _ZERO), _PI)
-    dx, dy, dz, dw, active = _delta(F(ax), F(ay), F(az), F(nx), F(ny), F(nz), F(w), F(lim))
-    return dx, dy, dz, dw
+    w = _clamp_w(F(weight))
+    cx, cy, cz, xs, ms, ym, wa = _arc_axis(F(ax), F(ay), F(az), F(nx), F(ny), F(nz), w)
+    if ym == _ZERO:
+        cx, cy, cz = _perpendicular(F(ax), F(ay), F(az))
+    ux, uy, uz, z, b2, s2 = _arc_angle(cx, cy, cz, xs, ms, ym)
+    sn, cs = _arc_sincos(z, b2, s2, wa, _half_limit(F(limit)))
+    return ux * sn, uy * sn, uz * sn, cs
 
 
-@jit
-def align_range(rot, axes, normals, weight, limit, out):
-    """1BSA for a block of bones, world rotations: ``out[i]`` = ``rot[i]`` turned so that its
-    axis meets ``normals[i]``.
+# ------------------------------------------------ parent frames (compile-time: None or array)
+def flat(x):  # pragma: no cover
+    """``x.reshape(x.size)`` for an array, None for None."""
+    raise NotImplementedError
 
-    ``axes`` (3,) (shared) or (m, 3) bone-local unit axes; ``weight`` (strength x influence)
-    and ``limit`` (radians): scalars or (m,) arrays; ``out`` (m, 4) must not overlap ``rot``.
-    The drivers below pass row slices (indexed from 0, so LLVM knows no index is negative).
-    Arrays are walked flat and the per-bone math (``_delta``) is spelled out in the loop,
-    because LLVM neither vectorises 2-D strided indexing nor inlines a helper this big, nor
-    vectorises a loop whose output may overlap its input: so written, the loop runs SIMD.
-    """
-    rf = rot.reshape(rot.size)
-    nf = normals.reshape(normals.size)
-    af = axes.reshape(axes.size)
-    of = out.reshape(out.size)
-    for i in range(rot.shape[0]):
-        qx = rf[4 * i]
-        qy = rf[4 * i + 1]
-        qz = rf[4 * i + 2]
-        qw = rf[4 * i + 3]
-        nx = nf[3 * i]
-        ny = nf[3 * i + 1]
-        nz = nf[3 * i + 2]
-        vx, vy, vz = pick3(axes, af, i)
-        ax, ay, az = _rotate(qx, qy, qz, qw, vx, vy, vz)      # the axis in world space
-        w = pick(weight, i)
-        w = min(w if w > _ZERO else _ZERO, _ONE)       # NaN -> 0
-        lim = pick(limit, i)
-        lim = min(lim if lim > _ZERO else _ZERO, _PI)
-        # ---- _delta(ax, ay, az, nx, ny, nz, w, lim), inlined
-        la = ax * ax + ay * ay + az * az
-        ln = nx * nx + ny * ny + nz * nz
-        cx = ay * nz - az * ny
-        cy = az * nx - ax * nz
-        cz = ax * ny - ay * nx
-        cc = cx * cx + cy * cy + cz * cz
-        d = ax * nx + ay * ny + az * nz
-        active = ((w > _ZERO) & (la > F(1e-12)) & (ln > F(1e-12))
-                  & (la < _BIG) & (ln < _BIG))      # NaN / inf anywhere: inactive
-        # (near) parallel or opposite: axis e x a, e the world axis least aligned with a
-        bx = abs(ax)
-        by = abs(ay)
-        bz = abs(az)
-        use_x = (bx <= by) & (bx <= bz)
-        use_y = by <= bz              # only consulted when not use_x
-        px = _ZERO if use_x else (az if use_y else -ay)
-        py = -az if use_x else (_ZERO if use_y else ax)
-        pz = ay if use_x else (-ax if use_y else _ZERO)
-        degenerate = cc <= F(1e-14) * la * ln
-        cx = px if degenerate else cx
-        cy = py if degenerate else cy
-        cz = pz if degenerate else cz
-        # make the axis exactly perpendicular to a: near 180 degrees a x n is tiny and its
-        # rounding tilts it toward a, and a half turn about a tilted axis misses by twice the
-        # tilt (measured 0.1 rad at 180 - 1e-5 degrees without this)
-        ca = cx * ax + cy * ay + cz * az
-        cx = cx * la - ca * ax
-        cy = cy * la - ca * ay
-        cz = cz * la - ca * az
-        cc = cx * cx + cy * cy + cz * cz
-        L = math.sqrt(cc)                         # |a x n| * |a|^2 (or the fallback's length)
-        y = _ZERO if degenerate else L
-        x = abs(d) * la                           # |a . n| * |a|^2: same scale as y
-        swap = y > x
-        ymin = x if swap else y
-        xmax = y if swap else x
-        big = ymin > _TAN_PI8 * xmax
-        num = (ymin - xmax) if big else ymin
-        den = (ymin + xmax) if big else xmax
-        inv = _ONE / max(den * L, _TINY)          # the one division
-        z = num * L * inv                         # atan argument, |z| <= tan(pi/8)
-        inv_l = den * inv                         # 1 / |axis|
-        z2 = z * z
-        p = _A17
-        p = p * z2 - _A15
-        p = p * z2 + _A13
-        p = p * z2 - _A11
-        p = p * z2 + _A9
-        p = p * z2 - _A7
-        p = p * z2 + _A5
-        p = p * z2 - _A3
-        p = p * z2 + _ONE
-        at = (_PI4 if big else _ZERO) + z * p     # atan(ymin / xmax) in [0, pi/4]
-        phi = (_PI2 - at) if swap else at         # atan(y / x) in [0, pi/2]
-        theta = (_PI - phi) if d < _ZERO else phi
-        wa = w if active else _ZERO
-        s, c = _sincos(wa * min(_HALF * theta, _HALF * lim))
-        s = s * inv_l
-        dx = cx * s
-        dy = cy * s
-        dz = cz * s
-        ox, oy, oz, ow = _qmul(dx, dy, dz, c, qx, qy, qz, qw)
-        # renormalise to first order, il = 1 / sqrt(l2) ~ (3 - l2) / 2: removes the float32
-        # drift of a unit input (|l2 - 1| ~ 1e-7 -> error ~ 1e-14) without a sqrt / division
-        il = _HALF * (F(3.0) - (ox * ox + oy * oy + oz * oz + ow * ow))
-        j = 4 * i
-        of[j] = ox * il if active else qx
-        of[j + 1] = oy * il if active else qy
-        of[j + 2] = oz * il if active else qz
-        of[j + 3] = ow * il if active else qw
+
+@overload(flat, jit_options=dict(cache=True), inline="always")
+def _flat_impl(x):
+    if isinstance(x, types.Array):
+        return lambda x: x.reshape(x.size)
+    if isinstance(x, (types.NoneType, types.Omitted)):
+        return lambda x: None
+    return None
+
+
+def world_rotation(parents, pf, rf, j, buf, i):  # pragma: no cover
+    """The world rotation at flat index ``j``: ``rf[j:j+4]``, or ``pf[j:j+4] * rf[j:j+4]``
+    with parents (then the parent and local rotations are kept in ``buf`` for the last
+    loop)."""
+    raise NotImplementedError
+
+
+@overload(world_rotation, jit_options=dict(cache=True), inline="always")
+def _world_rotation_impl(parents, pf, rf, j, buf, i):
+    if isinstance(parents, (types.NoneType, types.Omitted)):
+        return lambda parents, pf, rf, j, buf, i: (rf[j], rf[j + _U1], rf[j + _U2], rf[j + _U3])
+
+    def impl(parents, pf, rf, j, buf, i):
+        lx = rf[j]
+        ly = rf[j + _U1]
+        lz = rf[j + _U2]
+        lw = rf[j + _U3]
+        px = pf[j]
+        py = pf[j + _U1]
+        pz = pf[j + _U2]
+        pw = pf[j + _U3]
+        buf[_LX + i] = lx
+        buf[_LY + i] = ly
+        buf[_LZ + i] = lz
+        buf[_LW + i] = lw
+        buf[_PX + i] = px
+        buf[_PY + i] = py
+        buf[_PZ + i] = pz
+        buf[_PW + i] = pw
+        return _qmul(px, py, pz, pw, lx, ly, lz, lw)
+    return impl
+
+
+def in_frame(parents, buf, i, ox, oy, oz, ow):  # pragma: no cover
+    """The new world rotation ``o`` in the frame of the input: ``o`` itself, or
+    ``conj(parent) * o`` with parents."""
+    raise NotImplementedError
+
+
+@overload(in_frame, jit_options=dict(cache=True), inline="always")
+def _in_frame_impl(parents, buf, i, ox, oy, oz, ow):
+    if isinstance(parents, (types.NoneType, types.Omitted)):
+        return lambda parents, buf, i, ox, oy, oz, ow: (ox, oy, oz, ow)
+    return lambda parents, buf, i, ox, oy, oz, ow: _qmul(
+        -buf[_PX + i], -buf[_PY + i], -buf[_PZ + i], buf[_PW + i], ox, oy, oz, ow)
+
+
+def input_rotation(parents, buf, i):  # pragma: no cover
+    """The input rotation (world, or local under parents), kept in ``buf``."""
+    raise NotImplementedError
+
+
+@overload(input_rotation, jit_options=dict(cache=True), inline="always")
+def _input_rotation_impl(parents, buf, i):
+    if isinstance(parents, (types.NoneType, types.Omitted)):
+        return lambda parents, buf, i: (buf[_QX + i], buf[_QY + i], buf[_QZ + i], buf[_QW + i])
+    return lambda parents, buf, i: (buf[_LX + i], buf[_LY + i], buf[_LZ + i], buf[_LW + i])
 
 
 BLOCK = 256
+# rows of the stage buffer (structure of arrays, BLOCK floats each)
+NBUF = 22           # the last 8 rows only with parents (untouched otherwise: no cache cost)
+(_QX, _QY, _QZ, _QW, _AX, _AY, _AZ, _UX, _UY, _UZ, _Z, _B2, _S2, _WA,
+ _LX, _LY, _LZ, _LW, _PX, _PY, _PZ, _PW) = (U(r * BLOCK) for r in range(NBUF))
+_SN = _Z           # loop 3 overwrites the rows it has read
+_CS = _B2
 
 
 @jit
-def _to_world(rot, parents, tw):
-    """tw[i] = parents[i] * rot[i] (a block)."""
+def align_range(rot, parents, axes, normals, weight, limit, out, buf):
+    """1BSA for a range of bones: ``out[i]`` = ``rot[i]`` turned so that its axis meets
+    ``normals[i]``.
+
+    ``rot`` (m, 4): world rotations, or local ones under ``parents`` (m, 4) world rotations
+    (None: no parents; with them the alignment works on world = parent * local and writes
+    conj(parent) * new).  ``axes`` (3,) (shared) or (m, 3) bone-local unit axes; ``weight``
+    (strength x influence) and ``limit`` (radians): scalars or (m,) arrays; ``out`` (m, 4)
+    may be ``rot`` itself; ``buf``: float32 scratch of ``NBUF * BLOCK``.
+
+    Per block of ``BLOCK`` bones, four loops joined by ``buf`` (struct of arrays, in L1):
+    (1) the world rotation (parent * local), the axis in world space and the cross / dot
+    products (``_arc_axis``), then a fix-up of the rare parallel / opposite bones, (2) the
+    sqrt and division (``_arc_angle``), (3) the polynomials (``_arc_sincos``), (4) the
+    product with the rotation, the parent frame, renormalisation and the interleaved store.
+    As one loop the per-bone chain is longer than the reorder window can overlap
+    (latency-bound: 7 ns per bone); split, consecutive bones overlap (3.1 ns with 256-bit
+    vectors; a fifth split, rotation apart from the products, gains at 256 bits and loses
+    ~4% at 512).  Loop 4 reads the input rotations from ``buf``, so in place (``out`` is
+    ``rot``) needs no copy and no loop reads and writes the same caller array (which would
+    fail LLVM's runtime alias check and run the scalar loop).  Arrays are walked flat with
+    unsigned indices and every helper is inlined: so written, all loops run SIMD (see the
+    module docstring).
+    """
+    prefer_512_bit_vectors()
     rf = rot.reshape(rot.size)
-    pf = parents.reshape(parents.size)
-    wf = tw.reshape(tw.size)
-    for i in range(rot.shape[0]):
-        j = 4 * i
-        x, y, z, w = _qmul(pf[j], pf[j + 1], pf[j + 2], pf[j + 3], rf[j], rf[j + 1], rf[j + 2], rf[j + 3])
-        wf[j] = x
-        wf[j + 1] = y
-        wf[j + 2] = z
-        wf[j + 3] = w
-
-
-@jit
-def _to_local(rot, parents, tw, to, res):
-    """res[i] = conj(parents[i]) * to[i], renormalised; ``rot[i]`` itself, bit for bit, where
-    the alignment left the world rotation unchanged (to[i] == tw[i])."""
-    rf = rot.reshape(rot.size)
-    pf = parents.reshape(parents.size)
-    wf = tw.reshape(tw.size)
-    of = to.reshape(to.size)
-    sf = res.reshape(res.size)
-    for i in range(rot.shape[0]):
-        j = 4 * i
-        x, y, z, w = _qmul(-pf[j], -pf[j + 1], -pf[j + 2], pf[j + 3], of[j], of[j + 1], of[j + 2], of[j + 3])
-        l2 = x * x + y * y + z * z + w * w
-        il = _HALF * (F(3.0) - l2)
-        same = ((of[j] == wf[j]) & (of[j + 1] == wf[j + 1]) & (of[j + 2] == wf[j + 2])
-                & (of[j + 3] == wf[j + 3])) | ~(l2 < _BIG)     # unchanged, or NaN / inf
-        sf[j] = rf[j] if same else x * il
-        sf[j + 1] = rf[j + 1] if same else y * il
-        sf[j + 2] = rf[j + 2] if same else z * il
-        sf[j + 3] = rf[j + 3] if same else w * il
-
-
-@jit
-def _copy_rows(src, dst):
-    sf = src.reshape(src.size)
-    df = dst.reshape(dst.size)
-    for j in range(sf.shape[0]):
-        df[j] = sf[j]
+    pf = flat(parents)
+    nf = normals.reshape(normals.size)
+    af = axes.reshape(axes.size)
+    of = out.reshape(out.size)
+    n = rot.shape[0]
+    for b in range(0, n, BLOCK):
+        m = U(min(BLOCK, n - b))
+        ub = U(b)
+        u4 = _U4 * ub
+        u3 = _U3 * ub
+        anydeg = False
+        for i in range(m):
+            k = ub + i
+            j = u4 + _U4 * i
+            qx, qy, qz, qw = world_rotation(parents, pf, rf, j, buf, i)
+            j3 = u3 + _U3 * i
+            vx, vy, vz = pick3(axes, af, j3)
+            ax, ay, az = _rotate(qx, qy, qz, qw, vx, vy, vz)     # the axis in world space
+            buf[_QX + i] = qx
+            buf[_QY + i] = qy
+            buf[_QZ + i] = qz
+            buf[_QW + i] = qw
+            buf[_AX + i] = ax                 # kept for the fix-up below
+            buf[_AY + i] = ay
+            buf[_AZ + i] = az
+            w = _clamp_w(pick(weight, k))
+            cx, cy, cz, xs, ms, ym, wa = _arc_axis(ax, ay, az,
+                                                   nf[j3], nf[j3 + _U1], nf[j3 + _U2], w)
+            buf[_UX + i] = cx
+            buf[_UY + i] = cy
+            buf[_UZ + i] = cz
+            buf[_Z + i] = xs
+            buf[_S2 + i] = ms
+            buf[_B2 + i] = ym
+            buf[_WA + i] = wa
+            anydeg |= ym == _ZERO     # (a bool reduction: an int64 one halves the SIMD width)
+        if anydeg:               # rare: (near) parallel / opposite bones get e x a
+            for i in range(m):
+                if buf[_B2 + i] == _ZERO:
+                    px, py, pz = _perpendicular(buf[_AX + i], buf[_AY + i], buf[_AZ + i])
+                    buf[_UX + i] = px
+                    buf[_UY + i] = py
+                    buf[_UZ + i] = pz
+        for i in range(m):
+            ux, uy, uz, z, b2, s2 = _arc_angle(buf[_UX + i], buf[_UY + i], buf[_UZ + i],
+                                               buf[_Z + i], buf[_S2 + i], buf[_B2 + i])
+            buf[_UX + i] = ux
+            buf[_UY + i] = uy
+            buf[_UZ + i] = uz
+            buf[_Z + i] = z
+            buf[_B2 + i] = b2
+            buf[_S2 + i] = s2
+        for i in range(m):
+            sn, cs = _arc_sincos(buf[_Z + i], buf[_B2 + i], buf[_S2 + i], buf[_WA + i],
+                                 _half_limit(pick(limit, ub + i)))
+            buf[_SN + i] = sn
+            buf[_CS + i] = cs
+        for i in range(m):
+            qx = buf[_QX + i]
+            qy = buf[_QY + i]
+            qz = buf[_QZ + i]
+            qw = buf[_QW + i]
+            sn = buf[_SN + i]
+            cs = buf[_CS + i]
+            ox, oy, oz, ow = _qmul(buf[_UX + i] * sn, buf[_UY + i] * sn, buf[_UZ + i] * sn, cs,
+                                   qx, qy, qz, qw)
+            ox, oy, oz, ow = in_frame(parents, buf, i, ox, oy, oz, ow)
+            # renormalise to first order, il = 1 / sqrt(l2) ~ (3 - l2) / 2: removes the
+            # float32 drift of a unit input and of the polynomials (|l2 - 1| ~ 1e-7 ->
+            # error ~ 1e-14) without a sqrt / division
+            il = _HALF * (F(3.0) - fma(ox, ox, fma(oy, oy, fma(oz, oz, ow * ow))))
+            active = buf[_WA + i] > _ZERO
+            rx, ry, rz, rw = input_rotation(parents, buf, i)
+            ox = ox * il if active else rx
+            oy = oy * il if active else ry
+            oz = oz * il if active else rz
+            ow = ow * il if active else rw
+            j = u4 + _U4 * i
+            of[j] = ox
+            of[j + _U1] = oy
+            of[j + _U2] = oz
+            of[j + _U3] = ow
 
 
 @jit
 def align_blocks(rot, parents, axes, normals, weight, limit, out, start, stop, inplace):
-    """1BSA for bones [start, stop) in blocks of ``BLOCK``.
+    """1BSA for bones [start, stop): one ``align_range`` call over the range.
 
     ``rot`` (n, 4): world rotations, or local ones under ``parents`` (n, 4) world rotations
-    (None: no parents).  With parents a block goes world = P * L -> align -> conj(P) * new.
-    In place (``inplace``: out is rot) or with parents, results go through block buffers
-    first, so that no SIMD loop reads and writes the same memory (measured 6 -> 40 ns per
-    bone otherwise).
+    (None: no parents; then the alignment works on world = parent * local and writes
+    conj(parent) * new).  In place (``out`` is ``rot``) needs nothing special (see
+    ``align_range``); ``inplace`` is kept for the callers' signature.
     """
-    tw = np.empty((BLOCK, 4), np.float32)
-    to = np.empty((BLOCK, 4), np.float32)
-    tr = np.empty((BLOCK, 4), np.float32)
-    for b in range(start, stop, BLOCK):
-        e = min(stop, b + BLOCK)
-        m = e - b
-        ax = rows3(axes, b, e)
-        nb = normals[b:e]
-        wb = rows(weight, b, e)
-        lb = rows(limit, b, e)
-        if parents is None:
-            if inplace:
-                align_range(rot[b:e], ax, nb, wb, lb, to[:m])
-                _copy_rows(to[:m], out[b:e])
-            else:
-                align_range(rot[b:e], ax, nb, wb, lb, out[b:e])
-        else:
-            _to_world(rot[b:e], parents[b:e], tw[:m])
-            align_range(tw[:m], ax, nb, wb, lb, to[:m])
-            _to_local(rot[b:e], parents[b:e], tw[:m], to[:m], tr[:m])
-            _copy_rows(tr[:m], out[b:e])
+    buf = np.empty(NBUF * BLOCK, np.float32)
+    align_range(rot[start:stop], rows(parents, start, stop), rows3(axes, start, stop),
+                normals[start:stop], rows(weight, start, stop), rows(limit, start, stop),
+                out[start:stop], buf)
 
 
 @jit
@@ -442,7 +567,7 @@ def align_parallel(rot, parents, axes, normals, weight, limit, out, inplace):
     """1BSA over the batch in chunks of ``CHUNK`` bones across threads.
 
     Every bone goes through the same ``align_range`` code as in ``align_serial``, with no
-    shared scratch (each chunk has its own block buffers) and no reduction: identical bits.
+    shared scratch (each chunk has its own buffers) and no reduction: identical bits.
     """
     n = rot.shape[0]
     nchunks = (n + CHUNK - 1) // CHUNK
@@ -450,6 +575,18 @@ def align_parallel(rot, parents, axes, normals, weight, limit, out, inplace):
         s0 = c * CHUNK
         align_blocks(rot, parents, axes, normals, weight, limit, out, s0, min(n, s0 + CHUNK),
                      inplace)
+
+
+@jit
+def all_in_range(x, lo, hi):
+    """True when every value of the float32 (n,) ``x`` is finite and in [lo, hi] (one SIMD
+    pass: a bool AND reduction vectorises, a float min / max one does not without
+    fastmath)."""
+    ok = True
+    for i in range(x.shape[0]):
+        v = x[i]
+        ok &= (v >= lo) & (v <= hi) & (abs(v) < _INF)    # NaN fails every comparison
+    return ok
 
 
 # --------------------------------------------------------------------- contact step

@@ -13,7 +13,15 @@ otherwise backward + forward passes repeat until the squared tip-to-target dista
 ``<= distance_tolerance`` or ``max_iterations`` passes ran.  Coincident joints, zero-length
 bones and ``target == origin`` are handled: finite input never gives NaN (a joint with no
 direction to its neighbour steps along the origin-to-target direction, or +Y when target ==
-origin).  Optional joint limits (cones and hinges) are off by default and cost nothing then.
+origin).  A chain already solved on entry (root exactly on ``origin``, tip within tolerance,
+every bone at its length to rtol 1e-5) is left untouched with 0 passes.  Optional joint limits
+(cones and hinges) are off by default and cost nothing then.
+
+Bad input (dtype, shape, layout, read-only or aliased buffers, NaN/inf anywhere, negative
+lengths) raises TypeError/ValueError before any buffer is written.  Coordinates are float32:
+far from the world origin the stored joints carry float32 rounding (about 1e-3 m at 1e4 m), so
+bone lengths hold to that absolute error there; and coordinate differences or length sums that
+overflow float32 (beyond about 1e18, squared) are outside what the solver supports.
 """
 import threading
 from typing import NamedTuple
@@ -135,7 +143,9 @@ def _check_limits(cone_limits, hinge_axes, n):
     else:
         cone = V.array("cone_limits", cone_limits, (n - 1,))
         V.finite("cone_limits", cone)
-        V.non_negative("cone_limits", cone)
+        if (cone < 0).any():
+            raise ValueError("cone_limits: contains negative values; cone limits are angles in radians >= 0 "
+                             "(pi or more for no limit)")
     if hinge_axes is None:
         hinge = np.zeros((n - 1, 3), np.float32)
     else:
@@ -163,14 +173,24 @@ def fabrik3d_solve_primitive(positions, lengths, origin, target, max_iterations=
     max_iterations: passes (backward + forward) at most, >= 1.
     distance_tolerance: early exit when the *squared* tip-to-target distance is <= this.
     cone_limits: optional float32 (n-1,), radians: bone i may turn at most this far from bone
-        i-1 (bone 0: from its direction before the solve).
-    hinge_axes: optional float32 (n-1, 3) unit world axes (zero row = none): bone i stays in the
-        plane perpendicular to its axis.  With limits the unreachable shortcut is not taken.
+        i-1 (bone 0: from its direction before the solve, or the origin-to-target direction
+        when bone 0 starts with no length).
+    hinge_axes: optional float32 (n-1, 3) unit world axes (zero row = none; rows within 1e-3 of
+        unit length are accepted and renormalised): bone i stays in the plane perpendicular to
+        its axis.  Where a cone and a hinge conflict the hinge wins (the cone is measured to the
+        previous bone projected into the hinge plane).  With limits the unreachable shortcut is
+        not taken, and a chain already solved on entry is returned as it was, limits unchecked.
 
     Unconstrained, the chain is solved straight on ``positions`` with no allocation; with joint
-    limits a preallocated per-thread 64-joint workspace is used (longer chains allocate).
+    limits a preallocated per-thread 64-joint workspace is used (longer chains allocate one),
+    plus a few small n-sized temporaries per call.
     Returns :class:`FabrikResult`.
     """
+    if isinstance(positions, np.ndarray) and positions.ndim != 1 and positions.dtype == np.float32:
+        raise ValueError(
+            f"positions: expected a flat packed XYZ buffer (3n,), got shape {positions.shape}; "
+            "pass the view positions.reshape(-1) of a C-contiguous (n, 3) array"
+        )
     V.array("positions", positions, (None,), writable=True)
     if positions.shape[0] % 3 or positions.shape[0] == 0:
         raise ValueError(
@@ -185,7 +205,8 @@ def fabrik3d_solve_primitive(positions, lengths, origin, target, max_iterations=
     limited, cone, hinge = _check_limits(cone_limits, hinge_axes, n)
     pos = positions.reshape(n, 3)
     if limited:
-        V.no_alias([("positions", positions)], [("lengths", lengths), ("origin", origin), ("target", target)])
+        V.no_alias([("positions", positions)], [("lengths", lengths), ("origin", origin), ("target", target),
+                                                ("cone_limits", cone), ("hinge_axes", hinge)])
         _check_values(pos, lengths, origin, target)
         i, d2 = K.solve_single(pos, lengths, origin, target, _NO_ROT, False, it, tol, _scratch(), _row_table(n),
                                limited, cone, hinge)
@@ -221,7 +242,8 @@ def fabrik_solve(positions, rotations, lengths, origin, target, max_iterations=4
     limited, cone, hinge = _check_limits(cone_limits, hinge_axes, n)
     if limited:
         V.no_alias([("positions", positions), ("rotations", rotations)],
-                   [("lengths", lengths), ("origin", origin), ("target", target)])
+                   [("lengths", lengths), ("origin", origin), ("target", target), ("cone_limits", cone),
+                    ("hinge_axes", hinge)])
         _check_values(positions, lengths, origin, target)
         V.finite("rotations", rotations)
         i, d2 = K.solve_single(positions, lengths, origin, target, rotations, True, it, tol, _scratch(),
@@ -284,7 +306,8 @@ def fabrik_solve_batch(positions, lengths, origins, targets, max_iterations=4, d
     iterations, distance_sq = _batch_outputs(m, iterations, distance_sq)
     V.no_alias([("positions", positions), ("rotations", rotations), ("iterations", iterations),
                 ("distance_sq", distance_sq)],
-               [("lengths", lengths), ("origins", origins), ("targets", targets)])
+               [("lengths", lengths), ("origins", origins), ("targets", targets),
+                ("cone_limits", cone if limited else None), ("hinge_axes", hinge if limited else None)])
     do_rot = rotations is not None
     rot = rotations if do_rot else np.zeros((m, 0, 4), np.float32)
     if m:
@@ -302,7 +325,8 @@ def fabrik_solve_ragged(positions, lengths, offsets, origins, targets, max_itera
     positions: float32 (total, 3); chain k owns rows ``offsets[k]:offsets[k+1]``.
     offsets: int64 (m+1,), non-decreasing, ``offsets[0] == 0``, ``offsets[-1] == total``.
     lengths: float32 (total - m,): chain k's n_k - 1 bone lengths, packed in chain order
-        (chain k's start at ``offsets[k] - k``).  Empty chains are allowed and skipped.
+        (chain k's start at ``offsets[k] - k``).  Every chain needs >= 1 joint: an empty chain
+        (``offsets[k] == offsets[k+1]``) raises ValueError.
     origins, targets: float32 (m, 3); rotations: optional float32 (total, 4).
     Same per-chain results as :func:`fabrik_solve` (bit-identical); no joint limits here.
     Returns :class:`FabrikBatchResult`.

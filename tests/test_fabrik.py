@@ -442,3 +442,293 @@ def test_parallel_equals_serial_any_size(m, n, seed):
     rb = F.fabrik_solve_batch(b, L, O, T, 6, parallel=True)
     assert np.array_equal(a, b) and np.array_equal(ra.iterations, rb.iterations)
     assert np.isfinite(a).all()
+
+
+# ------------------------------------------------------------------ review additions
+
+def test_tolerance_exit_is_the_first_pass_with_squared_error_within_tolerance():
+    # The error after k passes, d2[k], from capped solves; with a tolerance the solver must stop
+    # at the first k with d2[k] <= tol (a squared distance): not earlier, not later.
+    pos = np.array([[0, 0, 0], [0, 1, 0], [0, 2, 0], [0, 3, 0]], f32)
+    lengths = np.ones(3, f32)
+    target = np.array([1.0, 2.0, 0.5], f32)
+    d2 = [None]
+    for k in range(1, 40):
+        p = pos.copy()
+        d2.append(F.fabrik3d_solve_primitive(p.reshape(-1), lengths, pos[0].copy(), target, k, 0.0).distance_sq)
+    checked = 0
+    for tol in (1e-2, 1e-3, 1e-4, 1e-5, 1e-6):
+        want = next(k for k in range(1, 40) if d2[k] <= np.float32(tol))
+        if d2[want] <= tol ** 2:
+            continue  # would not tell a squared threshold from a plain one
+        p = pos.copy()
+        res = F.fabrik3d_solve_primitive(p.reshape(-1), lengths, pos[0].copy(), target, 50, tol)
+        assert res.iterations == want, (tol, res.iterations, want)
+        checked += 1
+    assert checked >= 3
+
+
+@pytest.mark.parametrize("limited", [False, True])
+@pytest.mark.parametrize("case", ["zeros_target_on_origin", "tip_on_target_wrong_lengths"])
+def test_tip_already_on_target_still_gets_its_bone_lengths(case, limited):
+    # The "already solved" shortcut may only skip chains whose bones have their lengths: a
+    # zero-initialised buffer with the target on the origin must come back with real bones.
+    n = 5
+    lengths = np.ones(n - 1, f32)
+    origin = np.zeros(3, f32)
+    pos = np.zeros((n, 3), f32)
+    target = origin.copy()
+    if case == "tip_on_target_wrong_lengths":
+        pos[:, 1] = np.arange(n) * 0.5          # bones of 0.5, lengths say 1
+        target = pos[-1].copy()
+    kw = dict(cone_limits=np.full(n - 1, 3.0, f32)) if limited else {}
+    want, _, _ = fabrik_reference(pos.tolist(), lengths.tolist(), origin.tolist(), target.tolist(), 30, 1e-7,
+                                  **{k: v.tolist() for k, v in kw.items()})
+    np.testing.assert_allclose(bone_lengths(np.array(want)), lengths, rtol=1e-5)
+    rot = np.tile(np.array([0, 0, 0, 1], f32), (n, 1))
+    outs = []
+    for how in ("primitive", "solve", "batch"):
+        p = pos.copy()
+        if how == "primitive":
+            res = F.fabrik3d_solve_primitive(p.reshape(-1), lengths, origin, target, 30, 1e-7, **kw)
+            it = res.iterations
+        elif how == "solve":
+            res = F.fabrik_solve(p, rot.copy(), lengths, origin, target, 30, 1e-7, **kw)
+            it = res.iterations
+        else:
+            P = p[None].copy()
+            it = F.fabrik_solve_batch(P, lengths, origin[None], target[None], 30, 1e-7, **kw).iterations[0]
+            p = P[0]
+        assert it >= 1, how
+        assert np.isfinite(p).all() and np.array_equal(p[0], origin)
+        np.testing.assert_allclose(bone_lengths(p), lengths, rtol=1e-5, err_msg=how)
+        outs.append(p)
+    assert np.array_equal(outs[0], outs[1]) and np.array_equal(outs[0], outs[2])
+
+
+def test_ragged_rejects_empty_chain_naming_offsets():
+    pos = np.zeros((16, 3), f32)
+    off = np.array([0, 8, 8, 16], np.int64)
+    with pytest.raises(ValueError, match="offsets"):
+        F.fabrik_solve_ragged(pos, np.ones(14, f32), off, np.zeros((3, 3), f32), np.ones((3, 3), f32))
+
+
+def test_negative_cone_limit_message_names_cones_not_lengths():
+    args = good_args()
+    with pytest.raises(ValueError) as e:
+        F.fabrik3d_solve_primitive(**args, cone_limits=np.array([1, -1, 1], f32))
+    assert "cone_limits" in str(e.value) and "radians" in str(e.value) and "bone lengths" not in str(e.value)
+
+
+def test_joint_limits_may_not_share_memory_with_outputs():
+    # A batch writes distance_sq/positions block by block while later blocks still read the
+    # limits: an aliased limit array would change under the solve (batch != singles).
+    rng = np.random.default_rng(0)
+    m, n = 300, 8
+    P, L, O, T = make_batch(rng, m, n)
+    d2 = np.zeros(m, f32)
+    d2[:n - 1] = 1.0
+    P0, d20 = P.copy(), d2.copy()
+    with pytest.raises(ValueError, match="cone_limits"):
+        F.fabrik_solve_batch(P, L, O, T, 5, cone_limits=d2[:n - 1], distance_sq=d2)
+    assert np.array_equal(P, P0) and np.array_equal(d2, d20)
+    # hinge rows read out of the positions being solved
+    pos = np.zeros((n, 3), f32)
+    pos[:, 2] = 1.0
+    pos[0] = 0
+    p0 = pos.copy()
+    for call in (lambda: F.fabrik3d_solve_primitive(pos.reshape(-1), L, O[0], T[0], hinge_axes=pos[1:]),
+                 lambda: F.fabrik_solve(pos, np.tile(np.array([0, 0, 0, 1], f32), (n, 1)), L, O[0], T[0],
+                                        hinge_axes=pos[1:]),
+                 lambda: F.fabrik_solve_batch(pos[None], L, O[:1], T[:1], hinge_axes=pos[1:])):
+        with pytest.raises(ValueError, match="hinge_axes"):
+            call()
+        assert np.array_equal(pos, p0)
+
+
+def _bad_base(n=4):
+    p = np.zeros((n, 3), f32)
+    p[:, 1] = np.arange(n)
+    return dict(p=p, r=np.tile(np.array([0, 0, 0, 1], f32), (n, 1)), L=np.ones(n - 1, f32),
+                o=np.zeros(3, f32), t=np.array([1, 1, 0], f32))
+
+
+def _call_public(fn, a, limited):
+    kw = dict(cone_limits=np.full(3, 1.0, f32)) if limited else {}
+    if fn == "primitive":
+        return F.fabrik3d_solve_primitive(a["p"].reshape(-1), a["L"], a["o"], a["t"], **kw)
+    if fn == "solve":
+        return F.fabrik_solve(a["p"], a["r"], a["L"], a["o"], a["t"], **kw)
+    if fn == "batch":
+        return F.fabrik_solve_batch(a["p"][None], a["L"], a["o"][None], a["t"][None], rotations=a["r"][None], **kw)
+    return F.fabrik_solve_ragged(a["p"], a["L"], np.array([0, 4], np.int64), a["o"][None], a["t"][None],
+                                 rotations=a["r"])
+
+
+def _with_nan(x, i):
+    x = x.copy()
+    x.reshape(-1)[i] = np.nan
+    return x
+
+
+_BAD_CASES = [
+    ("positions NaN", lambda a: a.update(p=_with_nan(a["p"], 4)), ValueError, ["positions", "finite"]),
+    ("positions inf", lambda a: a.update(p=_with_nan(a["p"], 4) * 0 + np.inf), ValueError, ["positions", "finite"]),
+    ("positions read-only", lambda a: a["p"].setflags(write=False), ValueError, ["positions", "read-only"]),
+    ("positions float64", lambda a: a.update(p=a["p"].astype(np.float64)), TypeError, ["positions", "float32"]),
+    ("lengths negative", lambda a: a.update(L=np.array([1, -1, 1], f32)), ValueError, ["lengths", "negative"]),
+    ("lengths NaN", lambda a: a.update(L=np.array([1, np.nan, 1], f32)), ValueError, ["lengths", "finite"]),
+    ("lengths count", lambda a: a.update(L=np.ones(4, f32)), ValueError, ["lengths"]),
+    ("lengths strided", lambda a: a.update(L=np.ones(6, f32)[::2]), ValueError, ["lengths", "C-contiguous"]),
+    ("origin NaN", lambda a: a.update(o=np.array([0, np.nan, 0], f32)), ValueError, ["origin", "finite"]),
+    ("target inf", lambda a: a.update(t=np.array([0, np.inf, 0], f32)), ValueError, ["target", "finite"]),
+    ("target float64", lambda a: a.update(t=np.array([0, 1, 0.0])), TypeError, ["target", "float32"]),
+    ("rotations NaN", lambda a: a.update(r=_with_nan(a["r"], 5)), ValueError, ["rotations", "finite"]),
+    ("rotations read-only", lambda a: a["r"].setflags(write=False), ValueError, ["rotations", "read-only"]),
+    ("rotations float64", lambda a: a.update(r=a["r"].astype(np.float64)), TypeError, ["rotations", "float32"]),
+]
+
+
+@pytest.mark.parametrize("fn, limited", [("primitive", False), ("primitive", True), ("solve", False),
+                                         ("solve", True), ("batch", False), ("batch", True), ("ragged", False)])
+@pytest.mark.parametrize("label, mutate, exc, words", _BAD_CASES, ids=[c[0] for c in _BAD_CASES])
+def test_every_public_function_rejects_bad_input_before_writing(fn, limited, label, mutate, exc, words):
+    if fn == "primitive" and label.startswith("rotations"):
+        pytest.skip("the primitive has no rotations")
+    a = _bad_base()
+    mutate(a)
+    snap = {k: v.copy() for k, v in a.items()}
+    with pytest.raises(exc) as e:
+        _call_public(fn, a, limited)
+    msg = str(e.value)
+    for w in words:
+        assert w in msg, (w, msg)
+    for k, v in snap.items():
+        assert np.array_equal(a[k], v, equal_nan=True), k
+
+
+@pytest.mark.parametrize("n", [64, 65, 80])
+def test_limited_single_and_batch_agree_around_the_64_joint_scratch(n):
+    # n <= 64 runs in the per-thread scratch, n > 64 allocates: both must give the batch's bits
+    rng = np.random.default_rng(n)
+    P, L, O, T = make_batch(rng, 5, n)
+    cones = np.full(n - 1, 0.4, f32)
+    R0 = np.tile(random_rotations(rng, n), (5, 1, 1))
+    Pb, Rb = P.copy(), R0.copy()
+    res = F.fabrik_solve_batch(Pb, L, O, T, 6, 1e-7, rotations=Rb, cone_limits=cones)
+    for k in range(5):
+        p, r = P[k].copy(), R0[k].copy()
+        one = F.fabrik_solve(p, r, L, O[k], T[k], 6, 1e-7, cone_limits=cones)
+        q = P[k].copy()
+        F.fabrik3d_solve_primitive(q.reshape(-1), L, O[k], T[k], 6, 1e-7, cone_limits=cones)
+        assert np.array_equal(p, Pb[k]) and np.array_equal(r, Rb[k]) and np.array_equal(q, Pb[k])
+        assert one.iterations == res.iterations[k]
+    want, _, _ = fabrik_reference(P[1].tolist(), L.tolist(), O[1].tolist(), T[1].tolist(), 6, 1e-7,
+                                  cone_limits=cones.tolist())
+    np.testing.assert_allclose(Pb[1], np.array(want), atol=1e-3 * L.sum())
+
+
+def test_threads_do_not_share_the_limit_and_rotation_scratch():
+    # fabrik_solve keeps the old pose, and the joint-limit path its workspace, in per-thread
+    # scratch buffers; threads solving different chains at once must not see each other's.
+    rng = np.random.default_rng(6)
+    cases = []
+    for i in range(8):
+        pos, lengths = random_chain(rng, 40)
+        rot = random_rotations(rng, 40)
+        target = (pos[0] + rng.normal(size=3) * 5).astype(f32)
+        kw = dict(cone_limits=np.full(39, 0.6, f32)) if i % 2 else {}
+        p, r = pos.copy(), rot.copy()
+        F.fabrik_solve(p, r, lengths, pos[0].copy(), target, 30, 0.0, **kw)
+        cases.append((pos, rot, lengths, target, kw, p, r))
+    bad = []
+    barrier = threading.Barrier(8)
+
+    def work(i):
+        pos, rot, lengths, target, kw, pw, rw = cases[i]
+        barrier.wait()
+        for _ in range(100):
+            p, r = pos.copy(), rot.copy()
+            F.fabrik_solve(p, r, lengths, pos[0].copy(), target, 30, 0.0, **kw)
+            if not (np.array_equal(p, pw) and np.array_equal(r, rw)):
+                bad.append(i)
+                return
+
+    ts = [threading.Thread(target=work, args=(i,)) for i in range(8)]
+    [t.start() for t in ts]
+    [t.join() for t in ts]
+    assert not bad
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31), st.integers(2, 10), st.floats(0.1, 0.9))
+def test_non_binding_limits_solve_like_the_unlimited_solver(seed, n, tfrac):
+    # cones of pi and no hinge bind nothing: the limit path must then be plain FABRIK
+    rng = np.random.default_rng(seed)
+    pos, lengths = random_chain(rng, n)
+    d = rng.normal(size=3)
+    target = (pos[0] + d / np.linalg.norm(d) * tfrac * lengths.sum()).astype(f32)
+    a, b = pos.copy(), pos.copy()
+    ra = F.fabrik3d_solve_primitive(a.reshape(-1), lengths, pos[0].copy(), target, 8, 0.0)
+    rb = F.fabrik3d_solve_primitive(b.reshape(-1), lengths, pos[0].copy(), target, 8, 0.0,
+                                    cone_limits=np.full(n - 1, np.pi, f32), hinge_axes=np.zeros((n - 1, 3), f32))
+    if min(ra.distance_sq, rb.distance_sq) > 1e-10:  # float32 may land exactly on the target a pass earlier
+        assert ra.iterations == rb.iterations
+    np.testing.assert_allclose(a, b, atol=1e-4 * lengths.sum())
+
+
+@pytest.mark.parametrize("scale", [0.9991, 1.0, 1.0009])
+def test_hinge_axis_accepted_off_unit_still_keeps_bones_in_its_plane(scale):
+    # the wrappers accept hinge rows within 1e-3 of unit length; the bone must still end up
+    # perpendicular to the axis itself, not off the plane by the axis' length error
+    n = 5
+    lengths = np.ones(n - 1, f32)
+    pos = np.zeros((n, 3), f32)
+    pos[:, 1] = np.arange(n)
+    h = np.array([0.3, 0.2, 1.0])
+    h /= np.linalg.norm(h)
+    hinge = np.tile((h * scale).astype(f32), (n - 1, 1))
+    target = np.array([1.5, 1.5, -0.2], f32)
+    p = pos.copy()
+    F.fabrik3d_solve_primitive(p.reshape(-1), lengths, np.zeros(3, f32), target, 50, 1e-9, hinge_axes=hinge)
+    bones = np.diff(p.astype(float), axis=0)
+    assert np.abs(bones @ h / np.linalg.norm(bones, axis=1)).max() < 1e-5
+    want, _, _ = fabrik_reference(pos.tolist(), lengths.tolist(), [0, 0, 0], target.tolist(), 50, 1e-9,
+                                  hinge_axes=hinge.tolist())
+    np.testing.assert_allclose(p, np.array(want), atol=1e-4)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31), st.integers(2, 9), st.floats(0.1, 0.95))
+def test_njit_agrees_with_reference_with_hinges_and_cones(seed, n, tfrac):
+    rng = np.random.default_rng(seed)
+    pos, lengths = random_chain(rng, n)
+    origin = pos[0].copy()
+    d = rng.normal(size=3)
+    target = (origin + d / np.linalg.norm(d) * tfrac * lengths.sum()).astype(f32)
+    h = rng.normal(size=(n - 1, 3))
+    h /= np.linalg.norm(h, axis=1, keepdims=True)
+    h[rng.random(n - 1) < 0.3] = 0
+    hinge = h.astype(f32)
+    cones = rng.uniform(0.5, 3.2, n - 1).astype(f32)
+    want, it_ref, _ = fabrik_reference(pos.tolist(), lengths.tolist(), origin.tolist(), target.tolist(), 3, 0.0,
+                                       cone_limits=cones.tolist(), hinge_axes=hinge.tolist())
+    got = pos.copy()
+    res = F.fabrik3d_solve_primitive(got.reshape(-1), lengths, origin, target, 3, 0.0,
+                                     cone_limits=cones, hinge_axes=hinge)
+    if res.distance_sq > 1e-10:  # float32 can land exactly on the target a pass earlier
+        assert res.iterations == it_ref
+    np.testing.assert_allclose(got, np.array(want), atol=2e-4 * lengths.sum())
+    bones = np.diff(got.astype(float), axis=0)
+    hn = np.linalg.norm(hinge, axis=1) > 0
+    assert np.abs(np.sum(bones * hinge, axis=1)[hn] / lengths[hn].clip(1e-6)).max(initial=0) < 1e-5
+
+
+def test_primitive_says_how_to_pass_an_n_by_3_array():
+    args = good_args()
+    p0 = args["positions"].reshape(4, 3).copy()
+    args["positions"] = p0.copy()
+    with pytest.raises(ValueError) as e:
+        F.fabrik3d_solve_primitive(**args)
+    assert "positions" in str(e.value) and "reshape(-1)" in str(e.value)
+    assert np.array_equal(args["positions"], p0)

@@ -11,11 +11,14 @@ one column per chain:
 
 The inner loops run over chains (columns), so chains of one length advance in lock-step and
 LLVM vectorises the passes (measured ~20x faster than a loop over chains).  Chains that are
-done (converged, straightened, already solved) are masked by the flag row.  A single chain is the same code with one
-column: batch results are bit-identical to a loop of single solves, and a parallel batch
-(blocks of chains on threads, each block with its own workspace) is bit-identical to a serial
-one.  Arithmetic in the passes is float32 on purpose: it vectorises twice as wide, and every
-pass re-imposes each bone length, so rounding does not pile up.
+done (converged, straightened, already solved) are masked by the flag row.  An unconstrained
+single chain runs in ``solve_chain``, a scalar kernel straight on its (n, 3) rows whose float32
+operations are exactly those of the lock-step path; with joint limits a single chain is the
+workspace path with one column.  Either way batch results are bit-identical to a loop of single
+solves, and a parallel batch (blocks of chains on threads, each block with its own workspace)
+is bit-identical to a serial one.  Arithmetic in the unconstrained passes is float32 on purpose:
+it vectorises twice as wide, and every pass re-imposes each bone length, so rounding does not
+pile up.  The joint-limit path (``lockstep_limited``) computes in float64 and stores float32.
 """
 import math
 
@@ -31,6 +34,8 @@ F2 = np.float32(2.0)
 # A joint-to-joint vector shorter than sqrt(TINY2) has no usable direction; the pass then
 # steps along the chain's fallback direction instead of dividing by ~0.
 TINY2 = np.float32(1e-30)
+# A chain already on its target is left alone only if its bones have their lengths (rtol).
+LEN_RTOL = np.float32(1e-5)
 EXTRA_ROWS = 14
 BLOCK = 256  # chains per workspace block: a block's workspace stays in L1/L2 over all iterations
 
@@ -97,6 +102,19 @@ def tip_distance_sq(W, n, col):
 
 
 @jit
+def bones_kept(W, n, k):
+    """Whether every bone of chain k has its length to ``LEN_RTOL`` (float32, bone order)."""
+    for j in range(n - 1):
+        dx = W[j + 1, k] - W[j, k]
+        dy = W[n + j + 1, k] - W[n + j, k]
+        dz = W[2 * n + j + 1, k] - W[2 * n + j, k]
+        L = W[3 * n + j, k]
+        if abs(np.sqrt(dx * dx + dy * dy + dz * dz) - L) > LEN_RTOL * L:
+            return False
+    return True
+
+
+@jit
 def straighten(W, n, k):
     """Lay chain k in a straight line from its origin along its fallback direction."""
     B = 4 * n - 1
@@ -114,7 +132,8 @@ def prepare(W, n, cnt, tol, allow_straight):
     """Set the flag row (1 = iterate, 0 = done) and straighten unreachable chains.
 
     Done before any pass: an unreachable target (when ``allow_straight``) or a chain whose root
-    already sits on the origin with its tip within tolerance.  Returns the count to iterate.
+    already sits on the origin with its tip within tolerance and every bone at its length
+    (``bones_kept``).  Returns the count to iterate.
     """
     B = 4 * n - 1
     nact = 0
@@ -124,7 +143,7 @@ def prepare(W, n, cnt, tol, allow_straight):
         dz = W[B + 5, k] - W[B + 2, k]
         far = np.sqrt(dx * dx + dy * dy + dz * dz) > W[B + 13, k]
         pinned = W[0, k] == W[B, k] and W[n, k] == W[B + 1, k] and W[2 * n, k] == W[B + 2, k]
-        solved = pinned and tip_distance_sq(W, n, k) <= tol
+        solved = pinned and tip_distance_sq(W, n, k) <= tol and bones_kept(W, n, k)
         if far and allow_straight:
             straighten(W, n, k)
             W[B + 9, k] = F0
@@ -248,8 +267,12 @@ def constrain_dir(dx, dy, dz, rx, ry, rz, cone, hx, hy, hz):
     Hinge (h non-zero, unit): d is projected into the plane perpendicular to h.  Cone
     (cone < pi): the angle between d and r (r projected into the hinge plane when there is a
     hinge) is clamped to ``cone``, turning d toward r inside the plane they span.  float64.
+    h is renormalised here: the wrappers accept axes within 1e-3 of unit length, and an axis
+    used at its given length would leave the bone up to that far out of the hinge plane.
     """
+    hx, hy, hz = np.float64(hx), np.float64(hy), np.float64(hz)
     if hx * hx + hy * hy + hz * hz > 0.0:
+        hx, hy, hz = v_normalize(hx, hy, hz, hx, hy, hz)
         px, py, pz = v_any_perpendicular(hx, hy, hz)
         k = v_dot(rx, ry, rz, hx, hy, hz)
         rx, ry, rz = v_normalize(rx - k * hx, ry - k * hy, rz - k * hz, px, py, pz)
@@ -454,7 +477,8 @@ def solve_chain(pos, lengths, origin, target, max_iter, tol):
             px, py, pz = px + ux * L, py + uy * L, pz + uz * L
             pos[j + 1, 0], pos[j + 1, 1], pos[j + 1, 2] = px, py, pz
         return 0, _tip_err(pos, tx, ty, tz)
-    if pos[0, 0] == ox and pos[0, 1] == oy and pos[0, 2] == oz and _tip_err(pos, tx, ty, tz) <= tol:
+    if (pos[0, 0] == ox and pos[0, 1] == oy and pos[0, 2] == oz and _tip_err(pos, tx, ty, tz) <= tol
+            and _bones_kept(pos, lengths)):
         return 0, _tip_err(pos, tx, ty, tz)
     it = 0
     while it < max_iter:
@@ -494,6 +518,19 @@ def solve_chain(pos, lengths, origin, target, max_iter, tol):
         if dx * dx + dy * dy + dz * dz <= tol:
             break
     return it, _tip_err(pos, tx, ty, tz)
+
+
+@jit
+def _bones_kept(pos, lengths):
+    """``bones_kept`` on an (n, 3) chain: the same float32 operations in the same order."""
+    for j in range(pos.shape[0] - 1):
+        dx = pos[j + 1, 0] - pos[j, 0]
+        dy = pos[j + 1, 1] - pos[j, 1]
+        dz = pos[j + 1, 2] - pos[j, 2]
+        L = lengths[j]
+        if abs(np.sqrt(dx * dx + dy * dy + dz * dz) - L) > LEN_RTOL * L:
+            return False
+    return True
 
 
 @jit

@@ -10,6 +10,7 @@ from . import _vec as _v
 __all__ = ["fabrik_reference", "fabrik_rotations_reference"]
 
 TINY2 = _v.TINY2
+LEN_RTOL = 1e-5  # relative bone-length slack of the already-solved check
 _sub, _add_scaled, _dot = _v.sub, _v.add_scaled, _v.dot
 _unit, _perpendicular, _qmul = _v.unit, _v.perpendicular, _v.qmul
 
@@ -18,6 +19,7 @@ def _constrain(d, r, cone, h):
     """Hinge: project d (and r) into the plane perpendicular to h; cone: clamp angle(d, r)."""
     hinge = _dot(h, h) > 0.0
     if hinge:
+        h = _unit(h)  # axes are accepted within 1e-3 of unit length
         k = _dot(r, h)
         r = _unit(_add_scaled(r, h, -k), _perpendicular(h))
         k = _dot(d, h)
@@ -64,7 +66,13 @@ def fabrik_reference(joints, lengths, origin, target, max_iterations=4, distance
         for i in range(n - 1):
             p[i + 1] = _add_scaled(p[i], u, L[i])
         return p, 0, err()
-    if p[0] == o and err() <= distance_tolerance:
+
+    def bones_kept():
+        return all(abs(math.sqrt(_dot(_sub(p[i + 1], p[i]), _sub(p[i + 1], p[i]))) - L[i]) <= LEN_RTOL * L[i]
+                   for i in range(n - 1))
+
+    # already solved (root on origin, tip within tolerance, bones at their lengths): untouched
+    if p[0] == o and err() <= distance_tolerance and bones_kept():
         return p, 0, err()
     iterations = 0
     for it in range(max_iterations):

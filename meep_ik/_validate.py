@@ -15,8 +15,8 @@ _DTYPES = {t: np.dtype(t) for t in (np.float32, np.float64, np.int32, np.int64, 
 
 
 def _shape_str(shape):
-    names = iter("nmkpq")
-    parts = [str(s) if s is not None else next(names) for s in shape]
+    """``(None, 3)`` -> ``"(*, 3)"``: ``*`` is any size."""
+    parts = [str(s) if s is not None else "*" for s in shape]
     return "(" + ", ".join(parts) + ("," if len(parts) == 1 else "") + ")"
 
 
@@ -106,13 +106,18 @@ def non_negative(name, a):
     return a
 
 
+_INT_MAX = 2**31 - 1  # kernels take counts as machine integers
+
+
 def integer(name, v, minimum=None):
-    if type(v) is int and (minimum is None or v >= minimum):
+    if type(v) is int and (minimum is None or v >= minimum) and v <= _INT_MAX:
         return v
     if isinstance(v, bool) or not isinstance(v, (numbers.Integral, np.integer)):
         raise TypeError(f"{name}: expected an int, got {type(v).__name__}")
     if minimum is not None and v < minimum:
         raise ValueError(f"{name}: expected an int >= {minimum}, got {v}")
+    if v > _INT_MAX:
+        raise ValueError(f"{name}: expected an int <= {_INT_MAX}, got {v}")
     return int(v)
 
 

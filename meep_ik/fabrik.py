@@ -119,7 +119,8 @@ def _check_values(pos, lengths, origin, target):
 def _check_common(max_iterations, distance_tolerance):
     it = V.integer("max_iterations", max_iterations, minimum=1)
     tol = V.real("distance_tolerance", distance_tolerance, minimum=0.0)
-    return it, np.float32(tol)
+    # a tolerance beyond float32's range means "any distance": clamp instead of overflowing
+    return it, np.float32(min(tol, float(np.finfo(np.float32).max)))
 
 
 def _check_lengths(lengths, n, shape, name="lengths", values=True):

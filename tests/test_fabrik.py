@@ -732,3 +732,16 @@ def test_primitive_says_how_to_pass_an_n_by_3_array():
         F.fabrik3d_solve_primitive(**args)
     assert "positions" in str(e.value) and "reshape(-1)" in str(e.value)
     assert np.array_equal(args["positions"], p0)
+
+
+def test_extreme_scalar_arguments_get_clear_errors():
+    args = good_args()
+    with pytest.raises(ValueError, match="max_iterations"):
+        F.fabrik3d_solve_primitive(**args, max_iterations=2**64)
+    with pytest.raises(ValueError, match="max_iterations"):
+        F.fabrik3d_solve_primitive(**args, max_iterations=np.int64(2**40))
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")   # no overflow warning from the float32 cast
+        res = F.fabrik3d_solve_primitive(**args, distance_tolerance=1e300)
+    assert res.iterations == 0        # root pinned, bones kept, tip "within" it: already solved

@@ -570,7 +570,7 @@ def _batch_args(n=8):
 
 BATCH_BAD = [
     ("a", lambda v: v.astype(np.float64), TypeError, "a: expected float32"),
-    ("t", lambda v: v[:, :2].copy(), ValueError, r"t: expected shape \(n, 3\)"),
+    ("t", lambda v: v[:, :2].copy(), ValueError, r"t: expected shape \(\*, 3\)"),
     ("b_gr", lambda v: v[:4].copy(), ValueError, "b_gr: has 4 rows but a has 8"),
     ("a_lr", lambda v: np.asfortranarray(v), ValueError, "a_lr: expected a C-contiguous"),
     ("b_lr", _readonly, ValueError, "b_lr: the solver writes"),

@@ -7,20 +7,9 @@ Quaternions are (x, y, z, w) tuples, Hamilton product, ``mul(a, b)`` applies ``b
 """
 import math
 
+from ._vec import cross as _cross, dot as _dot, qconj as q_conj, qmul as q_mul
+
 __all__ = ["align_bone", "align_bones", "contact_influence", "q_mul", "q_rotate", "q_slerp"]
-
-
-def q_mul(a, b):
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
-    return (aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-            aw * bw - ax * bx - ay * by - az * bz)
-
-
-def q_conj(q):
-    return (-q[0], -q[1], -q[2], q[3])
 
 
 def q_normalize(q):
@@ -32,14 +21,6 @@ def q_rotate(q, v):
     """q v q* for a unit quaternion q."""
     p = q_mul(q_mul(q, (v[0], v[1], v[2], 0.0)), q_conj(q))
     return (p[0], p[1], p[2])
-
-
-def _cross(a, b):
-    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
-
-
-def _dot(a, b):
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
 def _perpendicular(a):

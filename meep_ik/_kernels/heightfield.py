@@ -355,6 +355,17 @@ def _plane(heights, i, k, upper):
 
 
 @jit
+def _dda_axis(i, g, u):
+    """Grid walk along one axis: (step, t of the first cell boundary, t per cell) for a ray
+    at grid coordinate ``g`` in cell ``i`` moving ``u`` cells per unit t."""
+    if u > 0.0:
+        return 1, (i + 1 - g) / u, 1.0 / u
+    if u < 0.0:
+        return -1, (i - g) / u, -1.0 / u
+    return 0, _INF, _INF
+
+
+@jit
 def _hf_ray(heights, dxs, dzs, hmin, hmax, ox, oy, oz, dx, dy, dz, tmax):
     """One ray in heightfield-local metres (origin of the grid at 0).
 
@@ -380,30 +391,8 @@ def _hf_ray(heights, dxs, dzs, hmin, hmax, ox, oy, oz, dx, dy, dz, tmax):
     i = min(max(int(math.floor(sx)), 0), nx - 1)
     k = min(max(int(math.floor(sz)), 0), nz - 1)
     # t of the next x / z cell boundary, measured from the ray origin (no accumulated error)
-    if ux > 0.0:
-        stx = 1
-        tx = (i + 1 - gx) / ux
-        ddx = 1.0 / ux
-    elif ux < 0.0:
-        stx = -1
-        tx = (i - gx) / ux
-        ddx = -1.0 / ux
-    else:
-        stx = 0
-        tx = _INF
-        ddx = _INF
-    if uz > 0.0:
-        stz = 1
-        tz = (k + 1 - gz) / uz
-        ddz = 1.0 / uz
-    elif uz < 0.0:
-        stz = -1
-        tz = (k - gz) / uz
-        ddz = -1.0 / uz
-    else:
-        stz = 0
-        tz = _INF
-        ddz = _INF
+    stx, tx, ddx = _dda_axis(i, gx, ux)
+    stz, tz, ddz = _dda_axis(k, gz, uz)
     ta = t0
     # signed height above the surface at ta, evaluated in the first cell
     u = sx - i

@@ -55,8 +55,11 @@ def solve(limb, t, eps=0.01, **kw):
 def random_limb(seed, dtype=np.float64):
     rng = np.random.default_rng(seed)
     rots = R.random(3, random_state=seed)
-    ob = rng.normal(size=3) * rng.uniform(0.3, 2.0)
-    oc = rng.normal(size=3) * rng.uniform(0.3, 2.0)
+    # bone vectors of length 0.3-2.0 in random directions (an unnormalised normal sample could
+    # give a bone shorter than eps, for which no target is reachable)
+    ob, oc = rng.normal(size=(2, 3))
+    ob = ob / np.linalg.norm(ob) * rng.uniform(0.3, 2.0)
+    oc = oc / np.linalg.norm(oc) * rng.uniform(0.3, 2.0)
     return make_limb(rots[0], rots[1], rots[2], rng.normal(size=3) * 3, ob, oc, dtype)
 
 

@@ -52,6 +52,11 @@ from ._kernels import heightfield as _K
 __all__ = ["Terrain", "RayHits", "warmup"]
 
 BACKENDS = ("auto", "embree", "heightfield")
+# Embree batches of at least this many rays are traced in ground order unless they already
+# come that way (a counting sort on a _SORT_CELLS^2 grid; results return in call order).
+_SORT_MIN_RAYS = 4096
+_SORT_CELLS = 128
+_SORT_CHUNK = 262144
 _NO_IDX = np.empty(0, np.int64)
 _NO_ROWS = np.empty((0, 3), np.float32)
 
@@ -383,7 +388,14 @@ class Terrain:
         tfar = np.empty(n, np.float32)
         valid = np.empty(n, np.bool_)
         c = self.center
-        if _K.ray_prep(origins, directions, maxd, c[0], c[1], c[2], o32, d32, tfar, valid):
+        perm = _NO_IDX
+        if n >= _SORT_MIN_RAYS:
+            # trace in ground order (see _K.coherent_order); embree_post restores call order
+            perm = np.empty(n, np.int64)
+            if not _K.coherent_order(origins, c[0], c[2], self._local_lo, self._local_hi, _SORT_CELLS,
+                                     _SORT_CHUNK, np.empty(_SORT_CELLS * _SORT_CELLS + 1, np.int64), perm):
+                perm = _NO_IDX
+        if _K.ray_prep(origins, directions, maxd, c[0], c[1], c[2], o32, d32, tfar, valid, perm):
             raise ValueError("origins/directions: contain NaN or inf; pass finite rays")
         res = scene.run(o32, d32, dists=tfar, output=1)
         prim, tf = res["primID"], res["tfar"]
@@ -400,7 +412,7 @@ class Terrain:
             # keep a retried hit only where the original ray meets that triangle
             _K.embree_retry_accept(sel, r2["primID"], o32, d32, self._local_vertices,
                                    self.faces, prim, tf)
-        _K.embree_post(origins, d32, valid, tf, prim, self.face_normals, *out)
+        _K.embree_post(origins, d32, valid, tf, prim, self.face_normals, *out, perm)
         return out
 
 

@@ -473,3 +473,25 @@ def test_missing_embreex_gives_a_clear_error(monkeypatch):
 
 def test_warmup_runs():
     warmup()
+
+
+def test_embree_ground_order_tracing_returns_call_order_bit_for_bit(monkeypatch):
+    """Large Embree batches are traced in ground order; the results must not depend on it."""
+    import meep_ik.terrain as T
+
+    rng = np.random.default_rng(5)
+    ground = Terrain.from_heightfield(rng.random((65, 65)).astype(np.float32), 0.5, backend="embree")
+    n = 20_000
+    o = np.column_stack([rng.uniform(-1, 33, n), rng.uniform(1, 3, n), rng.uniform(-1, 33, n)]).astype(np.float32)
+    d = rng.normal(size=(n, 3)).astype(np.float32)
+    d[:, 1] = -np.abs(d[:, 1]) - 0.2
+    d[::97] = 0.0                               # some zero directions (documented misses)
+    maxd = rng.uniform(0.5, 5.0, n).astype(np.float32)
+    monkeypatch.setattr(T, "_SORT_MIN_RAYS", 1)
+    monkeypatch.setattr(T, "_SORT_CHUNK", 4096)  # several chunks
+    sorted_ = ground.raycast(o, d, maxd)
+    monkeypatch.setattr(T, "_SORT_MIN_RAYS", 10**12)
+    plain = ground.raycast(o, d, maxd)
+    for a, b in zip(sorted_, plain):
+        assert np.array_equal(a, b)
+    assert sorted_.hit.any() and not sorted_.hit.all()

@@ -82,8 +82,11 @@ def any_nonfinite_bits2(a, b, mask):
 
 
 @jit
-def ray_prep(origins, dirs, maxd, cx, cy, cz, o32, d32, tfar, valid):
+def ray_prep(origins, dirs, maxd, cx, cy, cz, o32, d32, tfar, valid, perm):
     """Recentre origins (float64 subtraction, then the float32 cast), normalise directions.
+
+    Slot k of the outputs holds ray ``perm[k]`` (ground order, see ``coherent_order``), or
+    ray k when ``perm`` is empty.
 
     Zero-length directions become an inactive ray (valid = False, tfar = 0) that Embree can
     trace safely; the caller turns them into documented misses.  Returns the number of
@@ -91,7 +94,9 @@ def ray_prep(origins, dirs, maxd, cx, cy, cz, o32, d32, tfar, valid):
     """
     bad = 0
     n = origins.shape[0]
-    for i in range(n):
+    sorted_ = perm.shape[0] > 0
+    for k in range(n):
+        i = perm[k] if sorted_ else k
         ox = np.float64(origins[i, 0])
         oy = np.float64(origins[i, 1])
         oz = np.float64(origins[i, 2])
@@ -108,22 +113,22 @@ def ray_prep(origins, dirs, maxd, cx, cy, cz, o32, d32, tfar, valid):
             bad += 1
             m = 0.0
         l2 = dx * dx + dy * dy + dz * dz
-        o32[i, 0] = np.float32(ox - cx)
-        o32[i, 1] = np.float32(oy - cy)
-        o32[i, 2] = np.float32(oz - cz)
+        o32[k, 0] = np.float32(ox - cx)
+        o32[k, 1] = np.float32(oy - cy)
+        o32[k, 2] = np.float32(oz - cz)
         if l2 > 1e-30:
             inv = 1.0 / math.sqrt(l2)
-            d32[i, 0] = np.float32(dx * inv)
-            d32[i, 1] = np.float32(dy * inv)
-            d32[i, 2] = np.float32(dz * inv)
-            tfar[i] = np.float32(min(m, 1e37))
-            valid[i] = True
+            d32[k, 0] = np.float32(dx * inv)
+            d32[k, 1] = np.float32(dy * inv)
+            d32[k, 2] = np.float32(dz * inv)
+            tfar[k] = np.float32(min(m, 1e37))
+            valid[k] = True
         else:
-            d32[i, 0] = 0.0
-            d32[i, 1] = -1.0
-            d32[i, 2] = 0.0
-            tfar[i] = 0.0
-            valid[i] = False
+            d32[k, 0] = 0.0
+            d32[k, 1] = -1.0
+            d32[k, 2] = 0.0
+            tfar[k] = 0.0
+            valid[k] = False
     return bad
 
 
@@ -304,16 +309,64 @@ def _write_miss(i, hit, point, normal, dist):
 
 
 @jit
-def embree_post(origins, d32, valid, tfar, prim, face_normals, hit, point, normal, dist):
-    """Turn Embree's (tfar, primID) into hit mask, world point, unit normal facing the ray."""
+def coherent_order(origins, cx, cz, lo, hi, g, chunk, counts, perm):
+    """Ground order for a batch of rays: within each run of ``chunk`` rays, a counting sort by
+    the (x, z) cell of each origin on a g x g grid over the local box [lo, hi] (origins
+    recentred by (cx, cz) first).
+
+    Embree traces rays that are neighbours in memory through the same BVH nodes (measured
+    ~290 ns per ray for randomly ordered downward rays, ~125 ns in ground order).  Sorting
+    chunk by chunk keeps the reordering's scattered reads inside the cache.  When the rays
+    already come in ground order (fewer than n/16 steps back in cell index) nothing is sorted
+    and False is returned; otherwise ``perm`` (n,) int64 is filled and True returned.
+    ``counts`` (g*g + 1,) int64 scratch.  Origins outside the box clamp to the border cells.
+    """
     n = origins.shape[0]
+    sx = g / max(np.float64(hi[0]) - lo[0], 1e-30)
+    sz = g / max(np.float64(hi[2]) - lo[2], 1e-30)
+    back = 0
+    prev = 0
     for i in range(n):
-        p = prim[i]
-        if valid[i] and p >= 0:
-            t = np.float64(tfar[i])
-            dx = np.float64(d32[i, 0])
-            dy = np.float64(d32[i, 1])
-            dz = np.float64(d32[i, 2])
+        x = (np.float64(origins[i, 0]) - cx - lo[0]) * sx
+        z = (np.float64(origins[i, 2]) - cz - lo[2]) * sz
+        b = min(max(int(x) if x == x else 0, 0), g - 1) * g + min(max(int(z) if z == z else 0, 0), g - 1)
+        back += 1 if b < prev else 0
+        prev = b
+        perm[i] = b   # the cell, kept for the sort below
+    if back * 16 < n:
+        return False
+    keys = perm.copy()
+    for s0 in range(0, n, chunk):
+        s1 = min(n, s0 + chunk)
+        for b in range(counts.shape[0]):
+            counts[b] = 0
+        for i in range(s0, s1):
+            counts[keys[i] + 1] += 1
+        for b in range(1, counts.shape[0]):
+            counts[b] += counts[b - 1]
+        for i in range(s0, s1):
+            b = keys[i]
+            perm[s0 + counts[b]] = i
+            counts[b] += 1
+    return True
+
+
+@jit
+def embree_post(origins, d32, valid, tfar, prim, face_normals, hit, point, normal, dist, perm):
+    """Turn Embree's (tfar, primID) into hit mask, world point, unit normal facing the ray.
+
+    Slot k of the Embree arrays is ray ``perm[k]`` (ray k when ``perm`` is empty): outputs go
+    back to call order here."""
+    n = origins.shape[0]
+    sorted_ = perm.shape[0] > 0
+    for k in range(n):
+        i = perm[k] if sorted_ else k
+        p = prim[k]
+        if valid[k] and p >= 0:
+            t = np.float64(tfar[k])
+            dx = np.float64(d32[k, 0])
+            dy = np.float64(d32[k, 1])
+            dz = np.float64(d32[k, 2])
             nx = face_normals[p, 0]
             ny = face_normals[p, 1]
             nz = face_normals[p, 2]

@@ -62,6 +62,15 @@ def array(name, a, shape, dtype=np.float32, writable=False):
     return a  # an ndarray subclass (e.g. np.memmap) that passes every check
 
 
+def point_pair(name_a, a, name_b, b):
+    """Two (n, 3) point/ray arrays of one float dtype: float64 when ``a`` is float64, else
+    float32 (anything else is then reported as not float32).  Returns (dtype, n)."""
+    dt = a.dtype if isinstance(a, np.ndarray) and a.dtype in (np.float32, np.float64) else np.float32
+    array(name_a, a, (None, 3), dt)
+    array(name_b, b, (None, 3), dt)
+    return dt, same_len([(name_a, a), (name_b, b)])
+
+
 def same_len(names_arrays, axis=0):
     """All arrays must agree on ``shape[axis]``; returns that length."""
     items = list(names_arrays)

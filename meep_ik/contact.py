@@ -70,12 +70,7 @@ def terrain_contacts(terrain, parent_positions, bone_positions, limb_lengths, of
     ((n, 3), (n, 3), bool (n,), (n,) in the positions' dtype), else new arrays.
     Returns :class:`Contacts`.  Cost: two ``Terrain.raycast`` calls plus ~10 ns per item.
     """
-    dt = parent_positions.dtype if isinstance(parent_positions, np.ndarray) else np.float32
-    if dt not in (np.float32, np.float64):
-        dt = np.float32
-    V.array("parent_positions", parent_positions, (None, 3), dt)
-    V.array("bone_positions", bone_positions, (None, 3), dt)
-    n = V.same_len([("parent_positions", parent_positions), ("bone_positions", bone_positions)])
+    dt, n = V.point_pair("parent_positions", parent_positions, "bone_positions", bone_positions)
     for name, a in (("parent_positions", parent_positions), ("bone_positions", bone_positions)):
         V.finite(name, a)
     limb = _per_item("limb_lengths", limb_lengths, n, dt)

@@ -335,12 +335,7 @@ class Terrain:
         arrays are returned.  ``backend``: override the terrain's default for this call.
         Non-finite origins, directions or max distances raise ``ValueError`` before any write.
         """
-        dt = origins.dtype if isinstance(origins, np.ndarray) else np.float32
-        if dt not in (np.float32, np.float64):
-            dt = np.float32
-        V.array("origins", origins, (None, 3), dt)
-        V.array("directions", directions, (None, 3), dt)
-        n = V.same_len([("origins", origins), ("directions", directions)])
+        dt, n = V.point_pair("origins", origins, "directions", directions)
         if isinstance(max_distance, np.ndarray):
             maxd = V.array("max_distance", max_distance, (n,), dt)
             if not bool((maxd >= 0).all()):

@@ -159,11 +159,6 @@ def _check_limits(cone_limits, hinge_axes, n):
     return True, cone, hinge
 
 
-def _check_vec3(name, a):
-    V.array(name, a, (3,))
-    V.finite(name, a)
-
-
 def fabrik3d_solve_primitive(positions, lengths, origin, target, max_iterations=4,
                              distance_tolerance=1e-7, *, cone_limits=None, hinge_axes=None):
     """Solve one chain in place on a packed XYZ buffer.

@@ -54,10 +54,11 @@ __all__ = ["Terrain", "RayHits", "warmup"]
 BACKENDS = ("auto", "embree", "heightfield")
 # Embree batches of at least this many rays are traced in ground order unless they already
 # come that way (a counting sort on a _SORT_CELLS^2 grid; results return in call order).
+# 64 x 64 cells: measured as fast for Embree as 128 or 512, and the cheapest sort.
 _SORT_MIN_RAYS = 4096
-_SORT_CELLS = 128
-_SORT_CHUNK = 262144
+_SORT_CELLS = 64
 _NO_IDX = np.empty(0, np.int64)
+_NO_SLOT = np.empty(0, np.int32)
 _NO_ROWS = np.empty((0, 3), np.float32)
 
 
@@ -131,6 +132,7 @@ class Terrain:
         self._face_normals = None        # float32 (f, 3), unit
         self._scene = None
         self._local_vertices = None      # float32 (v, 3) recentred, built with the scene
+        self._plane_d = None             # float64 (f,) face planes n . x = d, local frame
         self._lock = threading.Lock()
         if heights is None and backend == "heightfield":
             raise ValueError("backend: 'heightfield' needs a terrain built with Terrain.from_heightfield; "
@@ -298,6 +300,10 @@ class Terrain:
                     local = np.ascontiguousarray((self.vertices - self.center).astype(np.float32))
                     TriangleMesh(scene, local, self.faces)
                     self._local_vertices = local     # what Embree traces (retry checks)
+                    # each face's plane n . x = d in those local coordinates (float64): the
+                    # hit distance comes from it (see _K.embree_post)
+                    fn = self.face_normals.astype(np.float64)
+                    self._plane_d = np.einsum("ij,ij->i", fn, local[self.faces[:, 0]].astype(np.float64))
                     self._scene = scene
         return self._scene
 
@@ -306,6 +312,7 @@ class Terrain:
         state = self.__dict__.copy()
         state["_scene"] = None
         state["_local_vertices"] = None     # rebuilt with the scene
+        state["_plane_d"] = None
         del state["_lock"]
         if self._heights is not None:       # the mesh is rebuilt from the grid on demand
             state["_vertices"] = state["_faces"] = state["_face_normals"] = None
@@ -383,17 +390,20 @@ class Terrain:
         tfar = np.empty(n, np.float32)
         valid = np.empty(n, np.bool_)
         c = self.center
-        perm = _NO_IDX
+        perm = slot = _NO_SLOT
         if n >= _SORT_MIN_RAYS:
             # trace in ground order (see _K.coherent_order); embree_post restores call order
-            perm = np.empty(n, np.int64)
+            it = np.int32 if n < 2 ** 31 else np.int64
+            perm, slot = np.empty(n, it), np.empty(n, it)
             if not _K.coherent_order(origins, c[0], c[2], self._local_lo, self._local_hi, _SORT_CELLS,
-                                     _SORT_CHUNK, np.empty(_SORT_CELLS * _SORT_CELLS + 1, np.int64), perm):
-                perm = _NO_IDX
-        if _K.ray_prep(origins, directions, maxd, c[0], c[1], c[2], o32, d32, tfar, valid, perm):
+                                     np.empty(_SORT_CELLS * _SORT_CELLS + 1, np.int64), perm, slot):
+                perm = slot = _NO_SLOT
+        if _K.ray_prep(origins, directions, maxd, c[0], c[1], c[2], o32, d32, tfar, valid, slot):
             raise ValueError("origins/directions: contain NaN or inf; pass finite rays")
-        res = scene.run(o32, d32, dists=tfar, output=1)
-        prim, tf = res["primID"], res["tfar"]
+        # primID only: Embree leaves ``tfar`` (the max distance) as it was, and embree_post
+        # computes each hit's distance itself
+        prim = scene.run(o32, d32, dists=tfar)
+        tf = tfar
         # second look at misses over the terrain (Embree can slip through shared vertices)
         args = (valid, prim, o32, d32, tf, self._local_lo, self._local_hi, self._nudge)
         m = _K.embree_retry_prep(*args, _NO_IDX, _NO_ROWS)
@@ -407,7 +417,7 @@ class Terrain:
             # keep a retried hit only where the original ray meets that triangle
             _K.embree_retry_accept(sel, r2["primID"], o32, d32, self._local_vertices,
                                    self.faces, prim, tf)
-        _K.embree_post(origins, d32, valid, tf, prim, self.face_normals, *out, perm)
+        _K.embree_post(origins, o32, d32, valid, tf, prim, self.face_normals, self._plane_d, *out, perm)
         return out
 
 

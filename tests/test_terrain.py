@@ -488,10 +488,29 @@ def test_embree_ground_order_tracing_returns_call_order_bit_for_bit(monkeypatch)
     d[::97] = 0.0                               # some zero directions (documented misses)
     maxd = rng.uniform(0.5, 5.0, n).astype(np.float32)
     monkeypatch.setattr(T, "_SORT_MIN_RAYS", 1)
-    monkeypatch.setattr(T, "_SORT_CHUNK", 4096)  # several chunks
     sorted_ = ground.raycast(o, d, maxd)
     monkeypatch.setattr(T, "_SORT_MIN_RAYS", 10**12)
     plain = ground.raycast(o, d, maxd)
     for a, b in zip(sorted_, plain):
         assert np.array_equal(a, b)
     assert sorted_.hit.any() and not sorted_.hit.all()
+
+
+def test_coherent_order_is_a_counting_sort_with_its_inverse():
+    """perm lists the rays cell by cell (stable within a cell), slot is its inverse, and rays
+    already in ground order are left alone."""
+    from meep_ik._kernels import heightfield as K
+
+    rng = np.random.default_rng(11)
+    n, g = 5000, 8
+    lo, hi = np.zeros(3, np.float32), np.full(3, 8.0, np.float32)
+    o = rng.uniform(-1, 9, (n, 3)).astype(np.float32)      # some outside the box: border cells
+    counts = np.empty(g * g + 1, np.int64)
+    perm, slot = np.empty(n, np.int32), np.empty(n, np.int32)
+    assert K.coherent_order(o, 0.0, 0.0, lo, hi, g, counts, perm, slot)
+    cell = np.clip(o[:, 0].astype(np.int64), 0, g - 1) * g + np.clip(o[:, 2].astype(np.int64), 0, g - 1)
+    assert np.array_equal(np.sort(perm), np.arange(n))
+    assert np.array_equal(perm, np.argsort(cell, kind="stable"))
+    assert np.array_equal(slot[perm], np.arange(n))
+    ordered = np.ascontiguousarray(o[perm])
+    assert not K.coherent_order(ordered, 0.0, 0.0, lo, hi, g, counts, perm, slot)

@@ -184,11 +184,17 @@ def backward_pass(W, R, n, cnt):
             dz = z - zn
             d2 = dx * dx + dy * dy + dz * dz
             ok = d2 > TINY2
+            # coincident joints: step from the child back toward the origin, i.e. direction
+            # -u and s = l / 1.  Chosen *before* the sqrt and the division, not after: uops
+            # waiting on the divider fill the scheduler and stall the loop (18.9 -> 15.5
+            # cycles per 8 chains); the bits are those of ``xn - u * l``.
+            ex = dx if ok else -ux[c]
+            ey = dy if ok else -uy[c]
+            ez = dz if ok else -uz[c]
             s = l / np.sqrt(d2 if ok else F1)
-            # coincident joints: step from the child back toward the origin
-            nx = xn + (dx * s if ok else -ux[c] * l)
-            ny = yn + (dy * s if ok else -uy[c] * l)
-            nz = zn + (dz * s if ok else -uz[c] * l)
+            nx = xn + ex * s
+            ny = yn + ey * s
+            nz = zn + ez * s
             a = act[c] > F0
             X[c] = nx if a else x
             Y[c] = ny if a else y
@@ -217,10 +223,13 @@ def forward_pass(W, R, n, cnt):
             dz = zn - z
             d2 = dx * dx + dy * dy + dz * dz
             ok = d2 > TINY2
+            ex = dx if ok else ux[c]      # selected before the divider, as in backward_pass
+            ey = dy if ok else uy[c]
+            ez = dz if ok else uz[c]
             s = l / np.sqrt(d2 if ok else F1)
-            nx = x + (dx * s if ok else ux[c] * l)
-            ny = y + (dy * s if ok else uy[c] * l)
-            nz = z + (dz * s if ok else uz[c] * l)
+            nx = x + ex * s
+            ny = y + ey * s
+            nz = z + ez * s
             a = act[c] > F0
             Xn[c] = nx if a else xn
             Yn[c] = ny if a else yn

@@ -82,11 +82,11 @@ def any_nonfinite_bits2(a, b, mask):
 
 
 @jit
-def ray_prep(origins, dirs, maxd, cx, cy, cz, o32, d32, tfar, valid, perm):
+def ray_prep(origins, dirs, maxd, cx, cy, cz, o32, d32, tfar, valid, slot):
     """Recentre origins (float64 subtraction, then the float32 cast), normalise directions.
 
-    Slot k of the outputs holds ray ``perm[k]`` (ground order, see ``coherent_order``), or
-    ray k when ``perm`` is empty.
+    Ray i goes to slot ``slot[i]`` of the outputs (ground order, see ``coherent_order``), or
+    to slot i when ``slot`` is empty.
 
     Zero-length directions become an inactive ray (valid = False, tfar = 0) that Embree can
     trace safely; the caller turns them into documented misses.  Returns the number of
@@ -94,9 +94,9 @@ def ray_prep(origins, dirs, maxd, cx, cy, cz, o32, d32, tfar, valid, perm):
     """
     bad = 0
     n = origins.shape[0]
-    sorted_ = perm.shape[0] > 0
-    for k in range(n):
-        i = perm[k] if sorted_ else k
+    sorted_ = slot.shape[0] > 0
+    for i in range(n):
+        k = slot[i] if sorted_ else i
         ox = np.float64(origins[i, 0])
         oy = np.float64(origins[i, 1])
         oz = np.float64(origins[i, 2])
@@ -147,7 +147,7 @@ def embree_retry_prep(valid, prim, o32, d32, tfar, lo, hi, eps, idx, o_out):
     m = 0
     n = prim.shape[0]
     for i in range(n):
-        if not valid[i] or prim[i] >= 0:
+        if valid[i] == 0 or prim[i] >= 0:
             continue
         t0 = 0.0
         t1 = np.float64(tfar[i])
@@ -309,17 +309,20 @@ def _write_miss(i, hit, point, normal, dist):
 
 
 @jit
-def coherent_order(origins, cx, cz, lo, hi, g, chunk, counts, perm):
-    """Ground order for a batch of rays: within each run of ``chunk`` rays, a counting sort by
-    the (x, z) cell of each origin on a g x g grid over the local box [lo, hi] (origins
-    recentred by (cx, cz) first).
+def coherent_order(origins, cx, cz, lo, hi, g, counts, perm, slot):
+    """Ground order for a batch of rays: a counting sort by the (x, z) cell of each origin on a
+    g x g grid over the local box [lo, hi] (origins recentred by (cx, cz) first).
 
     Embree traces rays that are neighbours in memory through the same BVH nodes (measured
-    ~290 ns per ray for randomly ordered downward rays, ~125 ns in ground order).  Sorting
-    chunk by chunk keeps the reordering's scattered reads inside the cache.  When the rays
-    already come in ground order (fewer than n/16 steps back in cell index) nothing is sorted
-    and False is returned; otherwise ``perm`` (n,) int64 is filled and True returned.
-    ``counts`` (g*g + 1,) int64 scratch.  Origins outside the box clamp to the border cells.
+    ~280 ns per ray for randomly ordered downward rays, ~120 ns in ground order).  When the
+    rays already come in ground order (fewer than n/16 steps back in cell index) nothing is
+    sorted and False is returned; otherwise True, with ``perm[k]`` the ray traced in slot k
+    and ``slot[i]`` the slot of ray i (both (n,), int32 or int64).  ``counts`` (g*g + 1,)
+    int64 scratch.  Origins outside the box clamp to the border cells.
+
+    One sort over the whole batch, not chunk by chunk: ``ray_prep`` scatters the rays into
+    their slots (sequential reads; measured 27 -> 19 ns per ray against gathering them), and
+    Embree runs fastest on one sweep over the ground (120 vs 130 ns per ray at 1M rays).
     """
     n = origins.shape[0]
     sx = g / max(np.float64(hi[0]) - lo[0], 1e-30)
@@ -332,29 +335,33 @@ def coherent_order(origins, cx, cz, lo, hi, g, chunk, counts, perm):
         b = min(max(int(x) if x == x else 0, 0), g - 1) * g + min(max(int(z) if z == z else 0, 0), g - 1)
         back += 1 if b < prev else 0
         prev = b
-        perm[i] = b   # the cell, kept for the sort below
+        slot[i] = b   # the cell, until the sort below replaces it by the slot
     if back * 16 < n:
         return False
-    keys = perm.copy()
-    for s0 in range(0, n, chunk):
-        s1 = min(n, s0 + chunk)
-        for b in range(counts.shape[0]):
-            counts[b] = 0
-        for i in range(s0, s1):
-            counts[keys[i] + 1] += 1
-        for b in range(1, counts.shape[0]):
-            counts[b] += counts[b - 1]
-        for i in range(s0, s1):
-            b = keys[i]
-            perm[s0 + counts[b]] = i
-            counts[b] += 1
+    for b in range(counts.shape[0]):
+        counts[b] = 0
+    for i in range(n):
+        counts[slot[i] + 1] += 1
+    for b in range(1, counts.shape[0]):
+        counts[b] += counts[b - 1]
+    for i in range(n):
+        b = slot[i]
+        k = counts[b]
+        counts[b] = k + 1
+        perm[k] = i
+        slot[i] = k
     return True
 
 
 @jit
-def embree_post(origins, d32, valid, tfar, prim, face_normals, hit, point, normal, dist, perm):
-    """Turn Embree's (tfar, primID) into hit mask, world point, unit normal facing the ray.
+def embree_post(origins, o32, d32, valid, tfar, prim, face_normals, plane_d, hit, point, normal,
+                dist, perm):
+    """Turn Embree's primID into hit mask, world point, unit normal facing the ray, distance.
 
+    Embree is asked for primID only (its full output allocates and fills five more arrays
+    per call, ~10 ns per ray at 1M rays); the distance is the ray's crossing of the hit
+    triangle's plane ``n . x = plane_d`` in float64 on the float32 data Embree traced
+    (closer to exact than Embree's own float32 tfar), clamped to ``[0, tfar]``.
     Slot k of the Embree arrays is ray ``perm[k]`` (ray k when ``perm`` is empty): outputs go
     back to call order here."""
     n = origins.shape[0]
@@ -363,13 +370,20 @@ def embree_post(origins, d32, valid, tfar, prim, face_normals, hit, point, norma
         i = perm[k] if sorted_ else k
         p = prim[k]
         if valid[k] and p >= 0:
-            t = np.float64(tfar[k])
+            ox = np.float64(o32[k, 0])
+            oy = np.float64(o32[k, 1])
+            oz = np.float64(o32[k, 2])
             dx = np.float64(d32[k, 0])
             dy = np.float64(d32[k, 1])
             dz = np.float64(d32[k, 2])
-            nx = face_normals[p, 0]
-            ny = face_normals[p, 1]
-            nz = face_normals[p, 2]
+            nx = np.float64(face_normals[p, 0])
+            ny = np.float64(face_normals[p, 1])
+            nz = np.float64(face_normals[p, 2])
+            h = plane_d[p] - (nx * ox + ny * oy + nz * oz)    # signed height of o over the plane
+            den = nx * dx + ny * dy + nz * dz
+            # a ray in the triangle's plane (den 0: a grazing edge hit) is on it at its origin
+            t = h / den if den != 0.0 else 0.0
+            t = min(max(t, 0.0), np.float64(tfar[k]))
             _write_hit(i, hit, point, normal, dist, origins[i, 0], origins[i, 1], origins[i, 2],
                        dx, dy, dz, t, nx, ny, nz)
         else:

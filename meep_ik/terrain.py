@@ -386,7 +386,7 @@ class Terrain:
             return out
         scene = self._embree()
         o32 = np.empty((n, 3), np.float32)
-        d32 = np.empty((n, 3), np.float32)
+        d32 = np.empty((1 if _K.same_rows(directions) else n, 3), np.float32)
         tfar = np.empty(n, np.float32)
         valid = np.empty(n, np.bool_)
         c = self.center
@@ -412,7 +412,7 @@ class Terrain:
             o_r = np.empty((m, 3), np.float32)
             _K.embree_retry_prep(*args, idx, o_r)
             sel = idx[:m]
-            r2 = scene.run(o_r[:m], d32[sel], dists=tf[sel].copy(), output=1)
+            r2 = scene.run(o_r[:m], d32 if d32.shape[0] == 1 else d32[sel], dists=tf[sel].copy(), output=1)
             # the nudged ray may also hit a triangle the original ray only passes near:
             # keep a retried hit only where the original ray meets that triangle
             _K.embree_retry_accept(sel, r2["primID"], o32, d32, self._local_vertices,

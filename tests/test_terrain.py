@@ -514,3 +514,29 @@ def test_coherent_order_is_a_counting_sort_with_its_inverse():
     assert np.array_equal(slot[perm], np.arange(n))
     ordered = np.ascontiguousarray(o[perm])
     assert not K.coherent_order(ordered, 0.0, 0.0, lo, hi, g, counts, perm, slot)
+
+
+def test_shared_direction_gives_the_bits_of_per_ray_directions(monkeypatch):
+    """Rays that all share one direction are traced with one direction row (embreex's (1, 3)
+    form); results must equal the per-ray path bit for bit, sorted or not, misses included."""
+    from meep_ik._kernels import heightfield as K
+    import meep_ik.terrain as T
+
+    rng = np.random.default_rng(8)
+    ground = Terrain.from_heightfield(rng.random((65, 65)).astype(np.float32), 0.5, backend="embree")
+    n = 6000
+    o = np.column_stack([rng.uniform(-2, 34, n), rng.uniform(1, 3, n), rng.uniform(-2, 34, n)]).astype(np.float32)
+    d = np.tile(np.array([0.3, -1.0, 0.2], np.float32), (n, 1))
+    assert K.same_rows(d) and not K.same_rows(o)
+    maxd = rng.uniform(0.5, 5.0, n).astype(np.float32)
+    for min_rays in (1, 10**12):                    # ground-order tracing on and off
+        monkeypatch.setattr(T, "_SORT_MIN_RAYS", min_rays)
+        shared = ground.raycast(o, d, maxd)
+        monkeypatch.setattr(K, "same_rows", lambda a: False)
+        per_ray = ground.raycast(o, d, maxd)
+        monkeypatch.undo()
+        for a, b in zip(shared, per_ray):
+            assert np.array_equal(a, b)
+        assert shared.hit.any() and not shared.hit.all()
+    zero = ground.raycast(o[:5], np.zeros((5, 3), np.float32))     # shared zero direction: misses
+    assert not zero.hit.any() and np.isinf(zero.distance).all()

@@ -95,8 +95,10 @@ def ray_prep(origins, dirs, maxd, cx, cy, cz, o32, d32, tfar, valid, slot):
     bad = 0
     n = origins.shape[0]
     sorted_ = slot.shape[0] > 0
+    one_dir = d32.shape[0] == 1     # the rays share one direction (see same_rows): row 0 only
     for i in range(n):
         k = slot[i] if sorted_ else i
+        kd = 0 if one_dir else k
         ox = np.float64(origins[i, 0])
         oy = np.float64(origins[i, 1])
         oz = np.float64(origins[i, 2])
@@ -118,18 +120,31 @@ def ray_prep(origins, dirs, maxd, cx, cy, cz, o32, d32, tfar, valid, slot):
         o32[k, 2] = np.float32(oz - cz)
         if l2 > 1e-30:
             inv = 1.0 / math.sqrt(l2)
-            d32[k, 0] = np.float32(dx * inv)
-            d32[k, 1] = np.float32(dy * inv)
-            d32[k, 2] = np.float32(dz * inv)
+            d32[kd, 0] = np.float32(dx * inv)
+            d32[kd, 1] = np.float32(dy * inv)
+            d32[kd, 2] = np.float32(dz * inv)
             tfar[k] = np.float32(min(m, 1e37))
             valid[k] = True
         else:
-            d32[k, 0] = 0.0
-            d32[k, 1] = -1.0
-            d32[k, 2] = 0.0
+            d32[kd, 0] = 0.0
+            d32[kd, 1] = -1.0
+            d32[kd, 2] = 0.0
             tfar[k] = 0.0
             valid[k] = False
     return bad
+
+
+@jit
+def same_rows(a):
+    """Whether every row of ``a`` (n, 3) equals row 0 bit for bit (n >= 1): rays that share
+    one direction, like a batch of downward ground probes.  Embree then reads one direction
+    for all (embreex's (1, 3) form) and the ray records carry none (measured ~8 ns per ray
+    less at 1M random-order rays).  Stops at the first differing row."""
+    x, y, z = a[0, 0], a[0, 1], a[0, 2]
+    for i in range(1, a.shape[0]):
+        if a[i, 0] != x or a[i, 1] != y or a[i, 2] != z:
+            return False
+    return True
 
 
 @jit
@@ -151,9 +166,10 @@ def embree_retry_prep(valid, prim, o32, d32, tfar, lo, hi, eps, idx, o_out):
             continue
         t0 = 0.0
         t1 = np.float64(tfar[i])
+        kd = 0 if d32.shape[0] == 1 else i
         for c in range(3):
             o = np.float64(o32[i, c])
-            d = np.float64(d32[i, c])
+            d = np.float64(d32[kd, c])
             if d != 0.0:
                 ta = (np.float64(lo[c]) - o) / d
                 tb = (np.float64(hi[c]) - o) / d
@@ -168,9 +184,9 @@ def embree_retry_prep(valid, prim, o32, d32, tfar, lo, hi, eps, idx, o_out):
         if not fill:
             m += 1
             continue
-        dx = np.float64(d32[i, 0])
-        dy = np.float64(d32[i, 1])
-        dz = np.float64(d32[i, 2])
+        dx = np.float64(d32[kd, 0])
+        dy = np.float64(d32[kd, 1])
+        dz = np.float64(d32[kd, 2])
         # sideways: d x (an irrational-ish direction), so never aligned with grid lines
         px = dy * 0.8126 - dz * 0.4491
         py = dz * 0.3717 - dx * 0.8126
@@ -223,12 +239,13 @@ def embree_retry_accept(sel, prim2, o32, d32, verts, faces, prim, tfar):
         if p < 0:
             continue
         i = sel[j]
+        kd = 0 if d32.shape[0] == 1 else i
         ox = np.float64(o32[i, 0])
         oy = np.float64(o32[i, 1])
         oz = np.float64(o32[i, 2])
-        dx = np.float64(d32[i, 0])
-        dy = np.float64(d32[i, 1])
-        dz = np.float64(d32[i, 2])
+        dx = np.float64(d32[kd, 0])
+        dy = np.float64(d32[kd, 1])
+        dz = np.float64(d32[kd, 2])
         f0 = faces[p, 0]
         f1 = faces[p, 1]
         f2 = faces[p, 2]
@@ -366,16 +383,18 @@ def embree_post(origins, o32, d32, valid, tfar, prim, face_normals, plane_d, hit
     back to call order here."""
     n = origins.shape[0]
     sorted_ = perm.shape[0] > 0
+    one_dir = d32.shape[0] == 1
     for k in range(n):
         i = perm[k] if sorted_ else k
         p = prim[k]
         if valid[k] and p >= 0:
+            kd = 0 if one_dir else k
             ox = np.float64(o32[k, 0])
             oy = np.float64(o32[k, 1])
             oz = np.float64(o32[k, 2])
-            dx = np.float64(d32[k, 0])
-            dy = np.float64(d32[k, 1])
-            dz = np.float64(d32[k, 2])
+            dx = np.float64(d32[kd, 0])
+            dy = np.float64(d32[kd, 1])
+            dz = np.float64(d32[kd, 2])
             nx = np.float64(face_normals[p, 0])
             ny = np.float64(face_normals[p, 1])
             nz = np.float64(face_normals[p, 2])

@@ -17,8 +17,9 @@ the geometric normal of the hit triangle turned to face the ray, ``dot(normal, d
 ``(0, 0, 0)`` and ``distance = inf``.  Directions need not be unit length.
 
 Cost (one core of this project's shared 2-core Xeon, ``bench/bench_terrain.py``): the Embree
-path about 13 us per call (checks, recentring, the Embree call, normals) plus 150 ns per ray
-for coherent rays (grid order) to 270 ns for incoherent ones (random order); the heightfield
+path about 13 us per call (checks, recentring, the Embree call, normals) plus ~145 ns per ray
+for coherent rays (grid order) to ~195 ns for incoherent ones (random order, traced in ground
+order and returned in call order), measured on 1M downward rays; the heightfield
 path about 8 us per call plus ~20 ns per vertical ray -- a slanted ray costs one step per grid
 cell it crosses inside the terrain's height band (~130 ns for 1.5 m rays at 30 degrees on
 0.5 m cells).  Misses over the terrain get a second Embree call (see below), usually empty.
@@ -26,7 +27,8 @@ cell it crosses inside the terrain's height band (~130 ns for 1.5 m rays at 30 d
 Embree can let a ray through exactly at a vertex shared by several triangles even with a
 robust scene (seen here: 1 in ~4,000 rays aimed at grid vertices at 45 degrees).  Misses whose
 ray crosses the terrain's box are therefore traced once more with the origin nudged sideways
-by 2e-6 x the terrain size; a retried hit counts only where the original ray itself meets
+by 2e-6 x the terrain size, and those still missed once more nudged to the other side; a
+retried hit counts only where the original ray itself meets
 that triangle (checked in float64 to one float32 ulp, its distance taken from the original
 ray), so the nudge never invents a hit near an edge.  Tests prove both.
 Both backends treat the far border of a grid as outside (Embree's edge tie-breaking there).
@@ -404,18 +406,21 @@ class Terrain:
         # computes each hit's distance itself
         prim = scene.run(o32, d32, dists=tfar)
         tf = tfar
-        # second look at misses over the terrain (Embree can slip through shared vertices)
-        args = (valid, prim, o32, d32, tf, self._local_lo, self._local_hi, self._nudge)
-        m = _K.embree_retry_prep(*args, _NO_IDX, _NO_ROWS)
-        if m:
+        # second look at misses over the terrain (Embree can slip through shared vertices),
+        # nudged to one side, then to the other for what is still missed (one side alone
+        # left 2 of 325,000 rays aimed at the vertices and edges of rough ground missing)
+        for nudge in (self._nudge, -self._nudge):
+            args = (valid, prim, o32, d32, tf, self._local_lo, self._local_hi, nudge)
+            m = _K.embree_retry_prep(*args, _NO_IDX, _NO_ROWS)
+            if not m:
+                break
             idx = np.empty(m, np.int64)
             o_r = np.empty((m, 3), np.float32)
             _K.embree_retry_prep(*args, idx, o_r)
-            sel = idx[:m]
-            r2 = scene.run(o_r[:m], d32 if d32.shape[0] == 1 else d32[sel], dists=tf[sel].copy(), output=1)
+            r2 = scene.run(o_r, d32 if d32.shape[0] == 1 else d32[idx], dists=tf[idx].copy(), output=1)
             # the nudged ray may also hit a triangle the original ray only passes near:
             # keep a retried hit only where the original ray meets that triangle
-            _K.embree_retry_accept(sel, r2["primID"], o32, d32, self._local_vertices,
+            _K.embree_retry_accept(idx, r2["primID"], o32, d32, self._local_vertices,
                                    self.faces, prim, tf)
         _K.embree_post(origins, o32, d32, valid, tf, prim, self.face_normals, self._plane_d, *out, perm)
         return out

@@ -540,3 +540,29 @@ def test_shared_direction_gives_the_bits_of_per_ray_directions(monkeypatch):
         assert shared.hit.any() and not shared.hit.all()
     zero = ground.raycast(o[:5], np.zeros((5, 3), np.float32))     # shared zero direction: misses
     assert not zero.hit.any() and np.isinf(zero.distance).all()
+
+
+def test_no_leaks_at_vertices_and_edges_of_rough_ground():
+    """Rays aimed exactly at grid vertices and edge midpoints of rough ground (heights jump up
+    to 2 m between 0.5 m cells), at 45 degrees and other slants: every ray that reaches its
+    target inside the grid hits, on both backends.  With a single one-sided Embree retry 2 of
+    325,000 such rays leaked through; the second, other-sided retry closes that."""
+    rng = np.random.default_rng(3)
+    h = (rng.random((129, 129)) * 2).astype(F)
+    t = Terrain.from_heightfield(h, 0.5)
+    s = np.arange(0.25, 63.76, 0.25)                 # vertices and edge midpoints
+    X, Z = np.meshgrid(s, s, indexing="ij")
+    n = X.size
+    ground = t.raycast(np.stack([X.ravel(), np.full(n, 10.0), Z.ravel()], 1).astype(F),
+                       np.tile(np.array([0, -1, 0], F), (n, 1)))
+    target = np.stack([X.ravel(), ground.point[:, 1], Z.ravel()], 1)
+    # rays that start over the grid and reach their target inside it (near the border a
+    # ray may legitimately pass over a peak and leave the grid)
+    inner = (target[:, 0] > 3) & (target[:, 0] < 60) & (target[:, 2] > 3) & (target[:, 2] < 60)
+    for dvec in ([1, -1, 1], [1, -1, 0], [0, -1, 1], [-1, -1, 1], [0.3, -1, 0.7]):
+        dv = np.array(dvec, float) / np.linalg.norm(dvec)
+        o = (target - 5 * dv).astype(F)
+        d = np.tile(dv.astype(F), (n, 1))
+        for be in ("embree", "heightfield"):
+            r = t.raycast(o, d, backend=be)
+            assert r.hit[inner].all(), (be, dvec, np.count_nonzero(~r.hit & inner))

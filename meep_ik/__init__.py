@@ -9,6 +9,10 @@ first use and cached on disk; call :func:`warmup` to pay that before the first f
 * Two-bone limbs with a pole: :func:`two_joint_ik`, :func:`two_bone_ik_batch`.
 * Ground: :class:`Terrain` (Embree or heightfield raycasts), :func:`terrain_contacts`.
 * One-bone surface alignment: :func:`align_bones`, :func:`align_bones_to_terrain`.
+* Skeletons: :class:`HumanoidBoneType`, :class:`BoneMapping`, :class:`Skeleton`,
+  :func:`forward_kinematics`, :func:`find_skeleton_bone_by_type` (``meep_ik.skeleton``).
+* The ECS layer (``meep_ik.ecs``): :class:`InverseKinematics` of :class:`IKConstraint`s,
+  :class:`InverseKinematicsSystem` dispatching to the ``"2BIK"`` and ``"1BSA"`` solvers.
 """
 __version__ = "0.1.0.dev0"
 
@@ -24,6 +28,14 @@ from .two_bone import two_bone_ik_batch, two_joint_ik, status_names  # noqa: F40
 from .terrain import RayHits, Terrain  # noqa: F401
 from .contact import Contacts, terrain_contacts  # noqa: F401
 from .one_bone import align_bones, align_bones_to_terrain  # noqa: F401
+from .skeleton import (  # noqa: F401
+    BoneMapping,
+    HumanoidBoneType,
+    Skeleton,
+    find_skeleton_bone_by_type,
+    forward_kinematics,
+)
+from .ecs import IKConstraint, InverseKinematics, InverseKinematicsSystem  # noqa: F401
 
 
 def warmup():

@@ -1,0 +1,358 @@
+"""ECS components: :class:`InverseKinematics` (a list of :class:`IKConstraint`) and
+:class:`Mesh` (a skeleton instance: its animated pose in, its IK pose out, a view flag).
+
+No drift, by construction: a Mesh keeps two poses.  ``animated`` is what animation wrote this
+frame (IK never writes it); ``pose`` is the output IK writes, recomputed from ``animated``
+every update.  So running the IK system once or twice on the same animated pose gives the
+same ``pose`` bit for bit (Meep writes the bone rotations in place, so its corrections pile
+up frame after frame).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .. import _validate as V
+from ..skeleton import HumanoidBoneType, Skeleton
+from .solvers import default_registry
+
+__all__ = ["IKConstraint", "InverseKinematics", "Pose", "Mesh"]
+
+_FIELDS = ("effector", "solver", "offset", "distance", "strength", "limit", "axis")
+_DEFAULTS = {"solver": "2BIK", "offset": 0.0, "distance": (0.0, 0.1), "strength": 1.0,
+             "limit": 0.9 * math.pi, "axis": None}
+
+
+def _distance(d):
+    if isinstance(d, np.ndarray):
+        d = d.tolist()
+    if not (isinstance(d, (tuple, list)) and len(d) == 2):
+        raise TypeError(f"distance: expected a pair (min, max) of numbers, got {d!r}")
+    lo = V.real("distance[0]", d[0], minimum=0.0)
+    hi = V.real("distance[1]", d[1], minimum=0.0)
+    if hi < lo:
+        raise ValueError(f"distance: expected min <= max, got ({lo}, {hi})")
+    return (lo, hi)
+
+
+def _axis(a):
+    if a is None:
+        return None
+    try:
+        v = np.array(a, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise TypeError(f"axis: expected 3 numbers (a bone-local direction) or None, got {a!r}") from None
+    if v.shape != (3,):
+        raise ValueError(f"axis: expected 3 numbers (x, y, z), got shape {v.shape}")
+    n = float(np.linalg.norm(v))
+    if not math.isfinite(n) or n < 1e-9:
+        raise ValueError(f"axis: expected a finite non-zero direction, got {v.tolist()}")
+    out = (v / n).astype(np.float32)
+    out.setflags(write=False)
+    return out
+
+
+class IKConstraint:
+    """One IK goal of an entity, validated on every assignment (so a frame never meets a bad
+    value).  Fields (Meep's, with its ``add`` defaults):
+
+    * ``effector``: :class:`~meep_ik.skeleton.HumanoidBoneType` (or its string) of the end bone.
+      2BIK: the effector C, its parent B and grandparent A (foot, shin, thigh).  1BSA: the
+      aligned bone, its parent the origin of the ground ray (foot, shin).  Required.
+    * ``solver``: registry key, ``"2BIK"`` (default) or ``"1BSA"``; unknown keys are an error here.
+    * ``offset``: metres along the contact normal, positive above the surface (default 0).
+    * ``distance``: ``(min, max)`` hover, as a fraction of the limb length, mapped to full /
+      no influence (default ``(0, 0.1)``); 0 <= min <= max.
+    * ``strength``: overall influence in [0, 1] (default 1).
+    * ``limit``: radians >= 0, the most any bone's rotation may change (default 0.9 pi).
+    * ``axis``: 1BSA only, the bone-local axis to align with the normal (3 numbers, stored as
+      a unit float32 vector); ``None`` (default) = the bone's rest-pose up.
+    """
+
+    __slots__ = ("_effector", "_solver", "_offset", "_distance", "_strength", "_limit", "_axis",
+                 "_registry", "_row")
+
+    def __init__(self, effector, solver="2BIK", offset=0.0, distance=(0.0, 0.1), strength=1.0,
+                 limit=0.9 * math.pi, axis=None, *, registry=None):
+        self._registry = default_registry if registry is None else registry
+        self._offset, self._distance, self._strength, self._limit = 0.0, (0.0, 0.1), 1.0, 0.9 * math.pi
+        self.effector = effector
+        self.solver = solver
+        self.offset = offset
+        self.distance = distance
+        self.strength = strength
+        self.limit = limit
+        self.axis = axis
+
+    def _pack(self):
+        # the solver reads these five per problem each frame: one tuple, no attribute walk
+        self._row = (self._offset, self._distance[0], self._distance[1], self._strength, self._limit)
+
+    @property
+    def effector(self) -> HumanoidBoneType:
+        return self._effector
+
+    @effector.setter
+    def effector(self, v):
+        self._effector = HumanoidBoneType.parse(v, "effector")
+
+    @property
+    def solver(self) -> str:
+        return self._solver
+
+    @solver.setter
+    def solver(self, v):
+        self._solver = self._registry.check_key(v, "solver")
+
+    @property
+    def offset(self) -> float:
+        return self._offset
+
+    @offset.setter
+    def offset(self, v):
+        self._offset = V.real("offset", v)
+        self._pack()
+
+    @property
+    def distance(self) -> tuple[float, float]:
+        return self._distance
+
+    @distance.setter
+    def distance(self, v):
+        self._distance = _distance(v)
+        self._pack()
+
+    @property
+    def strength(self) -> float:
+        return self._strength
+
+    @strength.setter
+    def strength(self, v):
+        self._strength = V.real("strength", v, minimum=0.0, maximum=1.0)
+        self._pack()
+
+    @property
+    def limit(self) -> float:
+        return self._limit
+
+    @limit.setter
+    def limit(self, v):
+        self._limit = V.real("limit", v, minimum=0.0)
+        self._pack()
+
+    @property
+    def axis(self):
+        return self._axis
+
+    @axis.setter
+    def axis(self, v):
+        self._axis = _axis(v)
+
+    def as_dict(self):
+        """The fields as a dict that :meth:`InverseKinematics.add` accepts."""
+        return {"effector": self._effector.value, "solver": self._solver, "offset": self._offset,
+                "distance": self._distance, "strength": self._strength, "limit": self._limit,
+                "axis": None if self._axis is None else self._axis.tolist()}
+
+    def __repr__(self):
+        return ("IKConstraint(" + ", ".join(f"{k}={v!r}" for k, v in self.as_dict().items()
+                                            if not (k == "axis" and v is None)) + ")")
+
+
+class InverseKinematics:
+    """Component: the IK constraints of one entity (``constraints``, a list, in add order).
+
+    ``registry``: the solver registry ``add`` checks solver keys against (default: the
+    global :data:`~meep_ik.ecs.solvers.default_registry`).
+    """
+
+    __slots__ = ("constraints", "_registry")
+
+    def __init__(self, constraints=(), *, registry=None):
+        self._registry = default_registry if registry is None else registry
+        self.constraints = []
+        for c in constraints:
+            self.add(c)
+
+    def add(self, spec=None, /, **fields):
+        """Create an :class:`IKConstraint` from a dict and/or keywords, append it, return it.
+
+        ``ik.add({"effector": "foot-left", "solver": "2BIK", "offset": 0.05,
+        "distance": (0, 0.3)})``.  Fields: effector (required), solver, offset, distance,
+        strength, limit, axis, with Meep's defaults (see :class:`IKConstraint`); the seed
+        page's ``distanceMin`` / ``distanceMax`` are accepted for ``distance``.  An unknown
+        field name, unknown solver key or out-of-range value raises TypeError / ValueError
+        naming it, and nothing is added.  An IKConstraint may be passed as ``spec`` too.
+        """
+        if isinstance(spec, IKConstraint):
+            if fields:
+                raise TypeError("add: pass either an IKConstraint or fields, not both")
+            self._registry.check_key(spec.solver, "solver")
+            self.constraints.append(spec)
+            return spec
+        if spec is None:
+            spec = {}
+        if not isinstance(spec, dict):
+            raise TypeError(f"add: expected a dict of constraint fields, got {type(spec).__name__}")
+        both = set(spec) & set(fields)
+        if both:
+            raise TypeError(f"add: {sorted(both)} given both in the dict and as keywords")
+        f = {**spec, **fields}
+        for k in f:
+            if not isinstance(k, str):
+                raise TypeError(f"add: field names must be str, got {k!r}")
+        if "distanceMin" in f or "distanceMax" in f:
+            if "distance" in f:
+                raise ValueError("add: give either distance or distanceMin/distanceMax, not both")
+            d0 = _DEFAULTS["distance"]
+            f["distance"] = (f.pop("distanceMin", d0[0]), f.pop("distanceMax", d0[1]))
+        unknown = sorted(set(f) - set(_FIELDS))
+        if unknown:
+            raise ValueError(f"add: unknown field(s) {unknown}; constraint fields are "
+                             f"{', '.join(_FIELDS)}")
+        if "effector" not in f:
+            raise ValueError("add: 'effector' is required (a HumanoidBoneType such as 'foot-left')")
+        c = IKConstraint(**{**_DEFAULTS, **f}, registry=self._registry)
+        self.constraints.append(c)
+        return c
+
+    def __len__(self):
+        return len(self.constraints)
+
+    def __iter__(self):
+        return iter(self.constraints)
+
+    def __repr__(self):
+        return f"InverseKinematics({self.constraints!r})"
+
+
+class Pose:
+    """Local pose of one skeleton instance: ``local_positions`` (n, 3) and ``local_rotations``
+    (n, 4) float32 C-contiguous writable arrays (x, y, z, w), caller-owned and never copied."""
+
+    __slots__ = ("local_positions", "local_rotations")
+
+    def __init__(self, local_positions, local_rotations):
+        V.array("local_positions", local_positions, (None, 3), writable=True)
+        V.array("local_rotations", local_rotations, (local_positions.shape[0], 4), writable=True)
+        V.no_alias([("local_rotations", local_rotations)], [("local_positions", local_positions)])
+        self.local_positions = local_positions
+        self.local_rotations = local_rotations
+
+    @classmethod
+    def rest(cls, skeleton):
+        """A new pose holding a copy of ``skeleton``'s rest pose."""
+        return cls(skeleton.rest_positions.copy(), skeleton.rest_rotations.copy())
+
+    def copy(self):
+        return Pose(self.local_positions.copy(), self.local_rotations.copy())
+
+    def _check(self, name, n):
+        V.array(f"{name}.local_positions", self.local_positions, (n, 3), writable=True)
+        V.array(f"{name}.local_rotations", self.local_rotations, (n, 4), writable=True)
+
+
+def _vec(name, v, k, unit=False):
+    try:
+        a = np.array(v, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name}: expected {k} numbers, got {v!r}") from None
+    if a.shape != (k,):
+        raise ValueError(f"{name}: expected {k} numbers, got shape {a.shape}")
+    if not np.isfinite(a).all():
+        raise ValueError(f"{name}: contains NaN or inf; pass finite values")
+    if unit:
+        n = float(np.linalg.norm(a))
+        if abs(n - 1.0) > 1e-3:
+            raise ValueError(f"{name}: expected a unit quaternion (x, y, z, w), got length {n:.6g}")
+        a /= n
+    a.setflags(write=False)
+    return a
+
+
+class Mesh:
+    """Component: one instance of a skeleton in the world.
+
+    ``skeleton``: its :class:`~meep_ik.skeleton.Skeleton`.  ``animated``: the input
+    :class:`Pose` (default: a copy of the rest pose) that animation writes each frame; IK
+    only reads it.  ``pose``: the output Pose that :class:`InverseKinematicsSystem` writes
+    (animated pose + IK corrections; starts as a copy of ``animated``); it must not share
+    memory with ``animated``.  ``position`` (3,) / ``rotation`` (4,, x, y, z, w): the
+    model-to-world transform of the skeleton's roots (float64, read-only arrays; assign new
+    values).  ``in_view``: Meep's ``MeshFlags.InView``; the IK system skips a mesh that is not
+    in view and leaves both its poses untouched.
+    """
+
+    __slots__ = ("_skeleton", "animated", "pose", "_position", "_rotation", "_in_view")
+
+    def __init__(self, skeleton, animated=None, *, pose=None, position=(0.0, 0.0, 0.0),
+                 rotation=(0.0, 0.0, 0.0, 1.0), in_view=True):
+        if not isinstance(skeleton, Skeleton):
+            raise TypeError(f"skeleton: expected a meep_ik.skeleton.Skeleton, got {type(skeleton).__name__}")
+        self._skeleton = skeleton
+        n = len(skeleton)
+        self.animated = Pose.rest(skeleton) if animated is None else animated
+        if not isinstance(self.animated, Pose):
+            raise TypeError(f"animated: expected a Pose, got {type(self.animated).__name__}")
+        self.animated._check("animated", n)
+        self.pose = self.animated.copy() if pose is None else pose
+        if not isinstance(self.pose, Pose):
+            raise TypeError(f"pose: expected a Pose, got {type(self.pose).__name__}")
+        self._check()
+        self.position = position
+        self.rotation = rotation
+        self.in_view = in_view
+
+    @property
+    def skeleton(self):
+        return self._skeleton
+
+    @property
+    def position(self):
+        return self._position
+
+    @position.setter
+    def position(self, v):
+        self._position = _vec("position", v, 3)
+
+    @property
+    def rotation(self):
+        return self._rotation
+
+    @rotation.setter
+    def rotation(self, v):
+        self._rotation = _vec("rotation", v, 4, unit=True)
+
+    @property
+    def in_view(self) -> bool:
+        return self._in_view
+
+    @in_view.setter
+    def in_view(self, v):
+        if not isinstance(v, (bool, np.bool_)):
+            raise TypeError(f"in_view: expected a bool, got {type(v).__name__}")
+        self._in_view = bool(v)
+
+    def _check(self):
+        """Shapes/dtypes of both poses and no aliasing between them (run by every update
+        before anything is written)."""
+        n = len(self._skeleton)
+        if not isinstance(self.animated, Pose) or not isinstance(self.pose, Pose):
+            raise TypeError("Mesh.animated and Mesh.pose must be Pose objects")
+        self.animated._check("animated", n)
+        self.pose._check("pose", n)
+        V.no_alias([("pose.local_positions", self.pose.local_positions),
+                    ("pose.local_rotations", self.pose.local_rotations)],
+                   [("animated.local_positions", self.animated.local_positions),
+                    ("animated.local_rotations", self.animated.local_rotations)])
+
+    def world_pose(self, animated=False, dtype=np.float32):
+        """World transforms ``((n, 3), (n, 4))`` of the output pose (or of the animated pose
+        with ``animated=True``), by forward kinematics; ``dtype`` float32 or float64."""
+        p = self.animated if animated else self.pose
+        return self._skeleton.forward_kinematics(p.local_positions, p.local_rotations,
+                                                 self._position, self._rotation, dtype=dtype)
+
+    def __repr__(self):
+        return f"Mesh({self._skeleton!r}, in_view={self._in_view})"

@@ -1,0 +1,401 @@
+"""IK solvers of the ECS layer, their registry, and what they are handed each frame.
+
+Each frame :class:`~meep_ik.ecs.InverseKinematicsSystem` builds one :class:`IKFrame` (the
+local poses of every visible IK entity, concatenated into flat float32 arrays, and their
+world transforms by forward kinematics) and one :class:`IKProblem` per constraint, queued
+under the constraint's solver key.  Then every registered solver, in registry order, solves
+its whole queue in one go: gathering rows, one :func:`~meep_ik.contact.terrain_contacts`
+call (two batched raycasts) and one batched solver call for all problems, never one call per
+entity.  (Only where one constraint's effector hangs below a bone another constraint of the
+same solver and entity writes -- 1BSA on a foot and on its toe -- is the queue split into
+batches solved one after the other, so the later ones see the earlier writes.)  Solvers
+write local rotations into the frame and call :meth:`IKFrame.changed`; the system copies
+them to each mesh's output pose at the end.
+
+Built in (:data:`default_registry`):
+
+* ``"2BIK"`` :class:`TwoBoneInverseKinematicsSolver`, order 0 -- legs / arms on the ground.
+* ``"1BSA"`` :class:`OneBoneSurfaceAlignmentSolver`, order 10 -- feet on the ground normal,
+  after 2BIK so the foot is aligned where the leg put it.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .. import _validate as V
+from ..contact import terrain_contacts
+from ..one_bone import align_bones_to_terrain
+from ..quat import q_conj, q_mul
+from ..skeleton import _fk
+from ..two_bone import NON_FINITE, two_bone_ik_batch
+
+__all__ = [
+    "IKProblem", "IKFrame", "IKSolver", "SolveReport", "TwoBoneInverseKinematicsSolver",
+    "OneBoneSurfaceAlignmentSolver", "SolverRegistry", "default_registry", "register_solver",
+    "clamp_rotation_delta",
+]
+
+
+class IKProblem:
+    """One constraint of one entity, queued for its solver this frame.
+
+    ``entity``: the entity id; ``mesh`` / ``constraint``: its Mesh and IKConstraint;
+    ``index``: the constraint's position in ``InverseKinematics.constraints``; ``base``: the
+    row of the entity's bone 0 in the frame's flat arrays; ``bones``: the chain's rows in
+    those arrays, root-most first, effector last (``(thigh, shin, foot)`` for 2BIK,
+    ``(shin, foot)`` for 1BSA).  Problems are pooled by the system: valid until the next
+    ``update``.
+    """
+
+    __slots__ = ("entity", "mesh", "constraint", "index", "base", "bones")
+
+    def __init__(self):
+        self.entity = self.mesh = self.constraint = None
+        self.index = self.base = 0
+        self.bones = ()
+
+    def _set(self, entity, mesh, constraint, index, base, bones):
+        self.entity, self.mesh, self.constraint = entity, mesh, constraint
+        self.index, self.base, self.bones = index, base, bones
+        return self
+
+    def __repr__(self):
+        if self.constraint is None:
+            return "IKProblem()"
+        return (f"IKProblem(entity={self.entity}, effector={self.constraint.effector.value!r}, "
+                f"solver={self.constraint.solver!r}, bones={self.bones})")
+
+
+class SolveReport:
+    """What one solver did to its queue (row i = problem i of ``system.queues[key]``).
+
+    ``contacts``: the contact step's output (:class:`~meep_ik.contact.Contacts`); ``weight``:
+    (N,) float32, strength x influence; ``written``: (N,) bool, problems that wrote rotations;
+    ``status``: (N,) uint8 2BIK status bits of the *unclamped* solve (None for 1BSA);
+    ``clamped``: (N,) bool, 2BIK limbs whose A or B rotation delta was cut to ``limit`` -- the
+    effector then stops short of the contact even where ``status`` says reached (None for 1BSA,
+    whose limit is applied inside :func:`~meep_ik.one_bone.align_bones`).
+    """
+
+    __slots__ = ("contacts", "weight", "written", "status", "clamped")
+
+    def __init__(self, contacts, weight, written, status=None, clamped=None):
+        self.contacts, self.weight, self.written, self.status = contacts, weight, written, status
+        self.clamped = clamped
+
+    @classmethod
+    def concatenate(cls, reports):
+        """One report from the reports of consecutive parts of a queue (in queue order)."""
+        def cat(field):
+            parts = [getattr(r, field) for r in reports]
+            return None if any(x is None for x in parts) else np.concatenate(parts)
+        contacts = type(reports[0].contacts)(*(np.concatenate(f) for f in
+                                               zip(*(r.contacts for r in reports))))
+        return cls(contacts, cat("weight"), cat("written"), cat("status"), cat("clamped"))
+
+
+class IKFrame:
+    """The visible IK entities' poses for one ``update``, as flat arrays (one row per bone).
+
+    ``local_positions`` (B, 3) and ``local_rotations`` (B, 4) float32: a copy of the animated
+    pose; solvers write ``local_rotations`` (and call :meth:`changed`).  ``terrain``: the
+    world's terrain.  ``up``: (3,) float64 world up.  :meth:`world` gives the world transforms
+    of the current local pose.  ``reports``: solver key -> :class:`SolveReport`.
+    """
+
+    def __init__(self, terrain, up, local_positions, local_rotations, parents, levels,
+                 root_positions, root_rotations):
+        self.terrain = terrain
+        self.up = up
+        self.local_positions = local_positions
+        self.local_rotations = local_rotations
+        self.parents = parents
+        self._levels = levels
+        self._root_pos = root_positions
+        self._root_rot = root_rotations
+        self._world = None
+        self.reports = {}
+
+    def world(self):
+        """``(world_positions (B, 3) float64, world_rotations (B, 4) float32)`` of the current
+        local pose; recomputed (float64 forward kinematics, per depth level) after
+        :meth:`changed`.  Positions stay float64 so entities far from the world origin keep
+        their precision (solvers recentre each limb before any float32 step)."""
+        if self._world is None:
+            wp, wr = _fk(self.parents, self._levels,
+                         self.local_positions[None].astype(np.float64),
+                         self.local_rotations[None].astype(np.float64),
+                         self._root_pos[None], self._root_rot[None])
+            self._world = (np.ascontiguousarray(wp[0]), np.ascontiguousarray(wr[0], np.float32))
+        return self._world
+
+    def changed(self):
+        """Tell the frame its local rotations were written (the next :meth:`world` recomputes)."""
+        self._world = None
+
+
+class IKSolver:
+    """Base of a registered solver.  ``chain_length``: bones per problem ending at the effector
+    (3: A, B, C for a limb).  Subclasses implement :meth:`solve` and :meth:`written_bones`."""
+
+    chain_length = 1
+
+    def written_bones(self, bones):
+        """Columns of the (N, chain_length) bone rows that :meth:`solve` writes."""
+        return bones
+
+    def solve(self, problems, frame):  # pragma: no cover - interface
+        """Solve every problem of the list (the queue, or one dependency batch of it) in one
+        batched pass, reading ``frame.world()``, writing ``frame.local_rotations`` (then
+        calling ``frame.changed()``); return a :class:`SolveReport` (or None)."""
+        raise NotImplementedError
+
+
+def _rows(problems):
+    """(N, k) int64 bone rows and (5, N) float64 parameters (offset, dmin, dmax, strength,
+    limit; each row C-contiguous, as the batch functions want) of a queue."""
+    bones = np.array([p.bones for p in problems], np.int64)
+    params = np.ascontiguousarray(np.array([p.constraint._row for p in problems], np.float64).T)
+    return bones, params
+
+
+def clamp_rotation_delta(old, new, limit):
+    """``new`` rotations limited to at most ``limit`` radians from ``old``; returns a new array.
+
+    ``old``, ``new``: (n, 4) float32 C-contiguous unit quaternions (x, y, z, w), e.g. local
+    rotations before and after a solve.  ``limit``: a number or an (n,) float32 / float64
+    array, radians >= 0.  The delta ``d = old^-1 * new`` (shortest path) is cut to the limit
+    about its own axis, so row i of the result is ``old * d'`` with ``angle(d') = limit``
+    exactly (to float32 rounding) where the limit binds, and equal to ``new`` bit for bit
+    elsewhere.  The result is always a new (n, 4) float32 array (never ``new`` itself).
+    TypeError / ValueError naming the argument for a wrong type, shape or value.
+    """
+    V.array("old", old, (None, 4), np.float32)
+    n = old.shape[0]
+    V.array("new", new, (n, 4), np.float32)
+    limit = _limits(limit, n)
+    out, _ = _clamp(old, new, limit)
+    return new.copy() if out is new else out
+
+
+def _limits(limit, n):
+    """A scalar or (n,) limit -> an (n,) float64 array >= 0 (checked, named ``limit``)."""
+    if isinstance(limit, np.ndarray) and limit.ndim > 0:
+        if limit.dtype not in (np.float32, np.float64):
+            raise TypeError(f"limit: expected a number or an (n,) float32/float64 array, got "
+                            f"dtype {limit.dtype}; use np.asarray(limit, dtype=np.float32)")
+        if limit.shape != (n,):
+            raise ValueError(f"limit: expected shape ({n},), one limit per rotation, got {limit.shape}")
+        lim = limit.astype(np.float64)
+    else:
+        lim = np.full(n, V.real("limit", limit.item() if isinstance(limit, np.ndarray) else limit))
+    if not np.isfinite(lim).all():
+        raise ValueError("limit: contains NaN or inf; pass finite values")
+    if (lim < 0).any():
+        raise ValueError(f"limit: expected values >= 0, got min {lim.min()}")
+    return lim
+
+
+def _clamp(old, new, limit):
+    """``(result, clamped mask)``; ``result is new`` when nothing binds (no checks: internal)."""
+    o = old.astype(np.float64)
+    d = q_mul(q_conj(o), new.astype(np.float64))
+    d *= np.where(d[:, 3:] < 0, -1.0, 1.0)
+    s = np.linalg.norm(d[:, :3], axis=1)
+    ang = 2.0 * np.arctan2(s, d[:, 3])
+    over = ang > limit
+    if not over.any():
+        return new, over
+    half = 0.5 * limit[over]
+    axis = d[over, :3] / s[over, None]
+    dc = np.concatenate([axis * np.sin(half)[:, None], np.cos(half)[:, None]], axis=1)
+    out = new.copy()
+    q = q_mul(o[over], dc)
+    out[over] = (q / np.linalg.norm(q, axis=1, keepdims=True)).astype(np.float32)
+    return out, over
+
+
+class TwoBoneInverseKinematicsSolver(IKSolver):
+    """``"2BIK"``: a limb (A = effector's grandparent, B = parent, C = effector, e.g. thigh,
+    shin, foot) reaches the ground under C.
+
+    Per queue: :func:`~meep_ik.contact.terrain_contacts` (ray 1 from A toward C, ray 2 back
+    along the normal; ``distance`` normalised by the limb length ``|AB| + |BC|``; ``offset``
+    metres along the normal), then one :func:`~meep_ik.two_bone.two_bone_ik_batch` to the
+    contact point weighted by ``strength x influence``, keeping each limb's current bend plane;
+    then every rotation delta of A and B (local, ``old^-1 new``) is clamped to ``limit``.
+    Limbs with no ground hit, zero weight, a zero-length limb or non-finite pose are left
+    exactly as they were.  ``eps`` (metres) keeps limbs off full extension.
+    """
+
+    chain_length = 3
+
+    def __init__(self, eps=1e-3, soften=0.0, parallel=False):
+        self.eps = V.real("eps", eps, minimum=0.0)
+        self.soften = V.real("soften", soften, minimum=0.0, maximum=1.0)
+        self.parallel = bool(parallel)
+
+    def written_bones(self, bones):
+        return bones[:, :2]
+
+    def solve(self, problems, frame):
+        bones, prm = _rows(problems)
+        ia, ib, ic = bones[:, 0], bones[:, 1], bones[:, 2]
+        wp, wr = frame.world()
+        A, B, C = wp[ia], wp[ib], wp[ic]                     # float64 world positions
+        limb = np.linalg.norm(B - A, axis=1) + np.linalg.norm(C - B, axis=1)
+        ok = limb > 1e-6
+        contacts = terrain_contacts(frame.terrain, A, C, np.where(ok, limb, 1.0),
+                                    offset=prm[0], distance=(prm[1], prm[2]))
+        weight = (prm[3] * contacts.influence * ok).astype(np.float32)
+        lr = frame.local_rotations
+        a_lr0, b_lr0 = lr[ia], lr[ib]
+        a_lr, b_lr = a_lr0.copy(), b_lr0.copy()
+        # the limb solve is translation invariant: recentre on A before the float32 cast, so
+        # a character 10 km from the origin is solved as precisely as one at it
+        f32 = np.float32
+        status = two_bone_ik_batch(np.zeros_like(A, f32), (B - A).astype(f32), (C - A).astype(f32),
+                                   (contacts.point - A).astype(f32), self.eps, wr[ia], wr[ib],
+                                   a_lr, b_lr, weight=weight, soften=self.soften,
+                                   parallel=self.parallel)
+        a_lr, a_over = _clamp(a_lr0, a_lr, prm[4])
+        b_lr, b_over = _clamp(b_lr0, b_lr, prm[4])
+        written = contacts.hit & (weight > 0) & ((status & NON_FINITE) == 0)
+        if written.any():
+            lr[ia[written]] = a_lr[written]
+            lr[ib[written]] = b_lr[written]
+            frame.changed()
+        return SolveReport(contacts, weight, written, status, (a_over | b_over) & written)
+
+
+class OneBoneSurfaceAlignmentSolver(IKSolver):
+    """``"1BSA"``: the effector bone (e.g. a foot) turns so a bone-local axis meets the ground
+    normal; its parent (the shin) is where ray 1 starts.
+
+    Per queue: one :func:`~meep_ik.one_bone.align_bones_to_terrain` (contact step with
+    ``distance`` normalised by ``|parent -> bone|``, then shortest-arc alignment clamped to
+    ``limit``, slerped by ``strength x influence``).  The axis is the constraint's ``axis``,
+    or by default the bone-local direction that points world-up in the skeleton's rest pose
+    (a flat foot on flat ground stays flat).  Bones with no hit or zero weight are unchanged.
+    """
+
+    chain_length = 2
+
+    def written_bones(self, bones):
+        return bones[:, 1:]
+
+    def solve(self, problems, frame):
+        bones, prm = _rows(problems)
+        ip, ic = bones[:, 0], bones[:, 1]
+        axes = np.empty((len(problems), 3), np.float32)
+        rest = {}                 # skeleton -> its (n, 3) rest-up axes, looked up once
+        for i, p in enumerate(problems):
+            ax = p.constraint.axis
+            if ax is None:
+                sk = p.mesh.skeleton
+                r = rest.get(sk)
+                if r is None:
+                    r = rest[sk] = sk.rest_local_axes(frame.up)
+                ax = r[p.bones[1] - p.base]
+            axes[i] = ax
+        wp, wr = frame.world()
+        P, C = wp[ip], wp[ic]
+        length = np.linalg.norm(C - P, axis=1)
+        ok = length > 1e-6
+        strength = (prm[3] * ok).astype(np.float32)
+        lr = frame.local_rotations
+        rot = lr[ic]
+        # positions float64 (the contact step keeps them so); alignment needs no positions
+        out, contacts = align_bones_to_terrain(
+            frame.terrain, rot, axes, P, C, np.where(ok, length, 1.0),
+            offset=prm[0], distance=(prm[1], prm[2]), strength=strength,
+            limit=prm[4].astype(np.float32), parent_rotations=wr[ip])
+        weight = (strength * contacts.influence).astype(np.float32)
+        written = contacts.hit & (weight > 0)
+        if written.any():
+            lr[ic[written]] = out[written]
+            frame.changed()
+        return SolveReport(contacts, weight, written)
+
+
+class SolverRegistry:
+    """Solvers by string key, run in ``order`` (ties: registration order).
+
+    ``register(key, solver, order=None, replace=False)``; ``get(key)`` raises a ValueError
+    naming the registered keys for an unknown one.
+    """
+
+    def __init__(self):
+        self._solvers = {}
+        self._order = {}
+
+    def register(self, key, solver, order=None, replace=False):
+        """Add ``solver`` (an :class:`IKSolver`) under ``key``; ``order`` (int, default: after
+        every registered solver) fixes when its queue runs."""
+        if not isinstance(key, str) or not key:
+            raise TypeError(f"key: expected a non-empty str, got {key!r}")
+        chain = getattr(solver, "chain_length", None)
+        if not (callable(getattr(solver, "solve", None)) and isinstance(chain, int) and chain >= 1):
+            raise TypeError("solver: expected an IKSolver (a solve(problems, frame) method and an "
+                            "int chain_length >= 1)")
+        if key in self._solvers and not replace:
+            raise ValueError(f"key: {key!r} is already registered; pass replace=True to replace it")
+        if order is None:
+            order = max(self._order.values(), default=-1) + 1
+        if isinstance(order, bool) or not isinstance(order, (int, np.integer)):
+            raise TypeError(f"order: expected an int, got {type(order).__name__}")
+        order = int(order)
+        self._solvers.pop(key, None)
+        self._order.pop(key, None)
+        self._solvers[key] = solver
+        self._order[key] = order
+        return solver
+
+    def check_key(self, key, name="solver"):
+        """``key`` if registered; TypeError / ValueError naming the registered keys otherwise."""
+        if not isinstance(key, str):
+            raise TypeError(f"{name}: expected a solver key (str), got {type(key).__name__}")
+        if key not in self._solvers:
+            known = ", ".join(repr(k) for k in self.keys())
+            raise ValueError(f"{name}: unknown solver key {key!r}; registered keys are {known} "
+                             "(add one with meep_ik.ecs.register_solver)")
+        return key
+
+    def get(self, key):
+        return self._solvers[self.check_key(key)]
+
+    def keys(self):
+        """Keys in run order."""
+        regs = list(self._solvers)
+        return sorted(regs, key=lambda k: (self._order[k], regs.index(k)))
+
+    def ordered(self):
+        """``[(key, solver), ...]`` in run order."""
+        return [(k, self._solvers[k]) for k in self.keys()]
+
+    def copy(self):
+        r = SolverRegistry()
+        for k in self.keys():
+            r.register(k, self._solvers[k], order=self._order[k])
+        return r
+
+    def __contains__(self, key):
+        return key in self._solvers
+
+    def __len__(self):
+        return len(self._solvers)
+
+    def __repr__(self):
+        return "SolverRegistry(" + ", ".join(f"{k!r}: order {self._order[k]}" for k in self.keys()) + ")"
+
+
+#: The registry constraints and systems use unless given another.
+default_registry = SolverRegistry()
+default_registry.register("2BIK", TwoBoneInverseKinematicsSolver(), order=0)
+default_registry.register("1BSA", OneBoneSurfaceAlignmentSolver(), order=10)
+
+
+def register_solver(key, solver, order=None, replace=False):
+    """Register ``solver`` under ``key`` in :data:`default_registry` (see
+    :meth:`SolverRegistry.register`)."""
+    return default_registry.register(key, solver, order=order, replace=replace)

@@ -1,0 +1,792 @@
+"""The ECS layer: constraints, solver registry, and InverseKinematicsSystem on crowds."""
+import math
+import os
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+from scipy.spatial.transform import Rotation as R
+
+from meep_ik import Terrain
+from meep_ik.ecs import (
+    IKConstraint,
+    IKSolver,
+    InverseKinematics,
+    InverseKinematicsSystem,
+    Mesh,
+    OneBoneSurfaceAlignmentSolver,
+    Pose,
+    SolverRegistry,
+    TwoBoneInverseKinematicsSolver,
+    World,
+    clamp_rotation_delta,
+    default_registry,
+)
+from meep_ik.skeleton import HumanoidBoneType, Skeleton, humanoid_skeleton
+
+F = np.float32
+SK = humanoid_skeleton()
+ANKLE = 0.06                 # the humanoid's ankle height: the 2BIK / 1BSA offset
+LEG = 0.88                   # its thigh + shin
+CMU_BVH = "/usr/share/assimp/models/BVH/01_01.bvh"
+
+
+# ------------------------------------------------------------------ helpers
+
+def fk_scipy(mesh, pose=None):
+    """Independent forward kinematics of a mesh's pose (scipy Rotations, bone by bone)."""
+    sk = mesh.skeleton
+    p = mesh.pose if pose is None else pose
+    base_r = R.from_quat(np.asarray(mesh.rotation, np.float64))
+    base_p = np.asarray(mesh.position, np.float64)
+    wr, wp = [None] * len(sk), np.zeros((len(sk), 3))
+    for i, par in enumerate(sk.parents):
+        lr = R.from_quat(p.local_rotations[i].astype(np.float64))
+        lp = p.local_positions[i].astype(np.float64)
+        pr, pp = (base_r, base_p) if par < 0 else (wr[par], wp[par])
+        wr[i] = pr * lr
+        wp[i] = pp + pr.apply(lp)
+    return wp, wr
+
+
+def angle(a, b):
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    return float(np.arctan2(np.linalg.norm(np.cross(a, b)), np.dot(a, b)))
+
+
+def hills(nx=48, spacing=0.25):
+    x = np.arange(nx)[:, None] * spacing
+    z = np.arange(nx)[None, :] * spacing
+    h = 0.12 * x + 0.35 * np.sin(0.7 * x) * np.cos(0.5 * z)
+    return Terrain.from_heightfield(h.astype(F), spacing)
+
+
+def plane(slope_deg=15.0, nx=48, spacing=0.25, origin=(0.0, 0.0, 0.0)):
+    """A tilted plane rising along +x through ``origin``: normal (-sin, cos, 0)."""
+    x = np.arange(nx)[:, None] * spacing + 0 * np.arange(nx)[None, :]
+    h = np.tan(np.radians(slope_deg)) * x
+    return Terrain.from_heightfield(h.astype(F), spacing, origin=origin)
+
+
+def dem():
+    from matplotlib import cbook
+
+    d = cbook.get_sample_data("jacksboro_fault_dem.npz")["elevation"].astype(F)[:60, :60]
+    return Terrain.from_heightfield((d - d.min()) * F(0.5 / 74.5), 0.5)
+
+
+def ground_y(terrain, x, z):
+    r = terrain.raycast(np.array([[x, 1e4, z]]), np.array([[0.0, -1.0, 0.0]]))
+    assert r.hit[0]
+    return float(r.point[0, 1])
+
+
+def leg_pose(rng, sk=SK):
+    """An animated pose: random knee bends and small foot turns on the rest pose."""
+    pose = Pose.rest(sk)
+    for side in ("left", "right"):
+        t, s, f = (sk.bone_by_type(f"{b}-{side}") for b in ("thigh", "shin", "foot"))
+        pose.local_rotations[t] = R.from_euler("x", rng.uniform(-0.3, 0.1)).as_quat()
+        pose.local_rotations[s] = R.from_euler("x", rng.uniform(0.0, 0.5)).as_quat()
+        pose.local_rotations[f] = R.from_euler("xz", rng.uniform(-0.3, 0.3, 2)).as_quat()
+    return pose
+
+
+def crowd_specs(terrain, n, seed, lo=2.0, hi=10.0, shift=(0.0, 0.0), **fields):
+    """n entity specs (mesh kwargs, constraint fields): feet from ~0.25 m deep to hovering."""
+    rng = np.random.default_rng(seed)
+    specs = []
+    for _ in range(n):
+        x, z = rng.uniform(lo, hi, 2) + np.asarray(shift)
+        y = ground_y(terrain, x, z) + rng.uniform(-0.25, 0.05)
+        yaw = R.from_euler("y", rng.uniform(-np.pi, np.pi)).as_quat()
+        specs.append(dict(position=(x, y, z), rotation=yaw, animated=leg_pose(rng)))
+    f2 = {"offset": ANKLE, "distance": (0.0, 0.3), **fields}
+    f1 = {"offset": ANKLE, "distance": (0.0, 0.3), **fields}
+    return specs, f2, f1
+
+
+def build(terrain, specs, f2, f1, registry=None, order=("2BIK", "1BSA"), in_view=None):
+    world = World(terrain)
+    system = world.add_system(InverseKinematicsSystem(registry=registry))
+    meshes = []
+    for i, s in enumerate(specs):
+        ik = InverseKinematics(registry=registry)
+        for side in ("left", "right"):
+            for key in order:
+                ik.add({"effector": f"foot-{side}", "solver": key, **(f2 if key == "2BIK" else f1)})
+        mesh = Mesh(SK, s["animated"].copy(), position=s["position"], rotation=s["rotation"],
+                    in_view=True if in_view is None else bool(in_view[i]))
+        world.create_entity(mesh, ik)
+        meshes.append(mesh)
+    return world, system, meshes
+
+
+def check_feet_on_ground(system, terrain, min_checked=10, normal_of=None):
+    """Feet with full 2BIK weight that reached: FK (scipy) puts the ankle on the contact and
+    ``offset`` above the ground along the normal; feet with full 1BSA weight: rest-up axis on
+    the normal.  ``normal_of(point)``: an independent ground normal (default: a raycast)."""
+    r2, r1 = system.frame.reports["2BIK"], system.frame.reports["1BSA"]
+    checked = aligned = 0
+    for i, p in enumerate(system.queues["2BIK"]):
+        if r2.weight[i] < 1.0 or (r2.status[i] & 1):
+            continue
+        wp, _ = fk_scipy(p.mesh)
+        foot = wp[p.bones[2] - p.base]
+        assert np.linalg.norm(foot - r2.contacts.point[i]) < 1e-4 * LEG
+        n = r2.contacts.normal[i].astype(np.float64) if normal_of is None else normal_of(foot)
+        hit = terrain.raycast((foot + n)[None], (-n)[None])      # float64 rays
+        assert hit.hit[0] and abs(hit.distance[0] - (1.0 + ANKLE)) < 1e-4 * LEG
+        checked += 1
+    for i, p in enumerate(system.queues["1BSA"]):
+        if r1.weight[i] < 0.9999:
+            continue
+        wp, wr = fk_scipy(p.mesh)
+        c = p.bones[1] - p.base
+        up = wr[c].apply([0.0, 1.0, 0.0])            # the humanoid's feet: rest local up = +Y
+        n = r1.contacts.normal[i] if normal_of is None else normal_of(wp[c])
+        assert angle(up, n) <= 1e-4
+        aligned += 1
+    assert checked >= min_checked and aligned >= min_checked, (checked, aligned)
+    return checked, aligned
+
+
+# ------------------------------------------------------------------ add() and IKConstraint
+
+def test_add_defaults_are_meeps():
+    ik = InverseKinematics()
+    c = ik.add({"effector": "foot-left"})
+    assert ik.constraints == [c] and isinstance(c, IKConstraint)
+    assert c.effector is HumanoidBoneType.FOOT_LEFT
+    assert c.solver == "2BIK" and c.offset == 0.0 and c.distance == (0.0, 0.1)
+    assert c.strength == 1.0 and c.limit == pytest.approx(0.9 * math.pi) and c.axis is None
+
+
+def test_add_forms():
+    ik = InverseKinematics()
+    c = ik.add(effector=HumanoidBoneType.FOOT_RIGHT, solver="1BSA", offset=-0.02,
+               distance=[0.1, 0.5], strength=0.25, limit=1, axis=(0, 0, 2))
+    assert (c.solver, c.offset, c.distance, c.strength, c.limit) == ("1BSA", -0.02, (0.1, 0.5), 0.25, 1.0)
+    np.testing.assert_array_equal(c.axis, np.array([0, 0, 1], F))
+    # the seed page's distanceMin / distanceMax spelling
+    d = ik.add({"effector": "foot-left", "distanceMin": 0.05, "distanceMax": 0.3})
+    assert d.distance == (0.05, 0.3)
+    assert ik.add({"effector": "foot-left", "distanceMax": 0.3}).distance == (0.0, 0.3)
+    e = ik.add(IKConstraint("hand-left", offset=0.1))
+    assert ik.constraints[-1] is e and len(ik) == 4
+    assert ik.add(dict(d.as_dict())).as_dict() == d.as_dict()
+
+
+@pytest.mark.parametrize("fields, exc, match", [
+    ({}, ValueError, "'effector' is required"),
+    ({"effector": "foot_left"}, ValueError, "effector: unknown humanoid bone type 'foot_left'"),
+    ({"effector": 3}, TypeError, "effector: expected a HumanoidBoneType"),
+    ({"effector": "foot-left", "solver": "FABRIK"}, ValueError,
+     "solver: unknown solver key 'FABRIK'; registered keys are '2BIK', '1BSA'"),
+    ({"effector": "foot-left", "solver": None}, TypeError, r"solver: expected a solver key \(str\)"),
+    ({"effector": "foot-left", "offset": "5cm"}, TypeError, "offset: expected a number"),
+    ({"effector": "foot-left", "offset": math.nan}, ValueError, "offset: expected a finite number"),
+    ({"effector": "foot-left", "distance": 0.1}, TypeError, r"distance: expected a pair \(min, max\)"),
+    ({"effector": "foot-left", "distance": (0.3, 0.1)}, ValueError, "distance: expected min <= max"),
+    ({"effector": "foot-left", "distance": (-0.1, 0.1)}, ValueError, r"distance\[0\]: expected a number >= 0"),
+    ({"effector": "foot-left", "distance": (0, 0.1), "distanceMax": 1}, ValueError, "either distance or"),
+    ({"effector": "foot-left", "strength": 1.5}, ValueError, "strength: expected a number <= 1"),
+    ({"effector": "foot-left", "strength": -0.1}, ValueError, "strength: expected a number >= 0"),
+    ({"effector": "foot-left", "limit": -1}, ValueError, "limit: expected a number >= 0"),
+    ({"effector": "foot-left", "limit": math.inf}, ValueError, "limit: expected a finite number"),
+    ({"effector": "foot-left", "strenght": 1}, ValueError, r"unknown field\(s\) \['strenght'\]"),
+    ({"effector": "foot-left", "axis": (0, 0, 0)}, ValueError, "axis: expected a finite non-zero"),
+    ({"effector": "foot-left", "axis": (0, 1)}, ValueError, "axis: expected 3 numbers"),
+])
+def test_add_rejects_bad_fields_and_adds_nothing(fields, exc, match):
+    ik = InverseKinematics()
+    ik.add({"effector": "foot-left"})
+    with pytest.raises(exc, match=match):
+        ik.add(fields)
+    assert len(ik) == 1
+
+
+def test_add_argument_errors_and_setters_validate():
+    ik = InverseKinematics()
+    with pytest.raises(TypeError, match="expected a dict"):
+        ik.add(["foot-left"])
+    with pytest.raises(TypeError, match=r"\['offset'\] given both"):
+        ik.add({"effector": "foot-left", "offset": 1}, offset=2)
+    c = ik.add({"effector": "foot-left", "strength": 0.5})
+    with pytest.raises(ValueError, match="strength: expected a number <= 1"):
+        c.strength = 2.0
+    with pytest.raises(ValueError, match="unknown solver key '2bik'"):
+        c.solver = "2bik"
+    assert c.strength == 0.5 and c.solver == "2BIK"
+    c.strength = 0.75
+    assert c._row[3] == 0.75           # what the solver reads follows the field
+
+
+def test_unknown_solver_key_uses_the_components_registry():
+    reg = default_registry.copy()
+    reg.register("MYIK", OneBoneSurfaceAlignmentSolver())
+    assert InverseKinematics(registry=reg).add({"effector": "foot-left", "solver": "MYIK"}).solver == "MYIK"
+    with pytest.raises(ValueError, match="unknown solver key 'MYIK'.*register_solver"):
+        InverseKinematics().add({"effector": "foot-left", "solver": "MYIK"})
+
+
+def test_registry_errors_and_order():
+    reg = SolverRegistry()
+    s2, s1 = TwoBoneInverseKinematicsSolver(), OneBoneSurfaceAlignmentSolver()
+    reg.register("1BSA", s1, order=10)
+    reg.register("2BIK", s2, order=0)            # registered later, runs first
+    assert reg.keys() == ["2BIK", "1BSA"] and reg.get("2BIK") is s2
+    assert default_registry.keys() == ["2BIK", "1BSA"]
+    with pytest.raises(ValueError, match="'2BIK' is already registered; pass replace=True"):
+        reg.register("2BIK", s2)
+    with pytest.raises(TypeError, match="solver: expected an IKSolver"):
+        reg.register("X", object())
+    with pytest.raises(TypeError, match="key: expected a non-empty str"):
+        reg.register("", s1)
+    with pytest.raises(ValueError, match="unknown solver key 'nope'"):
+        reg.get("nope")
+    reg.register("1BSA", s1, order=-1, replace=True)
+    assert reg.keys() == ["1BSA", "2BIK"]
+
+
+def test_clamp_rotation_delta():
+    rng = np.random.default_rng(5)
+    old = R.random(200, random_state=1).as_quat().astype(F)
+    new = (R.from_quat(old) * R.from_rotvec(rng.normal(size=(200, 3)))).as_quat().astype(F)
+    lim = rng.uniform(0, 2, 200).astype(F)
+    out = clamp_rotation_delta(old, new, lim)
+    ang = (R.from_quat(old).inv() * R.from_quat(out)).magnitude()
+    full = (R.from_quat(old).inv() * R.from_quat(new)).magnitude()
+    assert (ang <= lim + 1e-5).all()
+    bound = full > lim
+    assert bound.sum() > 50
+    np.testing.assert_allclose(ang[bound], lim[bound], atol=1e-5)
+    np.testing.assert_array_equal(out[~bound], new[~bound])
+    # the clamped delta keeps the delta's axis
+    ax_full = (R.from_quat(old).inv() * R.from_quat(new)).as_rotvec()[bound]
+    ax_out = (R.from_quat(old).inv() * R.from_quat(out)).as_rotvec()[bound]
+    keep = lim[bound] > 1e-3
+    u = ax_full[keep] / np.linalg.norm(ax_full[keep], axis=1, keepdims=True)
+    v = ax_out[keep] / np.linalg.norm(ax_out[keep], axis=1, keepdims=True)
+    assert (np.sum(u * v, axis=1) > 1 - 1e-5).all()
+
+
+# ------------------------------------------------------------------ Mesh and World
+
+def test_mesh_and_pose_validation():
+    with pytest.raises(TypeError, match="skeleton: expected a meep_ik.skeleton.Skeleton"):
+        Mesh("skeleton")
+    with pytest.raises(ValueError, match="rotation: expected a unit quaternion"):
+        Mesh(SK, rotation=(0, 0, 0, 2))
+    with pytest.raises(ValueError, match="position: contains NaN"):
+        Mesh(SK, position=(0, np.nan, 0))
+    with pytest.raises(TypeError, match="in_view: expected a bool"):
+        Mesh(SK, in_view=1)
+    p = Pose.rest(SK)
+    with pytest.raises(ValueError, match="shares memory with animated.local_positions"):
+        Mesh(SK, p, pose=p)
+    with pytest.raises(ValueError, match=r"animated.local_positions: expected shape \(21, 3\)"):
+        Mesh(SK, Pose(np.zeros((3, 3), F), np.zeros((3, 4), F)))
+    with pytest.raises(TypeError, match="local_positions: expected float32"):
+        Pose(np.zeros((3, 3)), np.zeros((3, 4), F))
+    m = Mesh(SK)
+    np.testing.assert_array_equal(m.pose.local_rotations, SK.rest_rotations)
+    assert not np.shares_memory(m.pose.local_rotations, m.animated.local_rotations)
+    wp, _ = m.world_pose()
+    np.testing.assert_allclose(wp, SK.rest_world()[0], atol=1e-7)
+
+
+def test_world_container():
+    w = World()
+    a = w.create_entity(Mesh(SK), InverseKinematics())
+    b = w.create_entity(Mesh(SK))
+    c = w.create_entity(InverseKinematics())
+    assert [e for e, *_ in w.query(InverseKinematics, Mesh)] == [a]
+    assert w.get_component(b, InverseKinematics) is None and len(w) == 3
+    w.add_component(b, InverseKinematics())
+    assert [e for e, *_ in w.query(InverseKinematics, Mesh)] == [a, b]
+    w.remove_entity(a)
+    assert a not in w and [e for e, *_ in w.query(Mesh)] == [b]
+    assert w.remove_component(c, InverseKinematics) is not None
+    with pytest.raises(ValueError, match="is not an entity of this world"):
+        w.get_component(a, Mesh)
+    with pytest.raises(TypeError, match="terrain: expected a meep_ik.Terrain"):
+        w.terrain = np.zeros((3, 3))
+    with pytest.raises(TypeError, match="update"):
+        w.add_system(object())
+
+
+# ------------------------------------------------------------------ the system on crowds
+
+@pytest.fixture(scope="module")
+def hill_terrain():
+    return hills()
+
+
+def test_crowd_on_tilted_plane_feet_on_the_analytic_ground():
+    """Ground with a known normal: ankles end ``offset`` above the plane, feet on its normal."""
+    slope = 15.0
+    ground = plane(slope)
+    nrm = np.array([-np.sin(np.radians(slope)), np.cos(np.radians(slope)), 0.0])
+    specs, f2, f1 = crowd_specs(ground, 60, seed=1)
+    world, system, meshes = build(ground, specs, f2, f1)
+    world.update(1 / 60)
+
+    def height_above(p):       # signed distance from the plane y = tan(slope) x
+        return float(np.dot(p - np.array([0.0, 0.0, 0.0]), nrm))
+
+    r2 = system.frame.reports["2BIK"]
+    placed = 0
+    for i, p in enumerate(system.queues["2BIK"]):
+        if r2.weight[i] == 1.0 and not r2.status[i] & 1:
+            wp, _ = fk_scipy(p.mesh)
+            assert abs(height_above(wp[p.bones[2] - p.base]) - ANKLE) < 1e-4 * LEG
+            placed += 1
+    assert placed >= 40
+    check_feet_on_ground(system, ground, min_checked=40, normal_of=lambda _: nrm)
+
+
+def test_crowd_far_from_the_origin_keeps_its_precision():
+    """8 km from the origin a float32 coordinate steps by 0.5 mm; limbs are solved recentred,
+    so ankles still land within 1e-4 of the leg length of the ground."""
+    slope = 15.0
+    origin = (8000.0, 120.0, -6000.0)
+    ground = plane(slope, origin=origin)
+    nrm = np.array([-np.sin(np.radians(slope)), np.cos(np.radians(slope)), 0.0])
+    specs, f2, f1 = crowd_specs(ground, 40, seed=1, shift=(origin[0], origin[2]))
+    world, system, _ = build(ground, specs, f2, f1)
+    world.update(1 / 60)
+    r2 = system.frame.reports["2BIK"]
+    placed = 0
+    for i, p in enumerate(system.queues["2BIK"]):
+        if r2.weight[i] == 1.0 and not r2.status[i] & 1:
+            foot = fk_scipy(p.mesh)[0][p.bones[2] - p.base]
+            assert abs(np.dot(foot - np.array(origin), nrm) - ANKLE) < 1e-4 * LEG
+            placed += 1
+    assert placed >= 25
+    check_feet_on_ground(system, ground, min_checked=25, normal_of=lambda _: nrm)
+
+
+@pytest.mark.parametrize("terrain_name", ["hills", "hills-embree", "dem"])
+def test_crowd_feet_touch_and_align_with_ground(terrain_name, hill_terrain):
+    if terrain_name == "hills-embree":
+        pytest.importorskip("embreex")
+        h = hill_terrain
+        ground = Terrain.from_mesh(h.vertices, h.faces)     # the same triangles, traced by Embree
+    else:
+        ground = hill_terrain if terrain_name == "hills" else dem()
+    hi = 27.0 if terrain_name == "dem" else 10.0
+    specs, f2, f1 = crowd_specs(ground, 80, seed=2, hi=hi)
+    in_view = np.arange(80) % 4 != 3
+    world, system, meshes = build(ground, specs, f2, f1, in_view=in_view)
+    hidden = [(m.animated.local_rotations.copy(), m.pose.local_rotations.copy()) for m in meshes]
+    for m, v in zip(meshes, in_view):   # an old output pose: the system must not touch it
+        if not v:
+            m.pose.local_rotations[:] = R.random(len(SK), random_state=3).as_quat()
+    before = [m.pose.local_rotations.copy() for m in meshes]
+    world.update(1 / 60)
+    assert len(system.queues["2BIK"]) == 2 * in_view.sum() == len(system.queues["1BSA"])
+    check_feet_on_ground(system, ground, min_checked=60)
+    changed = 0
+    for m, v, (anim, _), b in zip(meshes, in_view, hidden, before):
+        np.testing.assert_array_equal(m.animated.local_rotations, anim)   # IK never writes input
+        if not v:
+            np.testing.assert_array_equal(m.pose.local_rotations, b)     # not in view: untouched
+        else:
+            changed += not np.array_equal(m.pose.local_rotations, anim)
+    assert changed >= 40
+
+
+def test_update_twice_equals_once_no_drift(hill_terrain):
+    specs, f2, f1 = crowd_specs(hill_terrain, 40, seed=3)
+    world, system, meshes = build(hill_terrain, specs, f2, f1)
+    world.update(1 / 60)
+    once = [m.pose.local_rotations.copy() for m in meshes]
+    corrected = sum(not np.array_equal(o, m.animated.local_rotations) for o, m in zip(once, meshes))
+    assert corrected >= 30
+    for _ in range(3):
+        world.update(1 / 60)
+    for o, m in zip(once, meshes):
+        np.testing.assert_array_equal(m.pose.local_rotations, o)
+    # a new animated pose: the output follows it, not the old output
+    fresh_world, _, fresh = build(hill_terrain, specs, f2, f1)
+    rng = np.random.default_rng(9)
+    for m, f in zip(meshes, fresh):
+        new = leg_pose(rng)
+        m.animated.local_rotations[:] = new.local_rotations
+        f.animated.local_rotations[:] = new.local_rotations
+    world.update(1 / 60)
+    fresh_world.update(1 / 60)
+    for m, f in zip(meshes, fresh):
+        np.testing.assert_array_equal(m.pose.local_rotations, f.pose.local_rotations)
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), strength=st.floats(0.0, 1.0),
+       limit=st.floats(0.0, math.pi), offset=st.floats(-0.05, 0.15))
+def test_no_drift_and_limit_hold_for_any_settings(hill_terrain, seed, strength, limit, offset):
+    specs, f2, f1 = crowd_specs(hill_terrain, 4, seed=seed, strength=strength, limit=limit, offset=offset)
+    world, system, meshes = build(hill_terrain, specs, f2, f1)
+    world.update(0.0)
+    once = [m.pose.local_rotations.copy() for m in meshes]
+    world.update(0.0)
+    for o, m in zip(once, meshes):
+        np.testing.assert_array_equal(m.pose.local_rotations, o)
+        # every bone's rotation changed by at most `limit` from the animated pose
+        d = (R.from_quat(m.animated.local_rotations.astype(np.float64)).inv()
+             * R.from_quat(m.pose.local_rotations.astype(np.float64))).magnitude()
+        assert (d <= limit + 2e-5).all()
+        if strength == 0.0:
+            np.testing.assert_array_equal(m.pose.local_rotations, m.animated.local_rotations)
+
+
+def test_batch_equals_one_entity_at_a_time(hill_terrain):
+    specs, f2, f1 = crowd_specs(hill_terrain, 16, seed=4)
+    world, system, meshes = build(hill_terrain, specs, f2, f1)
+    world.update(1 / 60)
+    for s, m in zip(specs, meshes):
+        w1, _, (m1,) = build(hill_terrain, [s], f2, f1)
+        w1.update(1 / 60)
+        np.testing.assert_array_equal(m1.pose.local_rotations, m.pose.local_rotations)
+        np.testing.assert_array_equal(m1.pose.local_positions, m.pose.local_positions)
+
+
+class Spy(IKSolver):
+    """Records when its queue is solved, then runs the real solver."""
+
+    def __init__(self, key, inner, log):
+        self.key, self.inner, self.log = key, inner, log
+        self.chain_length = inner.chain_length
+
+    def written_bones(self, bones):
+        return self.inner.written_bones(bones)
+
+    def solve(self, problems, frame):
+        self.log.append((self.key, len(problems), {p.constraint.solver for p in problems}))
+        return self.inner.solve(problems, frame)
+
+
+def test_registry_dispatches_2bik_before_1bsa_whatever_the_add_order(hill_terrain):
+    log = []
+    reg = SolverRegistry()
+    # registered 1BSA first and constraints added 1BSA first: the registry order still rules
+    reg.register("1BSA", Spy("1BSA", OneBoneSurfaceAlignmentSolver(), log), order=10)
+    reg.register("2BIK", Spy("2BIK", TwoBoneInverseKinematicsSolver(), log), order=0)
+    specs, f2, f1 = crowd_specs(hill_terrain, 12, seed=5)
+    world, system, _ = build(hill_terrain, specs, f2, f1, registry=reg, order=("1BSA", "2BIK"))
+    world.update(1 / 60)
+    assert log == [("2BIK", 24, {"2BIK"}), ("1BSA", 24, {"1BSA"})]    # one batched call each
+    check_feet_on_ground(system, hill_terrain, min_checked=8)
+
+
+def test_1bsa_before_2bik_would_leave_feet_tilted(hill_terrain):
+    """Why the order matters: aligning first, the leg solve then turns the feet off the normal."""
+    def tilt(registry):
+        specs, f2, f1 = crowd_specs(hill_terrain, 12, seed=5)
+        world, system, _ = build(hill_terrain, specs, f2, f1, registry=registry)
+        world.update(1 / 60)
+        r1, out = system.frame.reports["1BSA"], []
+        for i, p in enumerate(system.queues["1BSA"]):
+            if r1.weight[i] >= 0.9999:
+                c = p.bones[1] - p.base
+                out.append(angle(fk_scipy(p.mesh)[1][c].apply([0.0, 1.0, 0.0]), r1.contacts.normal[i]))
+        return np.array(out)
+
+    reg = SolverRegistry()
+    reg.register("1BSA", OneBoneSurfaceAlignmentSolver(), order=0)
+    reg.register("2BIK", TwoBoneInverseKinematicsSolver(), order=1)
+    right, wrong = tilt(None), tilt(reg)
+    assert len(right) >= 8 and len(wrong) >= 8
+    assert right.max() <= 1e-4                       # 2BIK then 1BSA: flat on the normal
+    assert (wrong > 1e-2).sum() >= 4                 # 1BSA then 2BIK: the legs tilt them again
+
+
+def test_strength_limit_and_no_hit(hill_terrain):
+    specs, f2, f1 = crowd_specs(hill_terrain, 20, seed=6)
+    # strength 0: the output is the animated pose, bit for bit
+    w0, _, m0 = build(hill_terrain, specs, {**f2, "strength": 0.0}, {**f1, "strength": 0.0})
+    w0.update(1 / 60)
+    for m in m0:
+        np.testing.assert_array_equal(m.pose.local_rotations, m.animated.local_rotations)
+    # half strength moves a penetrating ankle part of the way
+    wh, sh, mh = build(hill_terrain, specs, {**f2, "strength": 0.5}, {**f1, "strength": 0.5})
+    wh.update(1 / 60)
+    r = sh.frame.reports["2BIK"]
+    partial = 0
+    for i, p in enumerate(sh.queues["2BIK"]):
+        if r.contacts.influence[i] == 1.0 and not r.status[i] & 1:
+            c = p.bones[2] - p.base
+            start = fk_scipy(p.mesh, p.mesh.animated)[0][c]
+            end = fk_scipy(p.mesh)[0][c]
+            full = np.linalg.norm(r.contacts.point[i] - start)
+            moved = np.linalg.norm(end - start)
+            if full > 0.02:
+                assert 0.2 * full < moved < 0.8 * full
+                partial += 1
+    assert partial >= 5
+    # a small limit clamps every bone, and binds
+    lim = 0.05
+    wl, sl, ml = build(hill_terrain, specs, {**f2, "limit": lim}, {**f1, "limit": lim})
+    wl.update(1 / 60)
+    deltas = np.concatenate([(R.from_quat(m.animated.local_rotations.astype(np.float64)).inv()
+                              * R.from_quat(m.pose.local_rotations.astype(np.float64))).magnitude()
+                             for m in ml])
+    assert deltas.max() <= lim + 2e-5 and (np.abs(deltas - lim) < 2e-5).sum() >= 10
+    # no ground under the entity: left exactly as it was
+    far = [dict(s, position=(100.0, 0.0, 100.0)) for s in specs[:3]]
+    wf, sf, mf = build(hill_terrain, far, f2, f1)
+    wf.update(1 / 60)
+    assert not sf.frame.reports["2BIK"].written.any()
+    for m in mf:
+        np.testing.assert_array_equal(m.pose.local_rotations, m.animated.local_rotations)
+
+
+def test_no_terrain_and_no_entities():
+    specs = [dict(position=(0, 0, 0), rotation=(0, 0, 0, 1), animated=leg_pose(np.random.default_rng(0)))]
+    world, system, (m,) = build(None, specs, {}, {})
+    m.pose.local_rotations[:] = 0.5
+    world.update(1 / 60)
+    np.testing.assert_array_equal(m.pose.local_rotations, m.animated.local_rotations)
+    empty = World(hills(8))
+    s = empty.add_system(InverseKinematicsSystem())
+    empty.update(1 / 60)
+    assert s.queues == {"2BIK": [], "1BSA": []} and s.frame is None
+
+
+def test_update_errors_name_the_entity_and_write_nothing(hill_terrain):
+    specs, f2, f1 = crowd_specs(hill_terrain, 2, seed=7)
+
+    def fresh():
+        world, system, meshes = build(hill_terrain, specs, f2, f1)
+        meshes[0].pose.local_rotations[:] = 0.5      # sentinel: must survive a failed update
+        return world, system, meshes
+
+    world, system, meshes = fresh()
+    no_feet = Skeleton(["Hips", "LeftUpLeg", "LeftLeg"], [-1, 0, 1], np.zeros((3, 3)))
+    ik = InverseKinematics()
+    ik.add({"effector": "foot-left"})
+    world.create_entity(Mesh(no_feet), ik)
+    with pytest.raises(ValueError, match=r"entity 2, constraint 0 \(effector 'foot-left', solver "
+                                         r"'2BIK'\): the skeleton has no bone tagged 'foot-left'"):
+        world.update(1 / 60)
+    assert (meshes[0].pose.local_rotations == 0.5).all()
+
+    world, system, meshes = fresh()
+    ik = InverseKinematics()
+    ik.add({"effector": "spine"})
+    world.create_entity(Mesh(SK), ik)
+    with pytest.raises(ValueError, match="'Spine' has 1 ancestors; a chain of 3 bones needs 2"):
+        world.update(1 / 60)
+
+    world, system, meshes = fresh()
+    ik = InverseKinematics()
+    ik.add({"effector": "foot-left"})
+    ik.add({"effector": "toe-left"})          # both would write the shin
+    world.create_entity(Mesh(SK), ik)
+    with pytest.raises(ValueError, match="entity 2: constraints 0 and 1 .*both write one bone"):
+        world.update(1 / 60)
+    assert (meshes[0].pose.local_rotations == 0.5).all()
+
+    world, system, meshes = fresh()
+    meshes[1].animated.local_rotations = meshes[1].animated.local_rotations.astype(np.float64)
+    with pytest.raises(TypeError, match="entity 1: animated.local_rotations: expected float32"):
+        world.update(1 / 60)
+    assert (meshes[0].pose.local_rotations == 0.5).all()
+
+    world, system, meshes = fresh()
+    reg = default_registry.copy()
+    reg.register("MYIK", TwoBoneInverseKinematicsSolver())
+    ik = InverseKinematics(registry=reg)
+    ik.add({"effector": "foot-left", "solver": "MYIK"})
+    world.create_entity(Mesh(SK), ik)
+    with pytest.raises(ValueError, match="entity 2, constraint 0: solver: unknown solver key 'MYIK'"):
+        world.update(1 / 60)
+
+    with pytest.raises(RuntimeError, match="world.add_system"):
+        InverseKinematicsSystem().update(1 / 60)
+    with pytest.raises(TypeError, match="dt: expected a number"):
+        system.update("1/60")
+    with pytest.raises(ValueError, match="dt: expected a finite number"):
+        system.update(math.nan)
+
+
+# ------------------------------------------------------------------ real motion capture
+
+@pytest.mark.skipif(not os.path.exists(CMU_BVH), reason="assimp-testmodels not installed")
+def test_cmu_motion_capture_crowd_on_a_slope():
+    """Every 25th frame of CMU 01_01 as one character of a crowd, on a 10-degree slope set so
+    that the planted feet sink in: after one update they stand on it, flat on its normal."""
+    from test_skeleton import bvh_pose, read_bvh   # the one BVH reader of the tests
+
+    scale = 0.0564
+    names, parents, offsets, channels, frames = read_bvh(CMU_BVH)
+    sk = Skeleton(names, parents, offsets.astype(F) * scale)
+    frames = frames[::25]
+    m = len(frames)
+    lp, lr = bvh_pose(offsets, channels, frames, scale)
+    wp, _ = sk.forward_kinematics(lp, lr)
+    feet = [sk.bone_by_type("foot-left"), sk.bone_by_type("foot-right")]
+    fy = wp[:, feet, 1]
+    slope = np.tan(np.radians(10.0))
+    # a slope through the feet: planted ankles end up ~2 cm under it
+    x0 = wp[:, feet, 0].min() - 2.0
+    z0 = wp[:, feet, 2].min() - 2.0
+    rel = fy - slope * (wp[:, feet, 0] - x0)
+    y0 = np.percentile(rel, 20) + 0.02
+    nx = int((wp[:, feet, 0].max() - x0 + 2.0) / 0.25) + 2
+    nz = int((wp[:, feet, 2].max() - z0 + 2.0) / 0.25) + 2
+    h = y0 + slope * (np.arange(nx)[:, None] * 0.25) + 0 * np.arange(nz)[None, :]
+    ground = Terrain.from_heightfield(h.astype(F), 0.25, origin=(x0, 0.0, z0))
+    nrm = np.array([-np.sin(np.radians(10.0)), np.cos(np.radians(10.0)), 0.0])
+
+    world = World(ground)
+    system = world.add_system(InverseKinematicsSystem())
+    meshes = []
+    for k in range(m):
+        ik = InverseKinematics()
+        for side in ("left", "right"):
+            ik.add({"effector": f"foot-{side}", "solver": "2BIK", "distance": (0, 0.05)})
+            ik.add({"effector": f"foot-{side}", "solver": "1BSA", "distance": (0, 0.05)})
+        mesh = Mesh(sk, Pose(lp[k].copy(), lr[k].copy()))
+        world.create_entity(mesh, ik)
+        meshes.append(mesh)
+    world.update(1 / 120)
+    r2, r1 = system.frame.reports["2BIK"], system.frame.reports["1BSA"]
+    leg = np.linalg.norm(offsets[names.index("LeftLeg")]) * scale + \
+        np.linalg.norm(offsets[names.index("LeftFoot")]) * scale
+    placed = 0
+    for i, p in enumerate(system.queues["2BIK"]):
+        if r2.weight[i] == 1.0 and not r2.status[i] & 1:
+            foot = fk_scipy(p.mesh)[0][p.bones[2] - p.base]
+            height = np.dot(foot - np.array([x0, y0, z0]), nrm)
+            assert abs(height) < 1e-4 * leg
+            placed += 1
+    aligned = 0
+    for i, p in enumerate(system.queues["1BSA"]):
+        if r1.weight[i] >= 0.9999:
+            wr = fk_scipy(p.mesh)[1][p.bones[1] - p.base]
+            assert angle(wr.apply([0.0, 1.0, 0.0]), nrm) <= 1e-4     # BVH rest: local up = +Y
+            aligned += 1
+    assert placed >= 0.15 * 2 * m and aligned >= 0.15 * 2 * m, (placed, aligned, 2 * m)
+
+
+# ------------------------------------------------------------------ review fixes
+
+def test_dependent_chains_of_one_solver_see_each_others_writes():
+    """1BSA on the foot and on the toe: the toe's alignment must use the foot's *new* world
+    rotation.  Solved in one batch against the pre-solve pose, the toe ended tilted by the
+    foot's correction (0.26 rad on this 15-degree slope)."""
+    slope = 15.0
+    ground = plane(slope)
+    nrm = np.array([-np.sin(np.radians(slope)), np.cos(np.radians(slope)), 0.0])
+    world = World(ground)
+    system = world.add_system(InverseKinematicsSystem())
+    meshes = []
+    for k, yaw in enumerate((0.4, -1.1, 2.5)):
+        ik = InverseKinematics()
+        for side in ("left", "right"):   # toe first: the add order must not matter
+            ik.add({"effector": f"toe-{side}", "solver": "1BSA", "distance": (0.15, 1.0)})
+            ik.add({"effector": f"foot-{side}", "solver": "1BSA", "distance": (0.15, 1.0)})
+        x = 4.0 + 2.0 * k
+        m = Mesh(SK, position=(x, ground_y(ground, x, 5.0) - 0.03, 5.0),
+                 rotation=R.from_euler("y", yaw).as_quat())
+        world.create_entity(m, ik)
+        meshes.append(m)
+    world.update(1 / 60)
+    r1 = system.frame.reports["1BSA"]
+    queue = system.queues["1BSA"]
+    assert len(queue) == 12 == len(r1.weight)
+    full = 0
+    for i, p in enumerate(queue):
+        assert r1.written[i]
+        if r1.weight[i] >= 0.9999:
+            wp, wr = fk_scipy(p.mesh)
+            c = p.bones[1] - p.base
+            assert angle(wr[c].apply([0.0, 1.0, 0.0]), nrm) <= 1e-4, SK.names[c]
+            full += 1
+    assert full >= 10
+    # the feet (wave 0) come before the toes (wave 1) in the queue, rows match the report
+    names = [SK.names[p.bones[1] - p.base] for p in queue]
+    assert all("Foot" in n for n in names[:6]) and all("Toe" in n for n in names[6:])
+    once = [m.pose.local_rotations.copy() for m in meshes]
+    world.update(1 / 60)                     # and still no drift
+    for o, m in zip(once, meshes):
+        np.testing.assert_array_equal(m.pose.local_rotations, o)
+
+
+def test_mutually_dependent_constraints_are_refused():
+    class FirstBone(IKSolver):
+        chain_length = 4
+
+        def written_bones(self, bones):
+            return bones[:, :1]
+
+        def solve(self, problems, frame):
+            return None
+
+    reg = default_registry.copy()
+    reg.register("FIRST", FirstBone())
+    world = World(hills(8))
+    world.add_system(InverseKinematicsSystem(registry=reg))
+    ik = InverseKinematics(registry=reg)
+    ik.add({"effector": "foot-left", "solver": "FIRST"})   # (hips, thigh, shin, foot) writes hips
+    ik.add({"effector": "toe-left", "solver": "FIRST"})    # (thigh, shin, foot, toe) writes thigh
+    m = Mesh(SK)
+    m.pose.local_rotations[:] = 0.5
+    world.create_entity(m, ik)
+    with pytest.raises(ValueError, match=r"entity 0: constraints 0 and 1 \(solver 'FIRST', effectors "
+                                         r"'foot-left' and 'toe-left'\) each write a bone the "
+                                         "other reads"):
+        world.update(1 / 60)
+    assert (m.pose.local_rotations == 0.5).all()
+
+
+@pytest.mark.parametrize("what", ["local_positions", "local_rotations"])
+def test_non_finite_animated_pose_is_refused_naming_entity_and_bone(hill_terrain, what):
+    specs, f2, f1 = crowd_specs(hill_terrain, 3, seed=1)
+    world, system, meshes = build(hill_terrain, specs, f2, f1)
+    meshes[0].pose.local_rotations[:] = 0.5
+    leg = SK.index("LeftLeg")
+    getattr(meshes[1].animated, what)[leg, 0] = np.nan
+    with pytest.raises(ValueError, match=rf"entity 1: animated.{what}: bone {leg} \('LeftLeg'\) "
+                                         "contains NaN or inf"):
+        world.update(1 / 60)
+    assert (meshes[0].pose.local_rotations == 0.5).all()      # nothing written
+
+
+def test_clamp_rotation_delta_arguments_and_result():
+    old = R.random(3, random_state=1).as_quat().astype(F)
+    new = R.random(3, random_state=2).as_quat().astype(F)
+    a = clamp_rotation_delta(old, new, 0.25)                       # a scalar limit
+    b = clamp_rotation_delta(old, new, np.full(3, 0.25, F))
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_allclose((R.from_quat(old).inv() * R.from_quat(a)).magnitude(), 0.25, atol=1e-5)
+    loose = clamp_rotation_delta(old, new, 4.0)                     # never binds: equal, not new itself
+    np.testing.assert_array_equal(loose, new)
+    assert loose is not new and not np.shares_memory(loose, new)
+    with pytest.raises(TypeError, match="old: expected a numpy array, float32"):
+        clamp_rotation_delta(old.tolist(), new, 0.1)
+    with pytest.raises(ValueError, match=r"new: expected shape \(3, 4\)"):
+        clamp_rotation_delta(old, new[:2], 0.1)
+    with pytest.raises(ValueError, match=r"limit: expected shape \(3,\)"):
+        clamp_rotation_delta(old, new, np.full(2, 0.1, F))
+    with pytest.raises(ValueError, match="limit: expected values >= 0"):
+        clamp_rotation_delta(old, new, -0.1)
+
+
+def test_2bik_report_says_which_limbs_the_limit_clamped(hill_terrain):
+    specs, f2, f1 = crowd_specs(hill_terrain, 20, seed=6)
+    lim = 0.05
+    world, system, meshes = build(hill_terrain, specs, {**f2, "limit": lim}, f1, order=("2BIK",))
+    world.update(1 / 60)
+    r = system.frame.reports["2BIK"]
+    assert r.clamped.dtype == np.bool_ and r.clamped.shape == r.written.shape
+    assert 5 <= r.clamped.sum() < len(r.clamped)
+    for i, p in enumerate(system.queues["2BIK"]):
+        a, b, c = (j - p.base for j in p.bones)
+        d = (R.from_quat(p.mesh.animated.local_rotations[[a, b]].astype(np.float64)).inv()
+             * R.from_quat(p.mesh.pose.local_rotations[[a, b]].astype(np.float64))).magnitude()
+        assert r.clamped[i] == bool((np.abs(d - lim) < 2e-5).any())
+        if r.clamped[i] and r.weight[i] == 1.0:        # clamped: the foot stops short
+            foot = fk_scipy(p.mesh)[0][c]
+            assert np.linalg.norm(foot - r.contacts.point[i]) > 1e-3

@@ -142,6 +142,48 @@ def legs_on_terrain(heights, spacing, characters, out=print, label="procedural g
     return err[reached], tilt[placed], contacts, feet
 
 
+def ecs_crowd(heights, spacing, characters, out=print):
+    """One ECS frame: ``characters`` humanoids (``humanoid_skeleton``), each with 2BIK and
+    1BSA on both feet, on the ground ``heights``; ``InverseKinematicsSystem.update`` solves all
+    of them in one batch per solver.  Checks each placed ankle against its contact point by
+    forward kinematics of the output pose.  Returns the ankle errors (m)."""
+    from meep_ik import Terrain
+    from meep_ik.ecs import IKConstraint, InverseKinematics, InverseKinematicsSystem, Mesh, World
+    from meep_ik.skeleton import humanoid_skeleton
+
+    world = World(terrain=Terrain.from_heightfield(heights, spacing=spacing))
+    system = world.add_system(InverseKinematicsSystem())
+    rig = humanoid_skeleton()
+    rng = np.random.default_rng(5)
+    size = spacing * (np.array(heights.shape) - 1)
+    xz = rng.uniform(3.0, size - 3.0, (characters, 2))
+    top = float(heights.max()) + 10.0
+    ground = world.terrain.raycast(np.column_stack([xz[:, 0], np.full(characters, top), xz[:, 1]]),
+                                   np.tile([0.0, -1.0, 0.0], (characters, 1)))
+    meshes = []
+    for i in range(characters):
+        ik = InverseKinematics([IKConstraint(f"foot-{side}", solver, offset=0.06, distance=(0.0, 0.3))
+                                for side in ("left", "right") for solver in ("2BIK", "1BSA")])
+        mesh = Mesh(rig, position=(xz[i, 0], ground.point[i, 1], xz[i, 1]))  # rig origin: its feet
+        meshes.append(mesh)
+        world.create_entity(mesh, ik)
+    world.update(1 / 60)                                # first frame: loads the kernels
+    t0 = time.perf_counter()
+    world.update(1 / 60)
+    dt = time.perf_counter() - t0
+    rep = system.frame.reports["2BIK"]
+    feet = [rig.bone_by_type(f"foot-{s}") for s in ("left", "right")]
+    ankles = np.array([m.world_pose(dtype=np.float64)[0][feet] for m in meshes]).reshape(-1, 3)
+    # problems are queued entity by entity in constraint order: left, then right foot
+    placed = rep.written & (rep.weight > 0.999) & ((rep.status & 1) == 0)
+    err = np.linalg.norm(ankles - rep.contacts.point, axis=1)[placed]
+    out(f"ECS crowd: {characters} humanoids x 4 constraints (2BIK + 1BSA per foot), one "
+        f"InverseKinematicsSystem.update in {dt * 1e3:.1f} ms ({dt / characters * 1e6:.1f} us per entity)")
+    out(f"  feet placed: {int(rep.written.sum())} of {2 * characters}; ankle-to-contact error by "
+        f"forward kinematics of the output pose: max {err.max() * 1e3:.4f} mm")
+    return err
+
+
 def procedural_heights(nx=240, nz=240, spacing=0.5):
     """Rolling hills, float32 (nx, nz): slopes up to ~20 degrees, no data needed."""
     x = np.arange(nx)[:, None] * spacing
@@ -154,4 +196,5 @@ def main(argv=None, out=print):
     _arm_demo(out)
     _crowd_demo(out)
     legs_on_terrain(procedural_heights(), 0.5, 1000, out)
+    ecs_crowd(procedural_heights(120, 120), 0.5, 200, out)
     return 0

@@ -31,6 +31,9 @@ def test_main_job_reports_reach_and_kept_lengths():
     assert "0 passes: True" in text
     feet = re.search(r"ankle-to-contact error by forward kinematics: median ([0-9.]+) mm, max ([0-9.]+) mm", text)
     assert feet and float(feet.group(2)) < 0.09  # 1e-4 of the 0.9 m leg
+    ecs = re.search(r"feet placed: (\d+) of (\d+); ankle-to-contact error by forward kinematics "
+                    r"of the output pose: max ([0-9.]+) mm", text)
+    assert ecs and int(ecs.group(1)) > 0.9 * int(ecs.group(2)) and float(ecs.group(3)) < 0.09
 
 
 def test_warmup_runs():

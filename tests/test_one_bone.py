@@ -373,6 +373,35 @@ def test_feet_on_the_real_dem_align_to_the_ground_normal():
     assert np.linalg.norm(c.point[:, [0, 2]] - bone[:, [0, 2]], axis=1).max() < 0.45 + 0.4
 
 
+def test_contacts_only_on_ground_that_faces_up():
+    """A ray that meets the ground from below is no foot contact.  A parent under a flat
+    ground (ray 1 hits the ground's underside): no contact, bone untouched.  On cliff-like
+    ground (the elevation model in raw metres, 0.5 m cells) hips end up inside the rock and
+    ray 2 starts inside walls; before the fix ~35% of these contacts had downward normals."""
+    t = flat()
+    bone = np.array([[0.0, -0.5, 0.0], [1.0, 0.05, 1.0]], F)
+    parent = np.array([[0.0, -0.1, 0.0], [1.0, 0.9, 1.0]], F)    # 1st: parent below ground
+    q = unit(np.random.default_rng(2).normal(size=(2, 4))).astype(F)
+    out, c = align_bones_to_terrain(t, q.copy(), UP, parent, bone, 0.9, distance=(0.0, 0.2))
+    np.testing.assert_array_equal(c.hit, [False, True])
+    assert np.array_equal(out[0], q[0]) and c.influence[0] == 0
+    cbook = pytest.importorskip("matplotlib.cbook")
+    e = cbook.get_sample_data("jacksboro_fault_dem.npz")["elevation"].astype(np.float64)
+    cliffs = Terrain.from_heightfield((e - e.min()).astype(F), 0.5)
+    rng = np.random.default_rng(0)
+    n = 5000
+    lo, hi = cliffs.bounds
+    xz = rng.uniform(lo[[0, 2]] + 2, hi[[0, 2]] - 2, (n, 2))
+    g = cliffs.raycast(np.column_stack([xz[:, 0], np.full(n, hi[1] + 10), xz[:, 1]]).astype(F),
+                       np.tile(np.array([0, -1, 0], F), (n, 1)))
+    feet = (g.point + np.array([0, 0.05, 0], F)).astype(F)
+    hips = (feet + np.array([0.0, 0.9, 0.1], F)).astype(F)
+    for be in ("heightfield", "embree"):
+        c = terrain_contacts(cliffs, hips, feet, 0.9, offset=0.06, distance=(0.0, 0.3), backend=be)
+        assert c.hit.mean() > 0.5
+        assert (c.normal[c.hit, 1] > 0).all(), np.count_nonzero(c.hit & (c.normal[:, 1] <= 0))
+
+
 def test_contact_bad_input():
     t = flat()
     p = np.zeros((2, 3), F)

@@ -597,14 +597,15 @@ def contact_ray2(bone_pos, limb, reach, hit1, point1, normal1, origins, dirs, ma
     Starts ``depth + limb`` above the bone along the normal, where ``depth`` (>= 0) is how far
     the bone lies below the ray-1 contact plane, so a bone up to a full limb length (and more)
     below the ground is still found from above; reaches ``reach`` past the bone.
-    Items without a ray-1 hit get a zero direction (a documented miss).
+    Items without a ray-1 ground contact (no hit, or a hit from below: see ``contact_finish``)
+    get a zero direction (a documented miss).
     """
     n = bone_pos.shape[0]
     for i in range(n):
         cx = np.float64(bone_pos[i, 0])
         cy = np.float64(bone_pos[i, 1])
         cz = np.float64(bone_pos[i, 2])
-        if hit1[i]:
+        if hit1[i] and normal1[i, 1] > 0.0:
             nx = np.float64(normal1[i, 0])
             ny = np.float64(normal1[i, 1])
             nz = np.float64(normal1[i, 2])
@@ -637,13 +638,20 @@ def contact_finish(bone_pos, limb, offset, dmin, dmax, hit1, point1, normal1,
     1 at or below ``dmin`` (penetration included), 0 at or above ``dmax``, linear in between.
     Ray 2 refines ray 1; when ray 2 misses, ray 1's contact is kept.  No ray-1 hit: hit False,
     influence 0, point = the bone, normal = +y (a solver given influence 0 leaves the bone).
+
+    Ground faces up: a hit whose normal (which ``Terrain.raycast`` turns to face the ray) has
+    no +y component is not a foot contact -- the ray met the ground from below (its start was
+    under the terrain: a parent inside a cliff, ray 2 started inside a wall) or the underside
+    of an overhang.  Such a ray 1 means no contact; such a ray 2 is ignored (ray 1's contact
+    kept).  Without this, on cliff-like ground (the elevation model in raw metres) a third of
+    the contacts had downward normals, turning feet upside down.
     """
     n = bone_pos.shape[0]
     for i in range(n):
         cx = np.float64(bone_pos[i, 0])
         cy = np.float64(bone_pos[i, 1])
         cz = np.float64(bone_pos[i, 2])
-        if not hit1[i]:
+        if not (hit1[i] and normal1[i, 1] > 0.0):
             hit[i] = False
             influence[i] = 0.0
             points[i, 0] = cx
@@ -653,7 +661,7 @@ def contact_finish(bone_pos, limb, offset, dmin, dmax, hit1, point1, normal1,
             normals[i, 1] = 1.0
             normals[i, 2] = 0.0
             continue
-        if hit2[i]:
+        if hit2[i] and normal2[i, 1] > 0.0:
             sx = np.float64(point2[i, 0])
             sy = np.float64(point2[i, 1])
             sz = np.float64(point2[i, 2])

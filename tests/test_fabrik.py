@@ -203,6 +203,11 @@ def test_batch_equals_loop_of_singles_and_parallel_equals_serial(per_chain, limi
         assert np.array_equal(p, Pb[k]) and np.array_equal(r, Rb[k]), k
         assert one.iterations == res.iterations[k] and np.float32(one.distance_sq) == res.distance_sq[k]
     assert (res.iterations > 1).any() and ((res.iterations == 0).any() or limited)  # exercised both exits
+    # chains retiring at different passes inside one block while others run on (the passes
+    # keep moving a retired chain's column: its result must come from the copy taken when it
+    # retired), and chains still unconverged at the last pass
+    early = (res.iterations > 0) & (res.iterations < 10)
+    assert early.sum() > 100 and (res.iterations == 10).any() and len(np.unique(res.iterations[early])) >= 5
 
 
 def test_positions_only_batch_equals_primitive():

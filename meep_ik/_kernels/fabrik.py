@@ -8,10 +8,14 @@ one column per chain:
     rows [n, 2n)     y of joint j        row B = 4n-1, then B+0..2 origin, B+3..5 target,
     rows [2n, 3n)    z of joint j        B+6..8 unit fallback direction, B+9 active flag,
                                          B+10..12 root reference direction, B+13 chain length
+    rows [D, D+3n)   a finished chain's joints (x, y, z as rows [0, 3n)), D = B + 14
 
 The inner loops run over chains (columns), so chains of one length advance in lock-step and
 LLVM vectorises the passes (measured ~20x faster than a loop over chains).  Chains that are
-done (converged, straightened, already solved) are masked by the flag row.  An unconstrained
+done (converged, straightened, already solved) get flag 0 and a copy of their joints in rows
+[D, D+3n) at that moment; the passes then run on every column without masks (a masked pass
+cost 30% more: 0.61 vs 0.44 ns per chain-step) and the unload takes a done chain's joints
+from its copy, so what the passes do to it afterwards never reaches the caller.  An unconstrained
 single chain runs in ``solve_chain``, a scalar kernel straight on its (n, 3) rows whose float32
 operations are exactly those of the lock-step path; with joint limits a single chain is the
 workspace path with one column.  Either way batch results are bit-identical to a loop of single
@@ -36,13 +40,22 @@ F2 = np.float32(2.0)
 TINY2 = np.float32(1e-30)
 # A chain already on its target is left alone only if its bones have their lengths (rtol).
 LEN_RTOL = np.float32(1e-5)
-EXTRA_ROWS = 14
+EXTRA_ROWS = 14   # rows B .. B+13; the finished-chain copy follows at D = B + EXTRA_ROWS
 BLOCK = 256  # chains per workspace block: a block's workspace stays in L1/L2 over all iterations
 
 
 @jit
 def workspace_rows(n):
-    return 4 * n - 1 + EXTRA_ROWS
+    return 4 * n - 1 + EXTRA_ROWS + 3 * n
+
+
+@jit
+def keep_done(W, n, k):
+    """Copy chain k's joints (rows [0, 3n)) to its finished-chain rows [D, D+3n): called when
+    the chain is done, before any later pass moves its column."""
+    D = 4 * n - 1 + EXTRA_ROWS
+    for r in range(3 * n):
+        W[D + r, k] = W[r, k]
 
 
 @jit
@@ -147,8 +160,10 @@ def prepare(W, n, cnt, tol, allow_straight):
         if far and allow_straight:
             straighten(W, n, k)
             W[B + 9, k] = F0
+            keep_done(W, n, k)
         elif solved:
             W[B + 9, k] = F0
+            keep_done(W, n, k)
         else:
             W[B + 9, k] = F1
             nact += 1
@@ -157,18 +172,17 @@ def prepare(W, n, cnt, tol, allow_straight):
 
 @jit
 def backward_pass(W, R, n, cnt):
-    """Tip onto the target, then each joint toward its child at bone length (active chains).
+    """Tip onto the target, then each joint toward its child at bone length (every column).
 
-    Finished chains are masked (flag row 0) rather than swapped out: swapping columns of a
-    row-major workspace touches one cache line per row and measured slower than the masks.
+    Finished chains run along unmasked: their joints were copied when they finished (see
+    ``keep_done``), and neither swapping them out (one cache line per row per swap) nor
+    masking them (30% slower) paid.
     """
     B = 4 * n - 1
-    act = W[R[B + 9]]
     for c in range(cnt):
-        a = act[c] > F0
-        W[n - 1, c] = W[B + 3, c] if a else W[n - 1, c]
-        W[2 * n - 1, c] = W[B + 4, c] if a else W[2 * n - 1, c]
-        W[3 * n - 1, c] = W[B + 5, c] if a else W[3 * n - 1, c]
+        W[n - 1, c] = W[B + 3, c]
+        W[2 * n - 1, c] = W[B + 4, c]
+        W[3 * n - 1, c] = W[B + 5, c]
     ux, uy, uz = W[R[B + 6]], W[R[B + 7]], W[R[B + 8]]
     for j in range(n - 2, -1, -1):
         # Rows go through the index table R (R[i] == i): with affine row addresses LLVM's
@@ -192,25 +206,20 @@ def backward_pass(W, R, n, cnt):
             ey = dy if ok else -uy[c]
             ez = dz if ok else -uz[c]
             s = l / np.sqrt(d2 if ok else F1)
-            nx = xn + ex * s
-            ny = yn + ey * s
-            nz = zn + ez * s
-            a = act[c] > F0
-            X[c] = nx if a else x
-            Y[c] = ny if a else y
-            Z[c] = nz if a else z
+            X[c] = xn + ex * s
+            Y[c] = yn + ey * s
+            Z[c] = zn + ez * s
 
 
 @jit
 def forward_pass(W, R, n, cnt):
-    """Root pinned on the origin, each joint toward its old spot at bone length (active chains)."""
+    """Root pinned on the origin, each joint toward its old spot at bone length (every column,
+    as in ``backward_pass``)."""
     B = 4 * n - 1
-    act = W[R[B + 9]]
     for c in range(cnt):
-        a = act[c] > F0
-        W[0, c] = W[B, c] if a else W[0, c]
-        W[n, c] = W[B + 1, c] if a else W[n, c]
-        W[2 * n, c] = W[B + 2, c] if a else W[2 * n, c]
+        W[0, c] = W[B, c]
+        W[n, c] = W[B + 1, c]
+        W[2 * n, c] = W[B + 2, c]
     ux, uy, uz = W[R[B + 6]], W[R[B + 7]], W[R[B + 8]]
     for j in range(n - 1):
         X, Y, Z = W[R[j]], W[R[n + j]], W[R[2 * n + j]]
@@ -227,20 +236,18 @@ def forward_pass(W, R, n, cnt):
             ey = dy if ok else uy[c]
             ez = dz if ok else uz[c]
             s = l / np.sqrt(d2 if ok else F1)
-            nx = x + ex * s
-            ny = y + ey * s
-            nz = z + ez * s
-            a = act[c] > F0
-            Xn[c] = nx if a else xn
-            Yn[c] = ny if a else yn
-            Zn[c] = nz if a else zn
+            Xn[c] = x + ex * s
+            Yn[c] = y + ey * s
+            Zn[c] = z + ez * s
 
 
 @jit
 def converge(W, n, cnt, it, tol, iters):
-    """Count a pass for active chains, retire those within tolerance; returns chains left."""
+    """Count a pass for active chains, retire those within tolerance (copying their joints,
+    see ``keep_done``); returns whether any chain is still active."""
     B = 4 * n - 1
     nact = 0
+    fin = 0
     for c in range(cnt):
         dx = W[n - 1, c] - W[B + 3, c]
         dy = W[2 * n - 1, c] - W[B + 4, c]
@@ -248,9 +255,17 @@ def converge(W, n, cnt, it, tol, iters):
         a = W[B + 9, c] > F0
         done = dx * dx + dy * dy + dz * dz <= tol
         iters[c] = it if a else iters[c]
-        W[B + 9, c] = F0 if done else W[B + 9, c]
+        # -1 marks a chain finishing now; its copy is taken below, outside this SIMD loop
+        # (int counts: bool |= reductions here measured 9% slower for the whole solve)
+        W[B + 9, c] = -F1 if (a and done) else W[B + 9, c]
         nact += 1 if (a and not done) else 0
-    return nact
+        fin += 1 if (a and done) else 0
+    if fin:
+        for c in range(cnt):
+            if W[B + 9, c] < F0:
+                W[B + 9, c] = F0
+                keep_done(W, n, c)
+    return nact > 0
 
 
 @jit
@@ -258,13 +273,13 @@ def lockstep(W, R, n, cnt, max_iter, tol, iters):
     """Unconstrained FABRIK on the first ``cnt`` columns of ``W``; ``iters`` (cnt,) int32 out."""
     for k in range(cnt):
         iters[k] = 0
-    nact = prepare(W, n, cnt, tol, True)
+    left = prepare(W, n, cnt, tol, True) > 0
     it = 0
-    while it < max_iter and nact > 0:
+    while it < max_iter and left:
         backward_pass(W, R, n, cnt)
         forward_pass(W, R, n, cnt)
         it += 1
-        nact = converge(W, n, cnt, it, tol, iters)
+        left = converge(W, n, cnt, it, tol, iters)
 
 
 # ---------------------------------------------------------------- joint limits (opt-in)
@@ -399,6 +414,14 @@ def unload_block(W, pos, rot, do_rot, c0, cnt, dist2, tmp):
     ``tmp`` (n, 3) float32 holds one chain's solved joints while its rotations are updated.
     """
     n = pos.shape[1]
+    B = 4 * n - 1
+    # every chain's solved joints into the live rows first (a done chain's from its copy),
+    # so the loops below read one place
+    for k in range(cnt):
+        if W[B + 9, k] == F0:
+            D = B + EXTRA_ROWS
+            for r in range(3 * n):
+                W[r, k] = W[D + r, k]
     for k in range(cnt):
         dist2[c0 + k] = tip_distance_sq(W, n, k)
     if do_rot:

@@ -17,27 +17,29 @@ the geometric normal of the hit triangle turned to face the ray, ``dot(normal, d
 ``(0, 0, 0)`` and ``distance = inf``.  Directions need not be unit length.
 
 Cost (one core of this project's shared 2-core Xeon, ``bench/bench_terrain.py``): the Embree
-path about 13 us per call (checks, recentring, the Embree call, normals) plus ~145 ns per ray
-for coherent rays (grid order) to ~195 ns for incoherent ones (random order, traced in ground
+path about 13 us per call (checks, recentring, the Embree call, normals) plus ~125 ns per ray
+for coherent rays (grid order) to ~170 ns for incoherent ones (random order, traced in ground
 order and returned in call order), measured on 1M downward rays; the heightfield
 path about 8 us per call plus ~20 ns per vertical ray -- a slanted ray costs one step per grid
 cell it crosses inside the terrain's height band (~130 ns for 1.5 m rays at 30 degrees on
-0.5 m cells).  Misses over the terrain get a second Embree call (see below), usually empty.
+0.5 m cells).  Misses over the terrain get more Embree calls (see below), usually empty.
 
-Embree can let a ray through exactly at a vertex shared by several triangles even with a
-robust scene (seen here: 1 in ~4,000 rays aimed at grid vertices at 45 degrees).  Misses whose
-ray crosses the terrain's box are therefore traced once more with the origin nudged sideways
-by 2e-6 x the terrain size, and those still missed once more nudged to the other side; a
-retried hit counts only where the original ray itself meets
-that triangle (checked in float64 to one float32 ulp, its distance taken from the original
-ray), so the nudge never invents a hit near an edge.  Tests prove both.
+The main pass traces a plain Embree scene (a robust one costs ~25% more per ray).  A plain
+scene can let rays through where they meet shared triangle edges or vertices exactly, so a
+valid ray that misses although it crosses the terrain's box is traced again in a robust
+scene (built the first time a batch needs it).  Even a robust scene leaks at shared vertices
+now and then (seen here: 1 in ~4,000 rays aimed at grid vertices at 45 degrees), so what is
+still missed is traced once more with the origin nudged sideways by 2e-6 x the terrain size,
+then once more nudged to the other side; a nudged hit counts only where the original ray
+itself meets that triangle (checked in float64 to one float32 ulp, its distance taken from
+the original ray), so the nudge never invents a hit near an edge.  Tests prove both (rays
+through every vertex and edge midpoint of rough ground, at several slants: no leaks).
 Both backends treat the far border of a grid as outside (Embree's edge tie-breaking there).
 
 Precision: vertices and ray origins are recentred on the terrain's bounding-box centre in
 float64 before the float32 cast Embree needs, so terrain far from the world origin keeps
 its precision (origins may be float64 for that reason); grid heights are stored in float32
-relative to their rounded mid-height (elevations of 1e5 m keep sub-micrometre steps).  The Embree scene is built robust,
-so rays exactly on shared triangle edges or vertices of a regular grid do not slip through.
+relative to their rounded mid-height (elevations of 1e5 m keep sub-micrometre steps).
 """
 from __future__ import annotations
 
@@ -133,6 +135,7 @@ class Terrain:
         self._faces = faces              # int32 (f, 3)
         self._face_normals = None        # float32 (f, 3), unit
         self._scene = None
+        self._robust_scene = None
         self._local_vertices = None      # float32 (v, 3) recentred, built with the scene
         self._plane_d = None             # float64 (f,) face planes n . x = d, local frame
         self._lock = threading.Lock()
@@ -293,26 +296,45 @@ class Terrain:
         return self._heights.astype(np.float64) + shift
 
     def _embree(self):
-        """The Embree scene, built on first use (also after unpickling)."""
+        """The Embree scene for the main pass, built on first use (also after unpickling).
+
+        Not a robust scene: robust traversal costs ~25% more per ray (121 vs 97 ns for 1M
+        downward rays), and the few rays a plain scene lets through at shared edges and
+        vertices are misses, which the retry traces in a robust scene (``_embree_robust``).
+        """
         if self._scene is None:
             with self._lock:
                 if self._scene is None:
-                    EmbreeScene, TriangleMesh = _import_embree()
-                    scene = EmbreeScene(robust=True)
-                    local = np.ascontiguousarray((self.vertices - self.center).astype(np.float32))
-                    TriangleMesh(scene, local, self.faces)
-                    self._local_vertices = local     # what Embree traces (retry checks)
-                    # each face's plane n . x = d in those local coordinates (float64): the
-                    # hit distance comes from it (see _K.embree_post)
-                    fn = self.face_normals.astype(np.float64)
-                    self._plane_d = np.einsum("ij,ij->i", fn, local[self.faces[:, 0]].astype(np.float64))
-                    self._scene = scene
+                    self._scene = self._build_scene(robust=False)
         return self._scene
+
+    def _embree_robust(self):
+        """The robust Embree scene for retried misses, built the first time a batch has one."""
+        if self._robust_scene is None:
+            self._embree()                          # local vertices and planes first
+            with self._lock:
+                if self._robust_scene is None:
+                    self._robust_scene = self._build_scene(robust=True)
+        return self._robust_scene
+
+    def _build_scene(self, robust):
+        EmbreeScene, TriangleMesh = _import_embree()
+        scene = EmbreeScene(robust=robust)
+        if self._local_vertices is None:
+            local = np.ascontiguousarray((self.vertices - self.center).astype(np.float32))
+            # each face's plane n . x = d in those local coordinates (float64): the hit
+            # distance comes from it (see _K.embree_post)
+            fn = self.face_normals.astype(np.float64)
+            self._plane_d = np.einsum("ij,ij->i", fn, local[self.faces[:, 0]].astype(np.float64))
+            self._local_vertices = local             # what Embree traces (retry checks)
+        TriangleMesh(scene, self._local_vertices, self.faces)
+        return scene
 
     # ----------------------------------------------------------------- pickling
     def __getstate__(self):
         state = self.__dict__.copy()
         state["_scene"] = None
+        state["_robust_scene"] = None
         state["_local_vertices"] = None     # rebuilt with the scene
         state["_plane_d"] = None
         del state["_lock"]
@@ -406,10 +428,11 @@ class Terrain:
         # computes each hit's distance itself
         prim = scene.run(o32, d32, dists=tfar)
         tf = tfar
-        # second look at misses over the terrain (Embree can slip through shared vertices),
-        # nudged to one side, then to the other for what is still missed (one side alone
-        # left 2 of 325,000 rays aimed at the vertices and edges of rough ground missing)
-        for nudge in (self._nudge, -self._nudge):
+        # misses over the terrain get a second look in the robust scene (the plain one lets
+        # rays through at shared edges and vertices), then, for what is still missed there,
+        # nudged to one side and to the other (robust Embree, too, leaks at shared vertices:
+        # 2 of 325,000 rays aimed at the vertices and edges of rough ground, one side alone)
+        for nudge in (0.0, self._nudge, -self._nudge):
             args = (valid, prim, o32, d32, tf, self._local_lo, self._local_hi, nudge)
             m = _K.embree_retry_prep(*args, _NO_IDX, _NO_ROWS)
             if not m:
@@ -417,11 +440,15 @@ class Terrain:
             idx = np.empty(m, np.int64)
             o_r = np.empty((m, 3), np.float32)
             _K.embree_retry_prep(*args, idx, o_r)
-            r2 = scene.run(o_r, d32 if d32.shape[0] == 1 else d32[idx], dists=tf[idx].copy(), output=1)
-            # the nudged ray may also hit a triangle the original ray only passes near:
-            # keep a retried hit only where the original ray meets that triangle
-            _K.embree_retry_accept(idx, r2["primID"], o32, d32, self._local_vertices,
-                                   self.faces, prim, tf)
+            r2 = self._embree_robust().run(o_r, d32 if d32.shape[0] == 1 else d32[idx],
+                                           dists=tf[idx].copy(), output=1)
+            if nudge == 0.0:
+                _K.embree_retry_take(idx, r2["primID"], prim)    # the robust scene's own answer
+            else:
+                # the nudged ray may also hit a triangle the original ray only passes near:
+                # keep a retried hit only where the original ray meets that triangle
+                _K.embree_retry_accept(idx, r2["primID"], o32, d32, self._local_vertices,
+                                       self.faces, prim, tf)
         _K.embree_post(origins, o32, d32, valid, tf, prim, self.face_normals, self._plane_d, *out, perm)
         return out
 

@@ -207,6 +207,14 @@ def embree_retry_prep(valid, prim, o32, d32, tfar, lo, hi, eps, idx, o_out):
 
 
 @jit
+def embree_retry_take(sel, prim2, prim):
+    """Hits of the un-nudged robust retry of rays ``sel``: taken as they are."""
+    for j in range(sel.shape[0]):
+        if prim2[j] >= 0:
+            prim[sel[j]] = prim2[j]
+
+
+@jit
 def _seg_dist2(px, py, pz, ax, ay, az, bx, by, bz):
     """Squared distance from point p to the segment [a, b] (float64)."""
     ex = bx - ax

@@ -4,9 +4,14 @@ inside the batched solvers themselves (contacts, two-bone, alignment) in the sam
 
     pytest bench/bench_ecs.py --benchmark-only -s
 
-No issue target yet: it prints microseconds per entity and what share the per-entity Python
-work of the system (checks, problem queues, pose copies) takes beside the solvers.
+``test_update``: a steady crowd (the system's cached plan is reused: per update only the pose
+copies, the finite-value check and the solvers).  No issue sets a target for the ECS layer
+yet; the limit line below is the team's own aim (<= 8 us per entity at 1000 entities).
+``test_update_after_a_change``: the same crowd with one change before every update (one
+``in_view`` flag toggled, one constraint's strength set, one animated buffer replaced), so
+every update re-plans: what a frame with such a change costs.
 """
+import gc
 import os
 import sys
 import time
@@ -15,7 +20,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, os.path.dirname(__file__))
-from conftest import RESULTS, ratio  # noqa: E402
+from conftest import RESULTS, limit, ratio  # noqa: E402
 
 from meep_ik import Terrain, warmup  # noqa: E402
 from meep_ik.demo import procedural_heights  # noqa: E402
@@ -72,6 +77,9 @@ def test_update(benchmark, record, n):
     assert system.frame.reports["2BIK"].written.mean() > 0.9
     for s in timed.values():
         s.seconds = 0.0
+    # the crowd's construction leaves a full garbage collection due; run it now rather than
+    # inside a timed round (one 30-40 ms round in ten at 1000 entities otherwise)
+    gc.collect()
     rounds = 10
     benchmark.pedantic(world.update, args=(1 / 60,), rounds=rounds, warmup_rounds=0)
     record(f"ECS update, {n} humanoids x 4 constraints, per entity", benchmark, n)
@@ -89,3 +97,41 @@ for _n in (100, 1000):
     ratio(f"ECS {_n}: whole update / batched solvers (report only)",
           f"ECS {_n}: whole update, per entity (mean)",
           f"ECS {_n}: inside the batched solvers, per entity (mean)")
+
+
+limit("ECS 1000: steady update per entity (own aim, no issue)",
+      "ECS update, 1000 humanoids x 4 constraints, per entity", 8000)
+
+
+def _toggle(world, i):
+    m = world.get_component(i % len(world), Mesh)
+    m.in_view = not m.in_view
+
+
+def _strength(world, i):
+    c = world.get_component(i % len(world), InverseKinematics).constraints[0]
+    c.strength = 0.5 if c.strength == 1.0 else 1.0
+
+
+def _buffer(world, i):
+    p = world.get_component(i % len(world), Mesh).animated
+    p.local_rotations = p.local_rotations.copy()
+
+
+@pytest.mark.parametrize("change", ["in_view", "strength", "buffer"])
+def test_update_after_a_change(benchmark, record, change):
+    n = 1000
+    world, system = crowd(n)
+    world.update(1 / 60)
+    gc.collect()
+    edit = {"in_view": _toggle, "strength": _strength, "buffer": _buffer}[change]
+    step = iter(range(10**9))
+
+    def one():
+        edit(world, 7 * next(step))
+        world.update(1 / 60)
+
+    benchmark.pedantic(one, rounds=10, warmup_rounds=1)
+    ns = record(f"ECS {n}: update after one {change} change, per entity", benchmark, n)
+    if ns is not None:
+        print(f"\nECS {n} entities, one {change} change per update: {ns / 1e3:.1f} us per entity")

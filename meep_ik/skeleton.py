@@ -270,15 +270,20 @@ def _levels(depth):
     """Bone indices grouped by depth, roots first: a list of int64 arrays."""
     if depth.size == 0:
         return []
-    order = np.argsort(depth, kind="stable")
+    # int16 keys when they fit: numpy sorts them stably by radix (the same order, faster)
+    key = depth.astype(np.int16) if depth.max() < 2**15 else depth
+    order = np.argsort(key, kind="stable")
     counts = np.bincount(depth)
     return np.split(order, np.cumsum(counts)[:-1])
 
 
 def _normalised(q):
     n = np.linalg.norm(q, axis=-1, keepdims=True)
+    pos = n > 0
+    if pos.all():                 # the common case: the same values, without the selects
+        return q / n
     # a zero quaternion counts as identity (as the solvers do)
-    return np.where(n > 0, q / np.where(n > 0, n, 1.0), np.array([0.0, 0.0, 0.0, 1.0]))
+    return np.where(pos, q / np.where(pos, n, 1.0), np.array([0.0, 0.0, 0.0, 1.0]))
 
 
 def _fk(parents, levels, lp, lr, root_pos, root_rot):
@@ -300,6 +305,55 @@ def _fk(parents, levels, lp, lr, root_pos, root_rot):
         wr[:, idx] = q_mul(pr, lr[:, idx])
         wp[:, idx] = pp + q_rotate(pr, lp[:, idx])
     return wp, wr
+
+
+def _fk_sorted(parent_rows, bounds, lp, lr, root_pos, root_rot):
+    """Forward kinematics of K bones sorted by depth, bit for bit what :func:`_fk` gives.
+
+    ``bounds``: K-row level boundaries (level d = rows ``bounds[d]:bounds[d + 1]``, level 0
+    the roots); ``parent_rows`` (K,): the row of each bone's parent (in an earlier level; any
+    value for roots).  ``lp`` (K, 3) and ``lr`` (K, 4) float64 local transforms, ``lr``
+    already :func:`_normalised`; ``root_pos`` (r, 3) / ``root_rot`` (r, 4) float64: the
+    transform of each level-0 bone.  Returns ``(world_positions (K, 3), world_rotations
+    (K, 4))`` float64 (transposed views).
+
+    The IK system runs this on just the bones its solvers read and their ancestors (a third
+    of a humanoid), so it is built for speed: components as contiguous rows (x, y, z, w each
+    one vector) instead of the (..., 4) layout, so every product is one contiguous numpy
+    op.  Each output value is the same sequence of float64 operations as
+    :func:`~meep_ik.quat.q_mul` and :func:`~meep_ik.quat.q_rotate` (cross products as
+    numpy's ``np.cross`` forms them), so the results are identical to :func:`_fk`'s (tests
+    compare them bit for bit).
+    """
+    v = np.ascontiguousarray(lp.T)
+    q = np.ascontiguousarray(lr.T)
+    k = lp.shape[0]
+    wp = np.empty((3, k))
+    wr = np.empty((4, k))
+    for d in range(len(bounds) - 1):
+        s, e = int(bounds[d]), int(bounds[d + 1])
+        if d == 0:
+            ax, ay, az, aw = root_rot.T
+            px, py, pz = root_pos.T
+        else:
+            par = parent_rows[s:e]
+            ax, ay, az, aw = wr[:, par]
+            px, py, pz = wp[:, par]
+        bx, by, bz, bw = q[:, s:e]
+        # q_mul(parent, local)
+        wr[0, s:e] = aw * bx + ax * bw + ay * bz - az * by
+        wr[1, s:e] = aw * by - ax * bz + ay * bw + az * bx
+        wr[2, s:e] = aw * bz + ax * by - ay * bx + az * bw
+        wr[3, s:e] = aw * bw - ax * bx - ay * by - az * bz
+        # parent position + q_rotate(parent, local): t = 2 u x v; v + w t + u x t
+        vx, vy, vz = v[:, s:e]
+        tx = 2 * (ay * vz - az * vy)
+        ty = 2 * (az * vx - ax * vz)
+        tz = 2 * (ax * vy - ay * vx)
+        wp[0, s:e] = px + (vx + aw * tx + (ay * tz - az * ty))
+        wp[1, s:e] = py + (vy + aw * ty + (az * tx - ax * tz))
+        wp[2, s:e] = pz + (vz + aw * tz + (ax * ty - ay * tx))
+    return wp.T, wr.T
 
 
 def _check_parents(parents, n=None):

@@ -790,3 +790,373 @@ def test_2bik_report_says_which_limbs_the_limit_clamped(hill_terrain):
         if r.clamped[i] and r.weight[i] == 1.0:        # clamped: the foot stops short
             foot = fk_scipy(p.mesh)[0][c]
             assert np.linalg.norm(foot - r.contacts.point[i]) > 1e-3
+
+
+# ------------------------------------------------------------------ the update cache
+# The system keeps its checks, chains, queues and row / parameter arrays from one update to
+# the next while nothing they were built from changed.  Each test changes one thing between
+# two updates and compares with a new world and system holding the same entities (nothing
+# cached: the truth); it also checks that the change moved the output, so a cache that
+# missed the change would fail it.
+
+def rebuilt(world, system):
+    """A new World + InverseKinematicsSystem with the same terrain, registry and up, and the
+    same IK entities in the same order: new Mesh objects with copies of the animated poses
+    (in_view, position and rotation as they are), new components holding the same
+    constraint objects.  Returns (world, system, meshes), meshes in ``world.query`` order."""
+    w = World(world.terrain)
+    s = w.add_system(InverseKinematicsSystem(registry=system.registry, up=system.up))
+    meshes = []
+    for _, ik, m in world.query(InverseKinematics, Mesh):
+        ik2 = InverseKinematics(registry=ik._registry)
+        ik2.constraints.extend(ik.constraints)
+        m2 = Mesh(m.skeleton, m.animated.copy(), position=m.position, rotation=m.rotation,
+                  in_view=m.in_view)
+        w.create_entity(m2, ik2)
+        meshes.append(m2)
+    return w, s, meshes
+
+
+def outputs(world):
+    return [(m.pose.local_positions.copy(), m.pose.local_rotations.copy())
+            for _, _, m in world.query(InverseKinematics, Mesh)]
+
+
+def assert_matches_fresh(world, system, before=None):
+    """``world``'s visible output poses equal a cache-free system's, bit for bit; with
+    ``before`` (outputs of the previous update), at least one of them changed."""
+    w2, s2, fresh = rebuilt(world, system)
+    w2.update(1 / 60)
+    got = outputs(world)
+    assert len(got) == len(fresh)
+    # the same problems: entity by entity, constraint by constraint, rows included
+    meshes = [m for _, _, m in world.query(InverseKinematics, Mesh)]
+    for key in system.queues:
+        assert [(meshes.index(p.mesh), p.index, p.bones) for p in system.queues[key]] == \
+            [(fresh.index(p.mesh), p.index, p.bones) for p in s2.queues[key]]
+    for (lp, lr), f in zip(got, fresh):
+        if f.in_view:
+            np.testing.assert_array_equal(lr, f.pose.local_rotations)
+            np.testing.assert_array_equal(lp, f.pose.local_positions)
+    if before is not None:
+        assert any(not np.array_equal(a[1], b[1]) for a, b in zip(before, got)), \
+            "the change did not move any output: the test would not see a stale cache"
+
+
+@pytest.fixture
+def cached_crowd(hill_terrain):
+    specs, f2, f1 = crowd_specs(hill_terrain, 10, seed=21)
+    world, system, meshes = build(hill_terrain, specs, f2, f1)
+    world.update(1 / 60)
+    world.update(1 / 60)                    # the second update runs from the cache
+    return world, system, meshes
+
+
+def iks_of(world):
+    return [ik for _, ik, _ in world.query(InverseKinematics, Mesh)]
+
+
+@pytest.mark.parametrize("field, value", [("strength", 0.3), ("limit", 0.02), ("offset", 0.15),
+                                          ("distance", (0.0, 0.9))])
+def test_cache_follows_constraint_parameters(cached_crowd, field, value):
+    world, system, _ = cached_crowd
+    before = outputs(world)
+    for ik in iks_of(world)[::2]:
+        for c in ik.constraints:
+            setattr(c, field, value)
+    world.update(1 / 60)
+    assert_matches_fresh(world, system, before)
+    # and back: the cache follows again
+    for ik in iks_of(world)[::2]:
+        for c in ik.constraints:
+            setattr(c, field, getattr(IKConstraint("foot-left", offset=ANKLE, distance=(0, 0.3)),
+                                      field))
+    world.update(1 / 60)
+    for a, b in zip(before, outputs(world)):
+        np.testing.assert_array_equal(a[1], b[1])
+
+
+def test_cache_follows_constraint_effector_solver_and_axis(cached_crowd):
+    world, system, _ = cached_crowd
+    iks = iks_of(world)
+    before = outputs(world)
+    iks[0].constraints[1].axis = (0.0, 0.2, 1.0)          # 1BSA on foot-left: another axis
+    world.update(1 / 60)
+    assert_matches_fresh(world, system, before)
+    before = outputs(world)
+    iks[1].constraints[0].effector = "toe-left"             # 2BIK now on (shin, foot, toe)
+    iks[1].constraints[1].effector = "toe-right"            # 1BSA on the right toe
+    world.update(1 / 60)
+    assert_matches_fresh(world, system, before)
+    before = outputs(world)
+    iks[2].constraints[0].solver = "1BSA"                   # foot-left: 2BIK -> 1BSA
+    iks[2].constraints[1].solver = "2BIK"                   # and 2BIK on the toe
+    iks[2].constraints[1].effector = "toe-left"
+    world.update(1 / 60)
+    assert_matches_fresh(world, system, before)
+    assert len(system.queues["2BIK"]) == len(system.queues["1BSA"]) == 20
+
+
+def test_cache_follows_constraint_list_edits_made_in_place(cached_crowd):
+    """``constraints`` is a plain list: edits to it give no notice, the system compares it."""
+    world, system, _ = cached_crowd
+    iks = iks_of(world)
+    before = outputs(world)
+    iks[0].constraints.pop()                                 # 1BSA foot-right gone
+    del iks[1].constraints[0]                                # 2BIK foot-left gone
+    iks[2].constraints = []                                  # a new, empty list
+    iks[3].constraints[0], iks[3].constraints[1] = iks[3].constraints[1], iks[3].constraints[0]
+    world.update(1 / 60)
+    assert_matches_fresh(world, system, before)
+    assert len(system.queues["2BIK"]) == 20 - 3 and len(system.queues["1BSA"]) == 20 - 3
+    before = outputs(world)
+    iks[2].constraints.append(IKConstraint("foot-left", offset=ANKLE, distance=(0, 0.3)))
+    iks[0].add({"effector": "foot-right", "solver": "1BSA", "strength": 0.5})
+    world.update(1 / 60)
+    assert_matches_fresh(world, system, before)
+    assert len(system.queues["2BIK"]) == 18 and len(system.queues["1BSA"]) == 18
+
+
+def test_cache_follows_in_view(cached_crowd):
+    world, system, meshes = cached_crowd
+    meshes[3].in_view = False
+    meshes[7].in_view = False
+    hidden_before = meshes[3].pose.local_rotations.copy()
+    world.update(1 / 60)
+    assert_matches_fresh(world, system)
+    assert len(system.queues["2BIK"]) == 16
+    # the problems' rows follow the entities' new places in the frame
+    n = len(SK)
+    visible = [m for m in meshes if m.in_view]
+    for p in system.queues["2BIK"]:
+        assert p.base == n * visible.index(p.mesh)
+        assert p.bones[-1] - p.base == SK.bone_by_type(p.constraint.effector)
+    # a hidden mesh is left alone: write to its animated pose, its output must not follow
+    meshes[3].animated.local_rotations[:] = R.random(n, random_state=4).as_quat()
+    world.update(1 / 60)
+    np.testing.assert_array_equal(meshes[3].pose.local_rotations, hidden_before)
+    # back in view, with its new animated pose
+    before = outputs(world)
+    meshes[3].in_view = True
+    world.update(1 / 60)
+    assert_matches_fresh(world, system, before)
+    assert len(system.queues["2BIK"]) == 18
+
+
+def test_cache_follows_pose_buffers(cached_crowd):
+    world, system, meshes = cached_crowd
+    rng = np.random.default_rng(8)
+    # values written in place: read every update, no notice needed
+    before = outputs(world)
+    meshes[0].animated.local_rotations[:] = leg_pose(rng).local_rotations
+    world.update(1 / 60)
+    assert_matches_fresh(world, system, before)
+    # a new animated Pose, a new animated array, a new output Pose and output array
+    before = outputs(world)
+    meshes[1].animated = leg_pose(rng)
+    meshes[2].animated.local_rotations = leg_pose(rng).local_rotations
+    meshes[3].animated.local_positions = meshes[3].animated.local_positions + F(0.02)
+    old_pose = meshes[4].pose
+    meshes[4].pose = Pose.rest(SK)
+    meshes[5].pose.local_rotations = np.zeros((len(SK), 4), F)
+    world.update(1 / 60)
+    assert_matches_fresh(world, system, before)
+    for m in meshes[1:4]:          # the output follows the new animated buffers
+        assert not np.array_equal(m.pose.local_rotations, SK.rest_rotations)
+    assert not np.array_equal(meshes[4].pose.local_rotations, SK.rest_rotations)
+    old = old_pose.local_rotations.copy()
+    meshes[4].animated.local_rotations[:] = leg_pose(rng).local_rotations
+    world.update(1 / 60)
+    np.testing.assert_array_equal(old_pose.local_rotations, old)   # the old buffer: not written
+    # a replaced buffer is checked again (it is not the one that passed)
+    meshes[6].animated.local_rotations = meshes[6].animated.local_rotations.astype(np.float64)
+    with pytest.raises(TypeError, match="entity 6: animated.local_rotations: expected float32"):
+        world.update(1 / 60)
+    meshes[6].pose = Pose(meshes[6].animated.local_positions, meshes[6].pose.local_rotations)
+    meshes[6].animated.local_rotations = meshes[6].animated.local_rotations.astype(F)
+    with pytest.raises(ValueError, match="entity 6: pose.local_positions: shares memory"):
+        world.update(1 / 60)
+    meshes[6].pose = Pose.rest(SK)
+    world.update(1 / 60)
+    assert_matches_fresh(world, system)
+
+
+def test_cache_follows_entities_and_components(cached_crowd, hill_terrain):
+    world, system, meshes = cached_crowd
+    ents = [e for e, *_ in world.query(InverseKinematics, Mesh)]
+    before = outputs(world)
+    world.remove_entity(ents[2])
+    world.update(1 / 60)
+    assert_matches_fresh(world, system)
+    assert len(system.queues["2BIK"]) == 18
+    specs, f2, f1 = crowd_specs(hill_terrain, 1, seed=22)
+    ik = InverseKinematics()
+    ik.add({"effector": "foot-left", **f2})
+    ik.add({"effector": "foot-left", "solver": "1BSA", **f1})
+    world.create_entity(Mesh(SK, specs[0]["animated"].copy(), position=specs[0]["position"],
+                             rotation=specs[0]["rotation"]), ik)
+    world.update(1 / 60)
+    assert_matches_fresh(world, system)
+    assert len(system.queues["2BIK"]) == 19
+    # another Mesh on an entity (another pose, another place), another IK component
+    m = meshes[5]
+    world.add_component(ents[5], Mesh(SK, leg_pose(np.random.default_rng(3)),
+                                      position=m.position + 0.03, rotation=m.rotation))
+    ik = InverseKinematics()
+    ik.add({"effector": "foot-right", "offset": ANKLE, "distance": (0, 0.3), "strength": 0.4})
+    world.add_component(ents[6], ik)
+    world.update(1 / 60)
+    assert_matches_fresh(world, system, before)
+    world.remove_component(ents[7], InverseKinematics)
+    world.update(1 / 60)
+    assert_matches_fresh(world, system)
+    assert len(system.queues["2BIK"]) == 19 - 1 - 2
+    world.terrain = None                 # read every update: the output is the animated pose
+    world.update(1 / 60)
+    for _, _, m in world.query(InverseKinematics, Mesh):
+        np.testing.assert_array_equal(m.pose.local_rotations, m.animated.local_rotations)
+
+
+def test_cache_follows_registry_and_up(cached_crowd):
+    world, system, _ = cached_crowd
+    log = []
+    reg = default_registry.copy()
+    system.registry = reg
+    before = outputs(world)
+    reg.register("2BIK", Spy("2BIK", TwoBoneInverseKinematicsSolver(eps=0.05), log),
+                 replace=True, order=0)
+    world.update(1 / 60)
+    assert [k for k, *_ in log] == ["2BIK"]                    # the new solver ran
+    assert_matches_fresh(world, system, before)
+    before = outputs(world)
+    system.up = tuple(np.array([0.2, 1.0, 0.0]) / np.linalg.norm([0.2, 1.0, 0.0]))
+    world.update(1 / 60)                                        # another default 1BSA axis
+    assert_matches_fresh(world, system, before)
+
+
+def test_cache_keeps_no_errors(cached_crowd):
+    """A bad state raises on every update while it lasts, and the fix is seen."""
+    world, system, meshes = cached_crowd
+    ik = iks_of(world)[4]
+    sentinel = meshes[0].pose.local_rotations.copy()
+    ik.constraints.append(IKConstraint("toe-left"))           # writes the shin, as foot-left
+    for _ in range(2):
+        with pytest.raises(ValueError, match="entity 4: constraints 0 and 4 .*both write one bone"):
+            world.update(1 / 60)
+        np.testing.assert_array_equal(meshes[0].pose.local_rotations, sentinel)
+    ik.constraints.pop()
+    world.update(1 / 60)
+    assert_matches_fresh(world, system)
+    meshes[2].animated.local_positions[1, 1] = np.inf          # values: checked every update
+    for _ in range(2):
+        with pytest.raises(ValueError, match=r"entity 2: animated.local_positions: bone 1"):
+            world.update(1 / 60)
+    meshes[2].animated.local_positions[1] = SK.rest_positions[1]
+    world.update(1 / 60)
+    assert_matches_fresh(world, system)
+
+
+def test_frame_world_is_forward_kinematics_bit_for_bit(cached_crowd):
+    """IKFrame.world() and the solvers' partial forward kinematics (their chains and the
+    ancestors) give the very bits of the reference per-level forward kinematics."""
+    from meep_ik.skeleton import _fk
+
+    world, system, meshes = cached_crowd
+    for m in meshes:               # rotations that are not unit, and a zero one
+        m.animated.local_rotations *= F(1.5)
+    meshes[1].animated.local_rotations[0] = 0.0
+    world.update(1 / 60)
+    f = system.frame
+    wp, wr = _fk(f.parents, f._levels, f.local_positions[None].astype(np.float64),
+                 f.local_rotations[None].astype(np.float64), f._root_pos[None], f._root_rot[None])
+    gp, gr = f.world()
+    np.testing.assert_array_equal(gp, wp[0])
+    np.testing.assert_array_equal(gr, wr[0].astype(F))
+    for _, _, batches in system._state.solves:
+        for batch in batches:
+            f.changed()
+            sp, sr, rows = f._world_of(batch)
+            np.testing.assert_array_equal(sp[rows], wp[0][batch.bones])
+            np.testing.assert_array_equal(sr[rows], wr[0][batch.bones].astype(F))
+
+
+class Copying(IKSolver):
+    """Hands its inner solver a copy of the problem list: the solver then builds its rows,
+    parameters and axes from the problems, and full forward kinematics (no prepared batch)."""
+
+    def __init__(self, inner):
+        self.inner, self.chain_length, self.calls = inner, inner.chain_length, 0
+
+    def written_bones(self, bones):
+        return self.inner.written_bones(bones)
+
+    def solve(self, problems, frame):
+        self.calls += 1
+        return self.inner.solve(list(problems), frame)
+
+
+def test_solvers_give_the_same_bits_without_the_prepared_batches(hill_terrain):
+    specs, f2, f1 = crowd_specs(hill_terrain, 24, seed=23)
+    reg = default_registry.copy()
+    wrapped = {k: Copying(s) for k, s in reg.ordered()}
+    for k, s in wrapped.items():
+        reg.register(k, s, replace=True, order=reg._order[k])
+    world, system, meshes = build(hill_terrain, specs, f2, f1)
+    world2, system2, meshes2 = build(hill_terrain, specs, f2, f1, registry=reg)
+    for ik in iks_of(world)[::3] + iks_of(world2)[::3]:
+        ik.constraints[1].axis = (0.1, 1.0, 0.2)             # some own axes among the defaults
+    for w in (world, world2):
+        w.update(1 / 60)
+    assert all(s.calls == 1 for s in wrapped.values())
+    for m, m2 in zip(meshes, meshes2):
+        np.testing.assert_array_equal(m.pose.local_rotations, m2.pose.local_rotations)
+    for key in ("2BIK", "1BSA"):
+        r, r2 = system.frame.reports[key], system2.frame.reports[key]
+        np.testing.assert_array_equal(r.weight, r2.weight)
+        np.testing.assert_array_equal(r.contacts.point, r2.contacts.point)
+
+
+@settings(max_examples=15, deadline=None)
+@given(ops=st.lists(st.tuples(st.sampled_from(["strength", "limit", "axis", "view", "animated",
+                                               "values", "pop", "append", "remove", "add"]),
+                              st.integers(0, 10**6)), min_size=1, max_size=6))
+def test_cache_after_any_sequence_of_edits_equals_a_fresh_system(hill_terrain, ops):
+    specs, f2, f1 = crowd_specs(hill_terrain, 8, seed=24)
+    world, system, _ = build(hill_terrain, specs, f2, f1)
+    world.update(1 / 60)
+    rng = np.random.default_rng(0)
+    for op, k in ops:
+        ents = [e for e, *_ in world.query(InverseKinematics, Mesh)]
+        if not ents:
+            break
+        e = ents[k % len(ents)]
+        ik, mesh = world.get_component(e, InverseKinematics), world.get_component(e, Mesh)
+        cs = ik.constraints
+        if op == "strength" and cs:
+            cs[k % len(cs)].strength = (k % 5) / 4
+        elif op == "limit" and cs:
+            cs[k % len(cs)].limit = (k % 7) / 10
+        elif op == "axis" and cs:
+            cs[k % len(cs)].axis = None if k % 2 else (0.0, 1.0, 0.3)
+        elif op == "view":
+            mesh.in_view = not mesh.in_view
+        elif op == "animated":
+            mesh.animated = leg_pose(rng)
+        elif op == "values":
+            mesh.animated.local_rotations[:] = leg_pose(rng).local_rotations
+        elif op == "pop" and cs:
+            cs.pop(k % len(cs))
+        elif op == "append":
+            side = "left" if k % 2 else "right"
+            if not any(c.effector.value == f"foot-{side}" and c.solver == "1BSA" for c in cs):
+                cs.append(IKConstraint(f"foot-{side}", "1BSA", offset=ANKLE))
+        elif op == "remove":
+            world.remove_entity(e)
+        elif op == "add":
+            s = specs[k % len(specs)]
+            new = InverseKinematics()
+            new.add({"effector": "foot-left", **f2})
+            world.create_entity(Mesh(SK, s["animated"].copy(), position=s["position"],
+                                     rotation=s["rotation"]), new)
+        world.update(1 / 60)
+        assert_matches_fresh(world, system)

@@ -370,6 +370,45 @@ def test_forward_kinematics_matches_scipy_matrices(n, m, seed, with_root):
         np.testing.assert_allclose(wp64[k], pos, rtol=1e-12, atol=1e-10)
 
 
+@settings(max_examples=40, deadline=None)
+@given(n=st.integers(1, 40), seed=st.integers(0, 2**32 - 1), keep=st.floats(0.05, 1.0))
+def test_depth_sorted_forward_kinematics_is_the_reference_bit_for_bit(n, seed, keep):
+    """``_fk_sorted`` (the IK system's forward kinematics of just some bones and their
+    ancestors, components as rows) gives the very bits of ``_fk``, for any tree, any subset,
+    rotations not of unit length or zero, and roots placed anywhere."""
+    from meep_ik.skeleton import _depths, _fk, _fk_sorted, _levels, _normalised
+
+    rng = np.random.default_rng(seed)
+    parents = random_tree(rng, n).astype(np.int64)
+    lp = rng.uniform(-2, 2, (n, 3)).astype(F).astype(np.float64)
+    lr = (unit_quats(rng, (n,)) * rng.uniform(0.5, 2.0, (n, 1))).astype(F).astype(np.float64)
+    lr[rng.random(n) < 0.1] = 0.0
+    levels = _levels(_depths(parents))
+    roots = levels[0]
+    rp = rng.uniform(-1e4, 1e4, (len(roots), 3))
+    rr = unit_quats(rng, (len(roots),)).astype(np.float64)
+    wp, wr = _fk(parents, levels, lp[None], lr[None], rp[None], rr[None])
+    # a subset closed under parents, sorted by depth
+    need = rng.random(n) < keep
+    for i in range(n - 1, -1, -1):
+        if need[i] and parents[i] >= 0:
+            need[parents[i]] = True
+    depth = _depths(parents)
+    rows = np.flatnonzero(need)
+    rows = rows[np.argsort(depth[rows], kind="stable")]
+    if rows.size == 0:
+        return
+    bounds = np.searchsorted(depth[rows], np.arange(depth[rows].max() + 2))
+    pos = np.full(n, -1)
+    pos[rows] = np.arange(rows.size)
+    slot = {int(r): k for k, r in enumerate(roots)}
+    sub_roots = [slot[int(r)] for r in rows[:bounds[1]]]
+    gp, gr = _fk_sorted(pos[np.maximum(parents[rows], 0)], bounds, lp[rows],
+                        _normalised(lr[rows]), rp[sub_roots], rr[sub_roots])
+    np.testing.assert_array_equal(gp, wp[0][rows])
+    np.testing.assert_array_equal(gr, wr[0][rows])
+
+
 def test_forward_kinematics_batch_equals_one_pose_at_a_time_and_out_buffers():
     rng = np.random.default_rng(1)
     sk = humanoid_skeleton()

@@ -15,11 +15,13 @@ import numpy as np
 
 from .. import _validate as V
 from ..skeleton import HumanoidBoneType, Skeleton
+from ._epoch import touch_buffers, touch_fields, touch_params, touch_view
 from .solvers import default_registry
 
 __all__ = ["IKConstraint", "InverseKinematics", "Pose", "Mesh"]
 
 _FIELDS = ("effector", "solver", "offset", "distance", "strength", "limit", "axis")
+_ONES = (1.0,) * 5
 _DEFAULTS = {"solver": "2BIK", "offset": 0.0, "distance": (0.0, 0.1), "strength": 1.0,
              "limit": 0.9 * math.pi, "axis": None}
 
@@ -71,23 +73,39 @@ class IKConstraint:
     """
 
     __slots__ = ("_effector", "_solver", "_offset", "_distance", "_strength", "_limit", "_axis",
-                 "_registry", "_row")
+                 "_registry", "_row", "_gen")
 
     def __init__(self, effector, solver="2BIK", offset=0.0, distance=(0.0, 0.1), strength=1.0,
                  limit=0.9 * math.pi, axis=None, *, registry=None):
         self._registry = default_registry if registry is None else registry
-        self._offset, self._distance, self._strength, self._limit = 0.0, (0.0, 0.1), 1.0, 0.9 * math.pi
-        self.effector = effector
-        self.solver = solver
-        self.offset = offset
-        self.distance = distance
-        self.strength = strength
-        self.limit = limit
-        self.axis = axis
+        # the setters' checks, in the setters' order, without their change counters: a new
+        # constraint changes nothing the IK system cached until it is added to a component
+        self._effector = HumanoidBoneType.parse(effector, "effector")
+        self._solver = self._registry.check_key(solver, "solver")
+        self._offset = V.real("offset", offset)
+        self._distance = _distance(distance)
+        self._strength = V.real("strength", strength, minimum=0.0, maximum=1.0)
+        self._limit = V.real("limit", limit, minimum=0.0)
+        self._axis = _axis(axis)
+        self._row = self._packed()
+        self._gen = 0               # the fields counter at its last effector / solver / axis change
+
+    def _packed(self):
+        # the solver reads these five per problem: one tuple, no attribute walk
+        return (self._offset, self._distance[0], self._distance[1], self._strength, self._limit)
+
+    def _changed_fields(self):
+        # another chain or axis: the IK systems re-resolve the entities holding this one
+        self._gen = touch_fields()
 
     def _pack(self):
-        # the solver reads these five per problem each frame: one tuple, no attribute walk
-        self._row = (self._offset, self._distance[0], self._distance[1], self._strength, self._limit)
+        row = self._packed()
+        # bit for bit (0.0 and -0.0 differ): setting the same value every frame keeps the
+        # IK system's parameter arrays, any other value has them rebuilt
+        if list(map(math.copysign, _ONES, row)) != list(map(math.copysign, _ONES, self._row)) \
+                or row != self._row:
+            touch_params()
+        self._row = row
 
     @property
     def effector(self) -> HumanoidBoneType:
@@ -95,7 +113,10 @@ class IKConstraint:
 
     @effector.setter
     def effector(self, v):
-        self._effector = HumanoidBoneType.parse(v, "effector")
+        v = HumanoidBoneType.parse(v, "effector")
+        if v is not self._effector:
+            self._effector = v
+            self._changed_fields()
 
     @property
     def solver(self) -> str:
@@ -103,7 +124,10 @@ class IKConstraint:
 
     @solver.setter
     def solver(self, v):
-        self._solver = self._registry.check_key(v, "solver")
+        v = self._registry.check_key(v, "solver")
+        if v != self._solver:
+            self._solver = v
+            self._changed_fields()
 
     @property
     def offset(self) -> float:
@@ -147,7 +171,11 @@ class IKConstraint:
 
     @axis.setter
     def axis(self, v):
-        self._axis = _axis(v)
+        v = _axis(v)
+        old = self._axis
+        if (v is None) != (old is None) or (v is not None and v.tobytes() != old.tobytes()):
+            self._changed_fields()
+        self._axis = v
 
     def as_dict(self):
         """The fields as a dict that :meth:`InverseKinematics.add` accepts."""
@@ -161,7 +189,9 @@ class IKConstraint:
 
 
 class InverseKinematics:
-    """Component: the IK constraints of one entity (``constraints``, a list, in add order).
+    """Component: the IK constraints of one entity (``constraints``, a list, in add order;
+    edit it freely, :class:`~meep_ik.ecs.InverseKinematicsSystem` compares its contents each
+    update).
 
     ``registry``: the solver registry ``add`` checks solver keys against (default: the
     global :data:`~meep_ik.ecs.solvers.default_registry`).
@@ -231,14 +261,37 @@ class Pose:
     """Local pose of one skeleton instance: ``local_positions`` (n, 3) and ``local_rotations``
     (n, 4) float32 C-contiguous writable arrays (x, y, z, w), caller-owned and never copied."""
 
-    __slots__ = ("local_positions", "local_rotations")
+    __slots__ = ("_local_positions", "_local_rotations")
 
     def __init__(self, local_positions, local_rotations):
         V.array("local_positions", local_positions, (None, 3), writable=True)
         V.array("local_rotations", local_rotations, (local_positions.shape[0], 4), writable=True)
         V.no_alias([("local_rotations", local_rotations)], [("local_positions", local_positions)])
-        self.local_positions = local_positions
-        self.local_rotations = local_rotations
+        self._local_positions = local_positions
+        self._local_rotations = local_rotations
+
+    # Assigning another array is checked by the next IK update, as before; it also tells the
+    # IK system's cache that this buffer (and the checks it passed) changed.  Writing into
+    # the arrays needs no notice: the system reads their values every update.
+    @property
+    def local_positions(self):
+        return self._local_positions
+
+    @local_positions.setter
+    def local_positions(self, a):
+        if a is not self._local_positions:
+            self._local_positions = a
+            touch_buffers()
+
+    @property
+    def local_rotations(self):
+        return self._local_rotations
+
+    @local_rotations.setter
+    def local_rotations(self, a):
+        if a is not self._local_rotations:
+            self._local_rotations = a
+            touch_buffers()
 
     @classmethod
     def rest(cls, skeleton):
@@ -278,13 +331,14 @@ class Mesh:
     :class:`Pose` (default: a copy of the rest pose) that animation writes each frame; IK
     only reads it.  ``pose``: the output Pose that :class:`InverseKinematicsSystem` writes
     (animated pose + IK corrections; starts as a copy of ``animated``); it must not share
-    memory with ``animated``.  ``position`` (3,) / ``rotation`` (4,, x, y, z, w): the
-    model-to-world transform of the skeleton's roots (float64, read-only arrays; assign new
-    values).  ``in_view``: Meep's ``MeshFlags.InView``; the IK system skips a mesh that is not
-    in view and leaves both its poses untouched.
+    memory with ``animated``.  Write into the poses' arrays, or assign other Poses / arrays
+    (checked by the next update): the IK system sees both.  ``position`` (3,) / ``rotation``
+    (4,, x, y, z, w): the model-to-world transform of the skeleton's roots (float64, read-only
+    arrays; assign new values).  ``in_view``: Meep's ``MeshFlags.InView``; the IK system
+    skips a mesh that is not in view and leaves both its poses untouched.
     """
 
-    __slots__ = ("_skeleton", "animated", "pose", "_position", "_rotation", "_in_view")
+    __slots__ = ("_skeleton", "_animated", "_pose", "_position", "_rotation", "_in_view")
 
     def __init__(self, skeleton, animated=None, *, pose=None, position=(0.0, 0.0, 0.0),
                  rotation=(0.0, 0.0, 0.0, 1.0), in_view=True):
@@ -292,21 +346,46 @@ class Mesh:
             raise TypeError(f"skeleton: expected a meep_ik.skeleton.Skeleton, got {type(skeleton).__name__}")
         self._skeleton = skeleton
         n = len(skeleton)
-        self.animated = Pose.rest(skeleton) if animated is None else animated
-        if not isinstance(self.animated, Pose):
-            raise TypeError(f"animated: expected a Pose, got {type(self.animated).__name__}")
-        self.animated._check("animated", n)
-        self.pose = self.animated.copy() if pose is None else pose
-        if not isinstance(self.pose, Pose):
-            raise TypeError(f"pose: expected a Pose, got {type(self.pose).__name__}")
+        # the slots directly: a new mesh is in no world yet, no IK cache to tell
+        self._animated = Pose.rest(skeleton) if animated is None else animated
+        if not isinstance(self._animated, Pose):
+            raise TypeError(f"animated: expected a Pose, got {type(self._animated).__name__}")
+        self._animated._check("animated", n)
+        self._pose = self._animated.copy() if pose is None else pose
+        if not isinstance(self._pose, Pose):
+            raise TypeError(f"pose: expected a Pose, got {type(self._pose).__name__}")
         self._check()
         self.position = position
         self.rotation = rotation
-        self.in_view = in_view
+        if not isinstance(in_view, (bool, np.bool_)):
+            raise TypeError(f"in_view: expected a bool, got {type(in_view).__name__}")
+        self._in_view = bool(in_view)
 
     @property
     def skeleton(self):
         return self._skeleton
+
+    # Assigning another Pose is checked by the next IK update (as before) and tells the IK
+    # system's cache that this mesh's buffers changed.
+    @property
+    def animated(self):
+        return self._animated
+
+    @animated.setter
+    def animated(self, p):
+        if p is not self._animated:
+            self._animated = p
+            touch_buffers()
+
+    @property
+    def pose(self):
+        return self._pose
+
+    @pose.setter
+    def pose(self, p):
+        if p is not self._pose:
+            self._pose = p
+            touch_buffers()
 
     @property
     def position(self):
@@ -332,7 +411,9 @@ class Mesh:
     def in_view(self, v):
         if not isinstance(v, (bool, np.bool_)):
             raise TypeError(f"in_view: expected a bool, got {type(v).__name__}")
-        self._in_view = bool(v)
+        if bool(v) != self._in_view:          # engines often set the flag every frame
+            self._in_view = bool(v)
+            touch_view()
 
     def _check(self):
         """Shapes/dtypes of both poses and no aliasing between them (run by every update

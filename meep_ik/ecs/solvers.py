@@ -2,15 +2,23 @@
 
 Each frame :class:`~meep_ik.ecs.InverseKinematicsSystem` builds one :class:`IKFrame` (the
 local poses of every visible IK entity, concatenated into flat float32 arrays, and their
-world transforms by forward kinematics) and one :class:`IKProblem` per constraint, queued
-under the constraint's solver key.  Then every registered solver, in registry order, solves
-its whole queue in one go: gathering rows, one :func:`~meep_ik.contact.terrain_contacts`
-call (two batched raycasts) and one batched solver call for all problems, never one call per
+world transforms by forward kinematics) and hands each solver its queue of
+:class:`IKProblem` (one per constraint, under the constraint's solver key; the system keeps
+the problems, their rows and parameters from one frame to the next while the entities and
+constraints stay the same).  Then every registered solver, in registry order, solves its
+whole queue in one go: gathering rows, one :func:`~meep_ik.contact.terrain_contacts` call
+(two batched raycasts) and one batched solver call for all problems, never one call per
 entity.  (Only where one constraint's effector hangs below a bone another constraint of the
 same solver and entity writes -- 1BSA on a foot and on its toe -- is the queue split into
 batches solved one after the other, so the later ones see the earlier writes.)  Solvers
 write local rotations into the frame and call :meth:`IKFrame.changed`; the system copies
 them to each mesh's output pose at the end.
+
+The built-in solvers take the system's prepared batch when they get the very list it
+handed over (rows and parameters as arrays, and forward kinematics of just their chains and
+the chains' ancestors); given any other list (a wrapping solver's copy, a hand-made queue)
+they build the same from the problems and :meth:`IKFrame.world`, with the same results bit
+for bit.
 
 Built in (:data:`default_registry`):
 
@@ -20,13 +28,16 @@ Built in (:data:`default_registry`):
 """
 from __future__ import annotations
 
+import operator
+from itertools import repeat
+
 import numpy as np
 
 from .. import _validate as V
 from ..contact import terrain_contacts
 from ..one_bone import align_bones_to_terrain
 from ..quat import q_conj, q_mul
-from ..skeleton import _fk
+from ..skeleton import _fk_sorted, _normalised
 from ..two_bone import NON_FINITE, two_bone_ik_batch
 
 __all__ = [
@@ -47,17 +58,48 @@ class IKProblem:
     ``update``.
     """
 
-    __slots__ = ("entity", "mesh", "constraint", "index", "base", "bones")
+    # The system keeps one problem per constraint while its entity is unchanged; where the
+    # entity sits in the frame (``base``) can move from one update to the next (another
+    # entity left the view), so ``base`` / ``bones`` are read from the entity's record
+    # (``_owner.base``) instead of being rewritten problem by problem.
+    __slots__ = ("entity", "mesh", "constraint", "index", "_base", "_bones", "_owner", "_chain")
 
     def __init__(self):
-        self.entity = self.mesh = self.constraint = None
-        self.index = self.base = 0
-        self.bones = ()
+        self.entity = self.mesh = self.constraint = self._owner = None
+        self.index = self._base = 0
+        self._bones = self._chain = ()
 
     def _set(self, entity, mesh, constraint, index, base, bones):
         self.entity, self.mesh, self.constraint = entity, mesh, constraint
-        self.index, self.base, self.bones = index, base, bones
+        self.index, self._base, self._bones, self._owner = index, base, bones, None
         return self
+
+    def _bind(self, entity, mesh, constraint, index, owner, chain):
+        """Take ``base`` from ``owner.base`` and ``bones`` = base + the local ``chain``."""
+        self.entity, self.mesh, self.constraint, self.index = entity, mesh, constraint, index
+        self._owner, self._chain = owner, chain
+        return self
+
+    @property
+    def base(self):
+        return self._base if self._owner is None else self._owner.base
+
+    @base.setter
+    def base(self, v):
+        self._bones, self._owner = self.bones, None
+        self._base = v
+
+    @property
+    def bones(self):
+        if self._owner is None:
+            return self._bones
+        base = self._owner.base
+        return tuple(base + b for b in self._chain)
+
+    @bones.setter
+    def bones(self, v):
+        self._base, self._owner = self.base, None
+        self._bones = v
 
     def __repr__(self):
         if self.constraint is None:
@@ -100,7 +142,9 @@ class IKFrame:
     ``local_positions`` (B, 3) and ``local_rotations`` (B, 4) float32: a copy of the animated
     pose; solvers write ``local_rotations`` (and call :meth:`changed`).  ``terrain``: the
     world's terrain.  ``up``: (3,) float64 world up.  :meth:`world` gives the world transforms
-    of the current local pose.  ``reports``: solver key -> :class:`SolveReport`.
+    of the current local pose (all B bones; the built-in solvers compute only the rows they
+    read, with the same float64 operations, so the same bits).  ``reports``: solver key ->
+    :class:`SolveReport`.
     """
 
     def __init__(self, terrain, up, local_positions, local_rotations, parents, levels,
@@ -114,6 +158,10 @@ class IKFrame:
         self._root_pos = root_positions
         self._root_rot = root_rotations
         self._world = None
+        self._sub = None          # (batch, world positions, world rotations) of its bones
+        self._tables = None       # (depth of each row, root slot of each row), on demand
+        self._prepared = {}       # id(problem list) -> (that list, _Batch), set by the system
+        self._skeletons = None    # the entities' skeletons in row order, set by the system
         self.reports = {}
 
     def world(self):
@@ -122,16 +170,132 @@ class IKFrame:
         :meth:`changed`.  Positions stay float64 so entities far from the world origin keep
         their precision (solvers recentre each limb before any float32 step)."""
         if self._world is None:
-            wp, wr = _fk(self.parents, self._levels,
-                         self.local_positions[None].astype(np.float64),
-                         self.local_rotations[None].astype(np.float64),
-                         self._root_pos[None], self._root_rot[None])
-            self._world = (np.ascontiguousarray(wp[0]), np.ascontiguousarray(wr[0], np.float32))
+            rows = np.concatenate(self._levels)
+            bounds = np.cumsum([0] + [len(x) for x in self._levels])
+            wp, wr = self._fk(rows, bounds, self._parent_rows(rows)[0], np.arange(bounds[1]))
+            out_p = np.empty((rows.size, 3))
+            out_r = np.empty((rows.size, 4), np.float32)
+            out_p[rows] = wp
+            out_r[rows] = wr
+            self._world = (out_p, out_r)
         return self._world
 
     def changed(self):
         """Tell the frame its local rotations were written (the next :meth:`world` recomputes)."""
         self._world = None
+        self._sub = None
+
+    # ---------------------------------------------------------------- internal
+    def _fk(self, rows, bounds, parent_rows, root_slots):
+        """World transforms of ``rows`` (sorted by depth, closed under parents): float64
+        positions and float32 rotations, C-contiguous, bit for bit the rows :meth:`world`
+        would give (the same float64 operations on each bone)."""
+        wp, wr = _fk_sorted(parent_rows, bounds,
+                            self.local_positions[rows].astype(np.float64),
+                            _normalised(self.local_rotations[rows].astype(np.float64)),
+                            self._root_pos[root_slots], self._root_rot[root_slots])
+        return np.ascontiguousarray(wp), np.ascontiguousarray(wr, np.float32)
+
+    def _parent_rows(self, rows):
+        """Position in ``rows`` of each row's parent (-1 for roots)."""
+        pos = np.full(self.parents.shape[0], -1, np.int64)
+        pos[rows] = np.arange(rows.size)
+        par = self.parents[rows]
+        return np.where(par >= 0, pos[np.maximum(par, 0)], -1), pos
+
+    def _closure(self, bones):
+        """What forward kinematics needs to give the world transforms of the ``bones`` rows
+        ((N, k) chains, root-most first, each bone the parent of the next) and nothing else:
+        those rows and all their ancestors sorted by depth (by row within a depth), the level
+        bounds, parent positions, root slots, and ``bones`` as positions in that list."""
+        if self._tables is None:
+            depth = np.empty(self.parents.shape[0], np.int16 if len(self._levels) < 2**15
+                             else np.int64)   # int16: numpy's stable sort is a radix sort
+            for d, idx in enumerate(self._levels):
+                depth[idx] = d
+            slot = np.full(self.parents.shape[0], -1, np.int64)
+            slot[self._levels[0]] = np.arange(len(self._levels[0]))
+            self._tables = (depth, slot)
+        depth, slot = self._tables
+        need = np.zeros(self.parents.shape[0], np.bool_)
+        need[bones.ravel()] = True
+        # the chains' ancestors: walk up from each chain's first bone, one level per step,
+        # dropping walks that reach a marked bone (its ancestors are marked by its own walk)
+        cur = self.parents[bones[:, 0]]
+        while True:
+            cur = cur[cur >= 0]
+            cur = cur[~need[cur]]
+            if not cur.size:
+                break
+            need[cur] = True
+            cur = self.parents[cur]
+        rows = np.flatnonzero(need)
+        rows = rows[np.argsort(depth[rows], kind="stable")]
+        d = depth[rows]
+        bounds = np.searchsorted(d, np.arange(int(d[-1]) + 2, dtype=d.dtype))
+        parent_rows, pos = self._parent_rows(rows)
+        return rows, bounds, parent_rows, slot[rows[:bounds[1]]], pos[bones]
+
+    def _world_of(self, batch):
+        """``(world positions, world rotations, rows)`` for a prepared batch: the transforms
+        of just its chains' bones and their ancestors (forward kinematics of a third of a
+        humanoid, not all of it), and ``rows`` (N, k), where each problem's bones are in them.
+        Kept until :meth:`changed`."""
+        sub = self._sub
+        if sub is not None and sub[0] is batch:
+            return sub[1], sub[2], batch.closure[4]
+        if batch.closure is None:
+            batch.closure = self._closure(batch.bones)
+        rows, bounds, parent_rows, roots, local = batch.closure
+        wp, wr = self._fk(rows, bounds, parent_rows, roots)
+        self._sub = (batch, wp, wr)
+        return wp, wr, local
+
+
+class _Batch:
+    """One solve call of the system's plan (a queue or one dependency batch of it), with
+    what the built-in solvers would otherwise rebuild from the problems every frame.
+
+    Built by :class:`~meep_ik.ecs.InverseKinematicsSystem` when its queues change and kept
+    while they do not: ``problems`` (the list handed to ``solve`` each frame is a copy of
+    it), ``bones`` (N, k) int64 rows, ``params`` (5, N) float64 (refreshed when a
+    constraint's offset / distance / strength / limit is set), ``closure`` (forward
+    kinematics of just these chains, filled by the frame), ``extra`` (solver-owned: the 1BSA
+    axes).  Solvers find it with :func:`_prepared` and fall back to the problems without it.
+    """
+
+    __slots__ = ("problems", "bones", "params", "closure", "extra")
+
+    def __init__(self, problems, bones, params):
+        self.problems, self.bones, self.params = problems, bones, params
+        self.closure = None
+        self.extra = {}
+
+
+def _prepared(problems, frame):
+    """The system's :class:`_Batch` for exactly this problem list, or None (a list built or
+    changed by someone else, or a frame the system did not make)."""
+    table = getattr(frame, "_prepared", None)
+    if table:
+        hit = table.get(id(problems))
+        # the very list the system handed over, still holding the batch's problems (a
+        # wrapping solver may have reordered or filtered it); list == compares by identity
+        if hit is not None and hit[0] is problems and problems == hit[1].problems:
+            return hit[1]
+    return None
+
+
+def _gathered(problems, frame):
+    """``(batch or None, bones (N, k), params (5, N), world positions, world rotations,
+    rows (N, k) into those)`` for a solve: the prepared batch when there is one (its world
+    transforms cover just its chains), else built from the problems with :meth:`IKFrame.world`."""
+    batch = _prepared(problems, frame)
+    if batch is not None:
+        wp, wr, rows = frame._world_of(batch)
+        return batch, batch.bones, batch.params, wp, wr, rows
+    bones, params = _rows(problems)
+    wp, wr = frame.world()
+    return None, bones, params, wp, wr, bones
 
 
 class IKSolver:
@@ -157,6 +321,43 @@ def _rows(problems):
     bones = np.array([p.bones for p in problems], np.int64)
     params = np.ascontiguousarray(np.array([p.constraint._row for p in problems], np.float64).T)
     return bones, params
+
+
+_AXIS = operator.attrgetter("constraint._axis")
+_SKELETON = operator.attrgetter("mesh.skeleton")
+_BASE = operator.attrgetter("base")
+
+
+def _alignment_axes(problems, bones, up, skeletons=None):
+    """(N, 3) float32 1BSA axes: each constraint's ``axis``, or the effector's rest-pose
+    local direction of ``up`` (:meth:`~meep_ik.skeleton.Skeleton.rest_local_axes`), all
+    looked up in one gather.  ``skeletons``: the frame's entities' skeletons in row order,
+    when known (the table is then indexed by frame row), else found from the problems."""
+    n = len(problems)
+    axes = np.empty((n, 3), np.float32)
+    own = list(map(_AXIS, problems))
+    mine = np.fromiter(map(operator.is_not, own, repeat(None)), np.bool_, n)
+    if mine.any():
+        axes[mine] = np.stack([a for a in own if a is not None])
+    if not mine.all():
+        rest = ~mine
+        if skeletons is not None:
+            table = {sk: sk.rest_local_axes(up) for sk in dict.fromkeys(skeletons)}
+            flat = np.concatenate(list(map(table.__getitem__, skeletons)))
+            axes[rest] = flat[bones[rest, 1]]
+        else:
+            skeletons = list(map(_SKELETON, problems))
+            tables, start, at = [], {}, 0
+            for sk in dict.fromkeys(skeletons):      # each skeleton once, first seen first
+                t = sk.rest_local_axes(up)
+                tables.append(t)
+                start[sk] = at
+                at += t.shape[0]
+            first = np.fromiter(map(start.__getitem__, skeletons), np.int64, n)
+            base = np.fromiter(map(_BASE, problems), np.int64, n)
+            axes[rest] = np.concatenate(tables)[(first + bones[:, 1] - base)[rest]]
+    axes.setflags(write=False)
+    return axes
 
 
 def clamp_rotation_delta(old, new, limit):
@@ -239,33 +440,35 @@ class TwoBoneInverseKinematicsSolver(IKSolver):
         return bones[:, :2]
 
     def solve(self, problems, frame):
-        bones, prm = _rows(problems)
-        ia, ib, ic = bones[:, 0], bones[:, 1], bones[:, 2]
-        wp, wr = frame.world()
-        A, B, C = wp[ia], wp[ib], wp[ic]                     # float64 world positions
+        _, bones, prm, wp, wr, rows = _gathered(problems, frame)
+        ia, ib = bones[:, 0], bones[:, 1]                   # rows of the frame's arrays
+        ja, jb, jc = rows[:, 0], rows[:, 1], rows[:, 2]     # rows of wp / wr
+        A, B, C = wp[ja], wp[jb], wp[jc]                     # float64 world positions
         limb = np.linalg.norm(B - A, axis=1) + np.linalg.norm(C - B, axis=1)
         ok = limb > 1e-6
         contacts = terrain_contacts(frame.terrain, A, C, np.where(ok, limb, 1.0),
                                     offset=prm[0], distance=(prm[1], prm[2]))
         weight = (prm[3] * contacts.influence * ok).astype(np.float32)
         lr = frame.local_rotations
-        a_lr0, b_lr0 = lr[ia], lr[ib]
-        a_lr, b_lr = a_lr0.copy(), b_lr0.copy()
+        n = bones.shape[0]
+        # A's and B's local rotations in one array (A rows, then B rows): one gather and one
+        # clamp for both; every row is computed on its own, so the bits are those of two calls
+        ab0 = lr[np.concatenate([ia, ib])]
+        ab = ab0.copy()
         # the limb solve is translation invariant: recentre on A before the float32 cast, so
         # a character 10 km from the origin is solved as precisely as one at it
         f32 = np.float32
         status = two_bone_ik_batch(np.zeros_like(A, f32), (B - A).astype(f32), (C - A).astype(f32),
-                                   (contacts.point - A).astype(f32), self.eps, wr[ia], wr[ib],
-                                   a_lr, b_lr, weight=weight, soften=self.soften,
+                                   (contacts.point - A).astype(f32), self.eps, wr[ja], wr[jb],
+                                   ab[:n], ab[n:], weight=weight, soften=self.soften,
                                    parallel=self.parallel)
-        a_lr, a_over = _clamp(a_lr0, a_lr, prm[4])
-        b_lr, b_over = _clamp(b_lr0, b_lr, prm[4])
+        ab, over = _clamp(ab0, ab, np.concatenate([prm[4], prm[4]]))
         written = contacts.hit & (weight > 0) & ((status & NON_FINITE) == 0)
         if written.any():
-            lr[ia[written]] = a_lr[written]
-            lr[ib[written]] = b_lr[written]
+            lr[ia[written]] = ab[:n][written]
+            lr[ib[written]] = ab[n:][written]
             frame.changed()
-        return SolveReport(contacts, weight, written, status, (a_over | b_over) & written)
+        return SolveReport(contacts, weight, written, status, (over[:n] | over[n:]) & written)
 
 
 class OneBoneSurfaceAlignmentSolver(IKSolver):
@@ -285,21 +488,15 @@ class OneBoneSurfaceAlignmentSolver(IKSolver):
         return bones[:, 1:]
 
     def solve(self, problems, frame):
-        bones, prm = _rows(problems)
-        ip, ic = bones[:, 0], bones[:, 1]
-        axes = np.empty((len(problems), 3), np.float32)
-        rest = {}                 # skeleton -> its (n, 3) rest-up axes, looked up once
-        for i, p in enumerate(problems):
-            ax = p.constraint.axis
-            if ax is None:
-                sk = p.mesh.skeleton
-                r = rest.get(sk)
-                if r is None:
-                    r = rest[sk] = sk.rest_local_axes(frame.up)
-                ax = r[p.bones[1] - p.base]
-            axes[i] = ax
-        wp, wr = frame.world()
-        P, C = wp[ip], wp[ic]
+        batch, bones, prm, wp, wr, rows = _gathered(problems, frame)
+        ic = bones[:, 1]
+        axes = None if batch is None else batch.extra.get("axes")
+        if axes is None:
+            axes = _alignment_axes(problems, bones, frame.up,
+                                   None if batch is None else frame._skeletons)
+            if batch is not None:       # kept with the batch: it changes only with the queue
+                batch.extra["axes"] = axes
+        P, C = wp[rows[:, 0]], wp[rows[:, 1]]
         length = np.linalg.norm(C - P, axis=1)
         ok = length > 1e-6
         strength = (prm[3] * ok).astype(np.float32)
@@ -309,7 +506,7 @@ class OneBoneSurfaceAlignmentSolver(IKSolver):
         out, contacts = align_bones_to_terrain(
             frame.terrain, rot, axes, P, C, np.where(ok, length, 1.0),
             offset=prm[0], distance=(prm[1], prm[2]), strength=strength,
-            limit=prm[4].astype(np.float32), parent_rotations=wr[ip])
+            limit=prm[4].astype(np.float32), parent_rotations=wr[rows[:, 0]])
         weight = (strength * contacts.influence).astype(np.float32)
         written = contacts.hit & (weight > 0)
         if written.any():

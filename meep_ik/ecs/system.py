@@ -2,14 +2,37 @@
 constraints, all entities of a frame in one batch per solver."""
 from __future__ import annotations
 
+import operator
+from collections import deque
+from itertools import chain, repeat
+
 import numpy as np
 
 from .. import _validate as V
 from ..skeleton import _levels
+from ._epoch import EPOCH
 from .components import InverseKinematics, Mesh
-from .solvers import IKFrame, IKProblem, SolveReport, default_registry
+from .solvers import IKFrame, IKProblem, SolveReport, _Batch, default_registry
+from .world import World
 
 __all__ = ["InverseKinematicsSystem"]
+
+_CONSTRAINTS = operator.attrgetter("constraints")
+_POSITION = operator.attrgetter("_position")
+_ROTATION = operator.attrgetter("_rotation")
+_IN_VIEW = operator.attrgetter("_in_view")
+_SKELETON = operator.attrgetter("_skeleton")
+_ANIMATED = operator.attrgetter("animated")
+_POSE = operator.attrgetter("pose")
+_GEN = operator.attrgetter("_gen")
+_ROW = operator.attrgetter("constraint._row")
+_BY_KEY = operator.attrgetter("by_key")
+_BUFFERS = ("local_positions", "local_rotations")
+
+
+def _pick(items, idx):
+    """``[items[i] for i in idx]`` as one C-level loop."""
+    return list(map(items.__getitem__, idx))
 
 
 class InverseKinematicsSystem:
@@ -41,6 +64,21 @@ class InverseKinematicsSystem:
     what was done.  A solver that returns something other than a
     :class:`~meep_ik.ecs.SolveReport` and runs in several batches gets a list of its
     returns, one per batch.
+
+    Caching (the results are the same bits as without it): what steps 2-4 build from the
+    components -- the checks of step 3 except the finite values, the chains, the queues and
+    their dependency batches, the bone-row and parameter arrays, the buffer lists -- is kept
+    from one update to the next while nothing it was built from changes, so a steady crowd
+    pays per update for the pose copies, the finite-value check and the solvers only.  It is
+    redone when an entity or component is added or removed, an ``in_view`` flag changes,
+    ``Mesh.animated`` / ``Mesh.pose`` or a Pose array is assigned, a constraint field is set
+    to another value, a constraint list's contents change (compared each update), or the
+    registry's solvers, ``up`` or the world change; then only the entities whose own objects
+    changed are checked and resolved again (a parameter change only refreshes the parameter
+    arrays).  Values are read every update: the animated poses, ``Mesh.position`` /
+    ``rotation``, ``world.terrain``.  A pose buffer is checked when it is first used; one
+    changed in place other than in its values (its flags, say) is not noticed: assign a
+    new array instead.
     """
 
     def __init__(self, registry=None, up=(0.0, 1.0, 0.0)):
@@ -52,7 +90,8 @@ class InverseKinematicsSystem:
         self.world = None
         self.queues = {}
         self.frame = None
-        self._pool = []
+        self._state = None        # the _Plan of the last update, reused while it is current
+        self._last = None         # the last plan made (even one with a conflict): its blocks
         self._topology_key = None
         self._topology = None
 
@@ -79,7 +118,7 @@ class InverseKinematicsSystem:
     def _frame_topology(self, skeletons):
         """Flat parents, depth levels and the entity of each root, cached while the visible
         entities' skeletons stay the same."""
-        key = tuple(id(s) for s in skeletons)
+        key = tuple(map(id, skeletons))
         if key != self._topology_key:
             sizes = np.array([len(s) for s in skeletons], np.int64)
             bases = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
@@ -92,6 +131,28 @@ class InverseKinematicsSystem:
             self._topology_key = key
         return self._topology[1:]
 
+    def _resolve(self, e, ik, mesh, cons, registry):
+        """Check one entity and resolve its constraints into a :class:`_Block` (step 3 but the
+        finite values; errors name the entity and constraint, in the order they always ran)."""
+        try:
+            mesh._check()
+        except (TypeError, ValueError) as err:
+            raise type(err)(f"entity {e}: {err}") from None
+        sk = mesh.skeleton
+        items = {}
+        for i, c in enumerate(cons):
+            try:
+                solver = registry.get(c.solver)
+            except ValueError as err:
+                raise ValueError(f"entity {e}, constraint {i}: {err}") from None
+            items.setdefault(c.solver, []).append((i, c, self._chain(sk, c, solver, e, i)))
+        block = _Block()
+        for key, its in items.items():
+            block.by_key[key] = (
+                [IKProblem()._bind(e, mesh, c, i, block, ch) for i, c, ch in its],
+                np.array([ch for _, _, ch in its], np.int64).reshape(len(its), -1))
+        return block
+
     # ------------------------------------------------------------------ update
     def update(self, dt):
         """Run one frame (``dt`` seconds, finite; IK is stateless, so it is not used)."""
@@ -101,64 +162,44 @@ class InverseKinematicsSystem:
             raise RuntimeError("InverseKinematicsSystem.update: the system has no world; add it "
                                "with world.add_system(system)")
         terrain = world.terrain
-        ents = [(e, ik, m) for e, ik, m in world.query(InverseKinematics, Mesh) if m.in_view]
         registry = self.registry
+        solvers = [(k, s, s.chain_length) for k, s in registry.ordered()]
+        plan = self._state
+        if plan is None or not plan.current(world, registry, solvers, self.up):
+            self._state = None
+            plan = self._make_plan(world, registry, solvers)     # raises on a bad entity
+            if plan.error is None:
+                self._state = plan
+        if plan.params_at != EPOCH.params:
+            plan.refresh_params()
 
-        # checks first: a bad entity raises before any pose is written
-        resolved = []
-        for e, ik, mesh in ents:
-            try:
-                mesh._check()
-            except (TypeError, ValueError) as err:
-                raise type(err)(f"entity {e}: {err}") from None
-            sk = mesh.skeleton
-            chains = []
-            for i, c in enumerate(ik.constraints):
-                try:
-                    solver = registry.get(c.solver)
-                except ValueError as err:
-                    raise ValueError(f"entity {e}, constraint {i}: {err}") from None
-                chains.append((c.solver, self._chain(sk, c, solver, e, i)))
-            resolved.append(chains)
-
-        self.queues = {k: [] for k in registry.keys()}
-        if not ents:
+        self.queues = {k: [] for k, _, _ in solvers}
+        if not plan.meshes:
             self.frame = None
             return
-        sizes, bases, parents, levels, root_entity = self._frame_topology([m.skeleton for _, _, m in ents])
-        lp = np.concatenate([m.animated.local_positions for _, _, m in ents])
-        lr = np.concatenate([m.animated.local_rotations for _, _, m in ents])
-        self._check_finite(ents, bases, lp, lr)
-        pos = np.array([m.position for _, _, m in ents], np.float64)
-        rot = np.array([m.rotation for _, _, m in ents], np.float64)
-        frame = IKFrame(terrain, np.array(self.up), lp, lr, parents, levels,
-                        pos[root_entity], rot[root_entity])
-
-        # one problem per constraint under its solver key (pooled objects)
-        k = 0
-        pool = self._pool
-        for (e, ik, mesh), chains, base in zip(ents, resolved, bases.tolist()):
-            for i, (c, (key, chain)) in enumerate(zip(ik.constraints, chains)):
-                if k == len(pool):
-                    pool.append(IKProblem())
-                self.queues[key].append(
-                    pool[k]._set(e, mesh, c, i, base, tuple(base + b for b in chain)))
-                k += 1
-
-        # every queue is checked and split into dependency batches before any solver runs
-        plans = {}
-        for key, solver in registry.ordered():
-            queue = self.queues[key]
-            if queue:
-                plans[key] = self._plan(key, solver, queue, parents)
-                self.queues[key] = [p for batch in plans[key] for p in batch]
+        lp = np.concatenate(plan.anim_positions)
+        lr = np.concatenate(plan.anim_rotations)
+        self._check_finite(plan.entities, plan.bases, lp, lr)
+        if plan.error is not None:
+            # two constraints in conflict: raised after the pose checks, as always, with the
+            # queues as far as they were planned
+            self.queues, msg = plan.error
+            raise ValueError(msg)
+        pos = np.concatenate(list(map(_POSITION, plan.meshes))).reshape(-1, 3)
+        rot = np.concatenate(list(map(_ROTATION, plan.meshes))).reshape(-1, 4)
+        frame = IKFrame(terrain, np.array(self.up), lp, lr, plan.parents, plan.levels,
+                        pos[plan.root_entity], rot[plan.root_entity])
+        frame._skeletons = plan.skeletons
+        # copies: a solver or the caller may change these lists, the plan keeps its own
+        self.queues = {k: list(q) for k, q in plan.queues.items()}
 
         if terrain is not None:
-            for key, solver in registry.ordered():
-                batches = plans.get(key)
-                if not batches:
-                    continue
-                reports = [solver.solve(batch, frame) for batch in batches]
+            for key, solver, batches in plan.solves:
+                reports = []
+                for batch in batches:
+                    problems = list(batch.problems)
+                    frame._prepared[id(problems)] = (problems, batch)
+                    reports.append(solver.solve(problems, frame))
                 if len(reports) == 1:
                     report = reports[0]
                 elif all(isinstance(r, SolveReport) for r in reports):
@@ -168,11 +209,147 @@ class InverseKinematicsSystem:
                 if report is not None:
                     frame.reports[key] = report
 
-        # output pose = animated pose + corrections (positions are never changed by IK)
-        for (_, _, mesh), base, n in zip(ents, bases.tolist(), sizes.tolist()):
-            mesh.pose.local_positions[...] = mesh.animated.local_positions
-            mesh.pose.local_rotations[...] = frame.local_rotations[base:base + n]
+        # output pose = animated pose + corrections (positions are never changed by IK), in
+        # entity order as before; C-level loops over the cached buffer lists, one reshape of
+        # the frame per run of same-sized skeletons
+        deque(map(operator.setitem, plan.pose_positions, repeat(Ellipsis),
+                  plan.anim_positions), 0)
+        flat = frame.local_rotations
+        for start, stop, n, targets in plan.runs:
+            deque(map(operator.setitem, targets, repeat(Ellipsis),
+                      flat[start:stop].reshape(-1, n, 4)), 0)
         self.frame = frame
+
+    def _make_plan(self, world, registry, solvers):
+        """Steps 2-4 of the class doc but the finite-value check, as a :class:`_Plan`.
+
+        An entity keeps the block it had in the previous plan when its objects are the same
+        ones (components, constraints in the same order, Pose objects and their arrays) and
+        none of its constraints had its effector / solver / axis set since: no checks, no
+        chain look-ups.  The comparisons run column by column over all entities (C-level
+        loops), the checks only for entities that changed.  Raises the first bad visible
+        entity's error, in entity order as the checks always ran; a conflict between
+        constraints goes to ``plan.error`` (:meth:`update` raises it after the finite-value
+        check, as before).
+        """
+        basis = (world, registry, solvers, self.up)
+        prev = self._last
+        if prev is not None and prev.basis != basis:
+            prev = None                   # other solvers or another up: every block is redone
+        same_world = (prev is not None and prev.world_at == EPOCH.world
+                      and type(world) is World)
+        if same_world:
+            eids, iks, meshes = prev.eids, prev.all_iks, prev.all_meshes
+        else:
+            found = world.query(InverseKinematics, Mesh)
+            eids = [f[0] for f in found]
+            iks = [f[1] for f in found]
+            meshes = [f[2] for f in found]
+        n = len(eids)
+        if same_world and prev.buffers_at == EPOCH.buffers:
+            cols = prev.cols              # the same meshes with the same Pose objects and arrays
+        else:
+            anim, pose = list(map(_ANIMATED, meshes)), list(map(_POSE, meshes))
+            cols = [iks, meshes, anim, pose]
+            for poses in (anim, pose):
+                for name in _BUFFERS:
+                    try:
+                        cols.append(list(map(operator.attrgetter(name), poses)))
+                    except AttributeError:     # not a Pose: Mesh._check names it below
+                        cols.append([getattr(x, name, None) for x in poses])
+        cons = list(map(tuple, map(_CONSTRAINTS, iks)))
+
+        blocks = [None] * n
+        if prev is not None:
+            if eids is prev.eids:
+                old_blocks, old_cols, old_cons = prev.blocks, prev.cols, prev.all_cons
+            else:                          # entities came or went: line the old ones up
+                at = dict(zip(prev.eids, range(len(prev.eids))))
+                where = [at.get(e) for e in eids]
+                old_blocks = [None if k is None else prev.blocks[k] for k in where]
+                old_cols = [[None if k is None else c[k] for k in where] for c in prev.cols]
+                old_cons = [None if k is None else prev.all_cons[k] for k in where]
+            same = list(map(operator.eq, cons, old_cons))
+            if cols is not old_cols:
+                for new, old in zip(cols, old_cols):
+                    same = list(map(operator.and_, same, map(operator.is_, new, old)))
+            blocks = [b if ok else None for b, ok in zip(old_blocks, same)]
+            if EPOCH.fields != prev.fields_at:
+                gens = np.fromiter(map(_GEN, chain.from_iterable(cons)), np.int64)
+                newer = gens > prev.fields_at
+                if newer.any():
+                    owner = np.repeat(np.arange(n), np.fromiter(map(len, cons), np.int64, n))
+                    for k in np.unique(owner[newer]).tolist():
+                        blocks[k] = None
+        vis = np.flatnonzero(np.fromiter(map(_IN_VIEW, meshes), np.bool_, n)).tolist()
+        for j in vis:                      # the checks, for the entities that changed only
+            if blocks[j] is None:
+                blocks[j] = self._resolve(eids[j], iks[j], meshes[j], cons[j], registry)
+
+        plan = _Plan(basis, eids, iks, meshes, cols, cons, blocks)
+        self._last = plan
+        plan.iks, plan.cons = _pick(iks, vis), _pick(cons, vis)
+        plan.meshes = _pick(meshes, vis)
+        plan.queues = {k: [] for k, _, _ in solvers}
+        if not vis:
+            return plan
+        ents = _pick(blocks, vis)
+        plan.entities = list(zip(_pick(eids, vis), plan.meshes))
+        plan.skeletons = list(map(_SKELETON, plan.meshes))
+        sizes, bases, parents, levels, root_entity = self._frame_topology(plan.skeletons)
+        plan.bases, plan.parents, plan.levels = bases, parents, levels
+        plan.root_entity = root_entity
+        base_list = bases.tolist()
+        for b, base in zip(ents, base_list):     # the problems read their rows from here
+            b.base = base
+        plan.anim_positions, plan.anim_rotations = _pick(cols[4], vis), _pick(cols[5], vis)
+        plan.pose_positions = _pick(cols[6], vis)
+        pose_rotations = _pick(cols[7], vis)
+        # runs of consecutive entities with one bone count: one reshape each for the copy-out
+        cut = (np.flatnonzero(np.diff(sizes)) + 1).tolist()
+        plan.runs = [(base_list[a], base_list[a] + int(sizes[a]) * (b - a), int(sizes[a]),
+                      pose_rotations[a:b]) for a, b in zip([0] + cut, cut + [len(ents)])]
+
+        # one problem per constraint under its solver key, entity by entity in add order;
+        # each key's rows in one array: the blocks' local chains plus their entity's base
+        parts = list(map(_BY_KEY, ents))
+        queues, rows = {}, {}
+        for key, _, _ in solvers:
+            got = list(map(operator.methodcaller("get", key), parts))
+            sel = [k for k, g in enumerate(got) if g is not None]
+            if not sel:
+                queues[key] = []
+                continue
+            got = _pick(got, sel)
+            queues[key] = list(chain.from_iterable(g[0] for g in got))
+            local = np.concatenate([g[1] for g in got])
+            rows[key] = local + np.repeat(bases[sel], [g[1].shape[0] for g in got])[:, None]
+
+        # every queue is checked and split into dependency batches before any solver runs
+        plan.queues = dict(queues)
+        orders = {}
+        for key, solver, _ in solvers:
+            queue = queues[key]
+            if not queue:
+                continue
+            try:
+                orders[key] = self._plan(key, solver, queue, rows[key], parents)
+            except ValueError as err:
+                plan.error = ({k: list(q) for k, q in plan.queues.items()}, str(err))
+                return plan
+            order = orders[key][0]
+            if order is not None:
+                plan.queues[key] = _pick(queue, order.tolist())
+        for key, solver, _ in solvers:
+            if key not in orders:
+                continue
+            order, bounds = orders[key]
+            q = plan.queues[key]
+            r = rows[key] if order is None else rows[key][order]
+            plan.solves.append((key, solver, [_Batch(q[a:b], r[a:b], None)
+                                              for a, b in zip(bounds[:-1], bounds[1:])]))
+        plan.refresh_params()
+        return plan
 
     @staticmethod
     def _check_finite(ents, bases, lp, lr):
@@ -183,29 +360,30 @@ class InverseKinematicsSystem:
                 continue
             row = int(np.flatnonzero(~np.isfinite(a).all(axis=1))[0])
             j = int(np.searchsorted(bases, row, side="right")) - 1
-            e, _, mesh = ents[j]
+            e, mesh = ents[j]
             bone = row - int(bases[j])
             raise ValueError(f"entity {e}: animated.{what}: bone {bone} "
                              f"({mesh.skeleton.names[bone]!r}) contains NaN or inf; pass finite "
                              "values (IK wrote nothing this frame)")
 
     @staticmethod
-    def _plan(key, solver, queue, parents):
+    def _plan(key, solver, queue, bones, parents):
         """Check one solver's queue and split it into batches solved one after the other.
 
         Two constraints of one solver writing one bone would race in the batch: refused.
         Problem Y depends on problem X when X writes a strict ancestor of Y's effector (a
         bone whose rotation moves or turns what Y reads); Y then goes in a later batch than
         X.  Problems of different entities never depend on each other (their rows differ).
-        Mutual dependence is refused.  Returns a list of lists of problems (usually one).
+        Mutual dependence is refused.  ``bones``: the queue's (N, k) rows.  Returns
+        ``(order, bounds)``: the solve order (None: the queue's own order, one batch) and
+        the batch bounds in it.
         """
         n = len(queue)
-        bones = np.array([p.bones for p in queue], np.int64)
         w = np.asarray(solver.written_bones(bones)).reshape(n, -1)
         flat = w.ravel()
-        uniq, counts = np.unique(flat, return_counts=True)
+        counts = np.bincount(flat, minlength=parents.shape[0])
         if (counts > 1).any():
-            row = uniq[counts > 1][0]
+            row = np.flatnonzero(counts > 1)[0]          # the lowest row written twice
             who = [queue[i] for i in range(n) if row in w[i]]
             a, b = who[0], who[1]
             raise ValueError(
@@ -213,7 +391,7 @@ class InverseKinematicsSystem:
                 f"effectors {a.constraint.effector.value!r} and {b.constraint.effector.value!r}) "
                 "both write one bone; give each bone one constraint per solver")
         if n < 2 or w.shape[1] == 0:
-            return [queue]
+            return None, [0, n]
         writer = np.full(parents.shape[0], -1, np.int64)
         writer[flat] = np.repeat(np.arange(n), w.shape[1])
         # walk every effector's strict ancestors at once, one depth level per step
@@ -231,7 +409,7 @@ class InverseKinematicsSystem:
                 xs.append(x[dep])
             cur = np.where(alive, parents[np.maximum(cur, 0)], -1)
         if not ys:
-            return [queue]
+            return None, [0, n]
         ys, xs = np.concatenate(ys), np.concatenate(xs)
         wave = np.zeros(n, np.int64)
         for _ in range(n):
@@ -251,4 +429,55 @@ class InverseKinematicsSystem:
                 "no solve order satisfies both: drop one or shorten its chain")
         order = np.argsort(wave, kind="stable")
         bounds = np.flatnonzero(np.diff(wave[order])) + 1
-        return [[queue[i] for i in part] for part in np.split(order, bounds)]
+        return order, [0, *bounds.tolist(), n]
+
+
+class _Block:
+    """One entity as the system last checked and resolved it: per solver key its problems
+    (bound to this block) and their local chains, (m, k) int64; ``base``: where the entity
+    starts in the current plan's frame (the problems read their rows from it)."""
+
+    __slots__ = ("base", "by_key")
+
+    def __init__(self):
+        self.base, self.by_key = 0, {}
+
+
+class _Plan:
+    """What :meth:`InverseKinematicsSystem.update` repeats each frame for one set of entities:
+    their buffers (lists of arrays, for one C-level concatenate / copy each), the flat
+    topology, the queues and the solve batches (:class:`~meep_ik.ecs.solvers._Batch`); and,
+    for the next plan, every IK entity's objects (``cols``, ``cons``) and block.  Current
+    while the change counters, world, solvers, ``up`` and the visible entities' constraint
+    lists are those it was made with."""
+
+    def __init__(self, basis, eids, iks, meshes, cols, cons, blocks):
+        self.basis = basis
+        self.world_at, self.view_at = EPOCH.world, EPOCH.view
+        self.buffers_at, self.fields_at = EPOCH.buffers, EPOCH.fields
+        self.params_at = None
+        # every IK entity of the world (for the next plan), then the visible ones
+        self.eids, self.all_iks, self.all_meshes = eids, iks, meshes
+        self.cols, self.all_cons, self.blocks = cols, cons, blocks
+        self.iks = self.meshes = self.cons = ()
+        self.queues = {}
+        self.solves = []
+        self.error = None
+
+    def current(self, world, registry, solvers, up):
+        return (self.view_at == EPOCH.view and self.buffers_at == EPOCH.buffers
+                and self.fields_at == EPOCH.fields and self.world_at == EPOCH.world
+                and type(world) is World
+                and self.basis == (world, registry, solvers, up)
+                # a plain list, changed without notice: compared element by element (identity)
+                and list(map(tuple, map(_CONSTRAINTS, self.iks))) == self.cons)
+
+    def refresh_params(self):
+        """(5, N) parameter arrays of every batch from its constraints (after one was set):
+        one C-level gather per batch, the same values as :func:`~meep_ik.ecs.solvers._rows`."""
+        for _, _, batches in self.solves:
+            for b in batches:
+                n = len(b.problems)
+                b.params = np.ascontiguousarray(np.fromiter(
+                    chain.from_iterable(map(_ROW, b.problems)), np.float64, 5 * n).reshape(n, 5).T)
+        self.params_at = EPOCH.params

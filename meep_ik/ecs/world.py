@@ -3,10 +3,13 @@
 Entities are ints; each holds at most one component per class (looked up by exact class).
 ``World.terrain`` is the scene's ground (a :class:`~meep_ik.terrain.Terrain` or None);
 systems added with :meth:`World.add_system` run in add order on :meth:`World.update`.
+Adding or removing an entity or a component bumps a change counter that the IK system's
+cache reads (it then looks its entities up again).
 """
 from __future__ import annotations
 
 from ..terrain import Terrain
+from ._epoch import touch_world
 
 __all__ = ["World"]
 
@@ -35,6 +38,7 @@ class World:
         e = self._next
         self._next += 1
         self._entities[e] = {}
+        touch_world()
         for c in components:
             self.add_component(e, c)
         return e
@@ -50,6 +54,7 @@ class World:
         if isinstance(component, type):
             raise TypeError("component: pass an instance, not a class")
         self._get(entity)[type(component)] = component
+        touch_world()
         return component
 
     def get_component(self, entity, cls):
@@ -57,11 +62,14 @@ class World:
         return self._get(entity).get(cls)
 
     def remove_component(self, entity, cls):
-        return self._get(entity).pop(cls, None)
+        comps = self._get(entity)
+        touch_world()
+        return comps.pop(cls, None)
 
     def remove_entity(self, entity):
         self._get(entity)
         del self._entities[entity]
+        touch_world()
 
     def __contains__(self, entity):
         return entity in self._entities

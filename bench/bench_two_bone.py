@@ -81,6 +81,12 @@ def test_batch_parallel(benchmark, limbs):
     _batch(benchmark, limbs, "njit batch, parallel", parallel=True)
 
 
+def test_batch_per_limb_weights_and_reached(benchmark, limbs):
+    """The other compiled variant: (N,) weights in, a reached mask out."""
+    _batch(benchmark, limbs, "njit batch, per-limb weight + reached",
+           weight=np.ones(N, F32), reached=np.empty(N, np.bool_))
+
+
 @njit(cache=True, error_model="numpy")
 def _touch_only(a, b, c, t, a_gr, b_gr, a_lr, b_lr, status):
     """Reads and writes exactly the buffers the solver does, with almost no arithmetic: the

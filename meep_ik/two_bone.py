@@ -58,8 +58,6 @@ _NAMES = (
     (NON_FINITE, "NON_FINITE"),
 )
 
-_NO_WEIGHT = np.ones(1, np.float32)          # placeholder, never indexed
-_NO_REACHED = np.zeros(1, np.bool_)          # placeholder, never written
 
 
 def status_names(status):
@@ -197,9 +195,7 @@ def two_bone_ik_batch(a, b, c, t, eps, a_gr, b_gr, a_lr, b_lr, pole=None, weight
         status = np.empty(n, np.uint8)
     kern = K.two_bone_batch_parallel if parallel else K.two_bone_batch
     kern(a, b, c, t, a if pole is None else pole, pole is not None, eps, soften,
-         weight if has_weight else _NO_WEIGHT, has_weight, w0,
-         a_gr, b_gr, a_lr, b_lr, status,
-         _NO_REACHED if reached is None else reached, reached is not None)
+         weight if has_weight else w0, a_gr, b_gr, a_lr, b_lr, status, reached)
     return status
 
 
@@ -216,5 +212,12 @@ def warmup():
     p2 = np.tile(np.array([0, -1, 0.1], np.float32), (n, 1))
     p3 = np.tile(np.array([0, -2, 0], np.float32), (n, 1))
     q = np.tile(np.array([0, 0, 0, 1], np.float32), (n, 1))
+    w = np.ones(n, np.float32)
+    r = np.empty(n, np.bool_)
     for par in (False, True):
+        # the variants a frame uses: one weight or per-limb weights, with or without reached
         two_bone_ik_batch(p, p2, p3, p3 * 0.5, 0.01, q, q.copy(), q.copy(), q.copy(), parallel=par)
+        two_bone_ik_batch(p, p2, p3, p3 * 0.5, 0.01, q, q.copy(), q.copy(), q.copy(), weight=w,
+                          reached=r, parallel=par)
+        two_bone_ik_batch(p, p2, p3, p3 * 0.5, 0.01, q, q.copy(), q.copy(), q.copy(), weight=w,
+                          parallel=par)

@@ -32,7 +32,8 @@ division.  Only the type-preserving helpers of ``quat`` are used here (``q_mul``
 import math
 
 import numpy as np
-from numba import njit, prange
+from numba import njit, prange, types
+from numba.extending import overload
 
 from ._jit import jit, jit_inline, jit_parallel
 from ._llvm import prefer_512_bit_vectors
@@ -492,16 +493,54 @@ def two_joint_ik_kernel(a, b, c, t, eps, a_gr, b_gr, a_lr, b_lr, pole, has_pole,
 # the loop, and any call stops vectorisation.  Flat (3N,) / (4N,) views give constant strides,
 # so LLVM can prove that writing row i of a_lr / b_lr never overlaps rows other lanes read;
 # unsigned indices spare numba's negative-index wraparound, which LLVM cannot vectorise.
+#
+# Optional arguments are types, not placeholder arrays: a scalar ``weight`` for one weight,
+# ``None`` for no ``reached`` output.  LLVM's vectorised loop runs behind a runtime check
+# that the N rows of every array it may touch do not overlap the rows it writes, and it
+# cannot tell that a placeholder is never touched: a one-element placeholder whose address
+# happened to lie less than 4N bytes before an output made the check fail, and the whole
+# batch ran the scalar loop (~130 instead of ~14 ns per limb) depending on where the heap put
+# the caller's arrays.
+
+
+def weight_at(weight, u):  # pragma: no cover - replaced by the overload in njit code
+    """``weight[u]`` for a per-limb (N,) array, ``weight`` itself for a scalar."""
+    raise NotImplementedError
+
+
+@overload(weight_at, jit_options=dict(cache=True), inline="always")
+def _weight_at_impl(weight, u):
+    if isinstance(weight, types.Array):
+        return lambda weight, u: weight[u]
+    if isinstance(weight, types.Float):
+        return lambda weight, u: weight
+    return None
+
+
+def put_reached(reached, u, value):  # pragma: no cover
+    """``reached[u] = value``; nothing when ``reached`` is None."""
+    raise NotImplementedError
+
+
+@overload(put_reached, jit_options=dict(cache=True), inline="always")
+def _put_reached_impl(reached, u, value):
+    if isinstance(reached, types.Array):
+        def impl(reached, u, value):
+            reached[u] = value
+        return impl
+    if isinstance(reached, (types.NoneType, types.Omitted)):
+        return lambda reached, u, value: None
+    return None
 
 
 @jit_inline
-def _solve_row(i, a, b, c, t, pole, has_pole, eps, soften, weight, has_weight, w0,
-               a_gr, b_gr, a_lr, b_lr, status, reached, has_reached):
+def _solve_row(i, a, b, c, t, pole, has_pole, eps, soften, weight, a_gr, b_gr, a_lr, b_lr,
+               status, reached):
     """Limb i of flat (3N,) / (4N,) rows: the loop body of both batch kernels (inlined)."""
     u = np.uint64(i)
     j = _U3 * u
     k = _U4 * u
-    w = weight[u] if has_weight else w0
+    w = weight_at(weight, u)
     o = solve_limb((a[j], a[j + _U1], a[j + _U2]), (b[j], b[j + _U1], b[j + _U2]),
                    (c[j], c[j + _U1], c[j + _U2]), (t[j], t[j + _U1], t[j + _U2]),
                    (pole[j], pole[j + _U1], pole[j + _U2]), has_pole, eps, soften, w,
@@ -518,36 +557,35 @@ def _solve_row(i, a, b, c, t, pole, has_pole, eps, soften, weight, has_weight, w
     b_lr[k + _U2] = o[6]
     b_lr[k + _U3] = o[7]
     status[u] = o[8]
-    if has_reached:
-        reached[u] = (o[8] & MISSED) == 0
+    put_reached(reached, u, (o[8] & MISSED) == 0)
 
 
 @jit
-def two_bone_batch(a, b, c, t, pole, has_pole, eps, soften, weight, has_weight, w0,
-                   a_gr, b_gr, a_lr, b_lr, status, reached, has_reached):
+def two_bone_batch(a, b, c, t, pole, has_pole, eps, soften, weight, a_gr, b_gr, a_lr, b_lr,
+                   status, reached):
     """Serial batch over N limbs: (N, 3) / (N, 4) C-contiguous arrays, status (N,) uint8.
 
-    ``weight`` is (N,) when ``has_weight``, else every limb uses ``w0``; ``pole`` is read only
-    when ``has_pole`` (pass any (N, 3) array otherwise), ``reached`` written only when
-    ``has_reached``.
+    ``weight``: float32 for every limb or (N,) float32; ``pole`` is read only when
+    ``has_pole`` (pass one of the (N, 3) inputs otherwise: read-only, so it cannot fail the
+    overlap check); ``reached``: (N,) bool or None.
     """
     prefer_512_bit_vectors()  # 16 limbs per instruction on AVX-512: 25 -> 14 ns per limb measured
     n = status.shape[0]
     a, b, c, t, pole = a.reshape(-1), b.reshape(-1), c.reshape(-1), t.reshape(-1), pole.reshape(-1)
     a_gr, b_gr, a_lr, b_lr = a_gr.reshape(-1), b_gr.reshape(-1), a_lr.reshape(-1), b_lr.reshape(-1)
     for i in range(n):
-        _solve_row(i, a, b, c, t, pole, has_pole, eps, soften, weight, has_weight, w0,
-                   a_gr, b_gr, a_lr, b_lr, status, reached, has_reached)
+        _solve_row(i, a, b, c, t, pole, has_pole, eps, soften, weight, a_gr, b_gr, a_lr, b_lr,
+                   status, reached)
 
 
 @jit_parallel
-def two_bone_batch_parallel(a, b, c, t, pole, has_pole, eps, soften, weight, has_weight, w0,
-                            a_gr, b_gr, a_lr, b_lr, status, reached, has_reached):
+def two_bone_batch_parallel(a, b, c, t, pole, has_pole, eps, soften, weight, a_gr, b_gr, a_lr,
+                            b_lr, status, reached):
     """Parallel batch (prange over limbs): the same per-limb code as ``two_bone_batch``."""
     prefer_512_bit_vectors()
     n = status.shape[0]
     a, b, c, t, pole = a.reshape(-1), b.reshape(-1), c.reshape(-1), t.reshape(-1), pole.reshape(-1)
     a_gr, b_gr, a_lr, b_lr = a_gr.reshape(-1), b_gr.reshape(-1), a_lr.reshape(-1), b_lr.reshape(-1)
     for i in prange(n):
-        _solve_row(i, a, b, c, t, pole, has_pole, eps, soften, weight, has_weight, w0,
-                   a_gr, b_gr, a_lr, b_lr, status, reached, has_reached)
+        _solve_row(i, a, b, c, t, pole, has_pole, eps, soften, weight, a_gr, b_gr, a_lr, b_lr,
+                   status, reached)

@@ -11,6 +11,7 @@ first use and cached on disk; call :func:`warmup` to pay that before the first f
 * One-bone surface alignment: :func:`align_bones`, :func:`align_bones_to_terrain`.
 * Skeletons: :class:`HumanoidBoneType`, :class:`BoneMapping`, :class:`Skeleton`,
   :func:`forward_kinematics`, :func:`find_skeleton_bone_by_type` (``meep_ik.skeleton``).
+* Motion capture: ``meep_ik.bvh.read_bvh``.
 * The ECS layer (``meep_ik.ecs``): :class:`InverseKinematics` of :class:`IKConstraint`s,
   :class:`InverseKinematicsSystem` dispatching to the ``"2BIK"`` and ``"1BSA"`` solvers.
 """

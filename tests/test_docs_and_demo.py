@@ -53,3 +53,21 @@ def test_crowd_on_terrain_example_places_feet():
     assert len(err) > 300 and contacts.hit.all()
     assert err.max() < 1e-4 * 0.9          # ankles on their contacts: 1e-4 of the limb length
     assert tilt.max() < np.degrees(1e-4)   # feet on the ground normal
+
+
+def test_mocap_crowd_example_places_and_aligns_feet():
+    import importlib.util
+    import os
+
+    import pytest
+
+    if not os.path.exists("/usr/share/assimp/models/BVH/01_01.bvh"):
+        pytest.skip("CMU motion capture (Debian package assimp-testmodels) not installed")
+    spec = importlib.util.spec_from_file_location("mocap_crowd", ROOT / "examples" / "mocap_crowd_on_terrain.py")
+    ex = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ex)
+    lines = []
+    err, tilt = ex.main(12, 12, out=lines.append)
+    assert len(err) > 20 and len(tilt) > 20, lines
+    assert err.max() < 1e-4 * 0.9                # placed ankles on their contact points
+    assert tilt.max() < np.degrees(1e-3)         # aligned feet on the ground normal

@@ -616,14 +616,15 @@ def test_update_errors_name_the_entity_and_write_nothing(hill_terrain):
 def test_cmu_motion_capture_crowd_on_a_slope():
     """Every 25th frame of CMU 01_01 as one character of a crowd, on a 10-degree slope set so
     that the planted feet sink in: after one update they stand on it, flat on its normal."""
-    from test_skeleton import bvh_pose, read_bvh   # the one BVH reader of the tests
+    from meep_ik.bvh import read_bvh     # the package's BVH reader
 
     scale = 0.0564
-    names, parents, offsets, channels, frames = read_bvh(CMU_BVH)
-    sk = Skeleton(names, parents, offsets.astype(F) * scale)
-    frames = frames[::25]
-    m = len(frames)
-    lp, lr = bvh_pose(offsets, channels, frames, scale)
+    clip = read_bvh(CMU_BVH, scale=scale)
+    names = clip.names
+    sk = Skeleton(names, clip.parents, clip.skeleton.rest_positions)
+    lp = np.ascontiguousarray(clip.local_positions[::25])
+    lr = np.ascontiguousarray(clip.local_rotations[::25])
+    m = len(lp)
     wp, _ = sk.forward_kinematics(lp, lr)
     feet = [sk.bone_by_type("foot-left"), sk.bone_by_type("foot-right")]
     fy = wp[:, feet, 1]
@@ -652,8 +653,8 @@ def test_cmu_motion_capture_crowd_on_a_slope():
         meshes.append(mesh)
     world.update(1 / 120)
     r2, r1 = system.frame.reports["2BIK"], system.frame.reports["1BSA"]
-    leg = np.linalg.norm(offsets[names.index("LeftLeg")]) * scale + \
-        np.linalg.norm(offsets[names.index("LeftFoot")]) * scale
+    leg = np.linalg.norm(sk.rest_positions[names.index("LeftLeg")]) + \
+        np.linalg.norm(sk.rest_positions[names.index("LeftFoot")])
     placed = 0
     for i, p in enumerate(system.queues["2BIK"]):
         if r2.weight[i] == 1.0 and not r2.status[i] & 1:

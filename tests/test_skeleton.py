@@ -7,6 +7,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 from scipy.spatial.transform import Rotation as R
 
+from meep_ik.bvh import read_bvh
 from meep_ik.skeleton import (
     BoneMapping,
     HumanoidBoneType,
@@ -58,61 +59,6 @@ def unit_quats(rng, shape):
 def assert_same_rotation(q, mats, atol=2e-6):
     np.testing.assert_allclose(R.from_quat(np.asarray(q, np.float64).reshape(-1, 4)).as_matrix(),
                                mats.reshape(-1, 3, 3), atol=atol)
-
-
-def read_bvh(path):
-    """A small BVH reader for the tests: names, parents, offsets, channels, frames."""
-    tokens = open(path).read().split()
-    names, parents, offsets, channels = [], [], [], []
-    stack, pending, pos = [], None, 0
-    while tokens[pos] != "MOTION":
-        t = tokens[pos]
-        if t in ("ROOT", "JOINT"):
-            names.append(tokens[pos + 1])
-            parents.append(stack[-1] if stack else -1)
-            pending = len(names) - 1
-            pos += 2
-        elif t == "End":
-            pending = "end"
-            pos += 2
-        elif t == "{":
-            stack.append(pending)
-            pos += 1
-        elif t == "}":
-            stack.pop()
-            pos += 1
-        elif t == "OFFSET":
-            if pending != "end":
-                offsets.append([float(x) for x in tokens[pos + 1:pos + 4]])
-            pos += 4
-        elif t == "CHANNELS":
-            k = int(tokens[pos + 1])
-            channels.append(tokens[pos + 2:pos + 2 + k])
-            pos += 2 + k
-        else:
-            pos += 1
-    n_frames = int(tokens[tokens.index("Frames:") + 1])
-    start = tokens.index("Time:") + 2
-    width = sum(len(c) for c in channels)
-    frames = np.array(tokens[start:start + n_frames * width], np.float64).reshape(n_frames, width)
-    return names, np.array(parents, np.int32), np.array(offsets), channels, frames
-
-
-def bvh_pose(offsets, channels, frames, scale):
-    """(m, n, 3) local positions and (m, n, 4) local rotations of BVH frames (scipy Euler)."""
-    m, n = frames.shape[0], len(channels)
-    lp = np.broadcast_to(offsets * scale, (m, n, 3)).copy()
-    lr = np.empty((m, n, 4))
-    col = 0
-    for j, ch in enumerate(channels):
-        rot_axes = "".join(c[0] for c in ch if c.endswith("rotation"))
-        rot_cols = [col + k for k, c in enumerate(ch) if c.endswith("rotation")]
-        for k, c in enumerate(ch):
-            if c.endswith("position"):
-                lp[:, j, "XYZ".index(c[0])] += frames[:, col + k] * scale
-        lr[:, j] = R.from_euler(rot_axes.upper(), frames[:, rot_cols], degrees=True).as_quat()
-        col += len(ch)
-    return lp.astype(F), lr.astype(F)
 
 
 # ------------------------------------------------------------------ HumanoidBoneType
@@ -313,9 +259,11 @@ def test_bone_mapping_on_installed_bvh_rigs(fname):
     path = os.path.join(BVH_DIR, fname)
     if not os.path.exists(path):
         pytest.skip(f"{path} not installed")
-    names, parents, offsets, _, _ = read_bvh(path)
+    clip = read_bvh(path, scale=CMU_UNIT)
+    names = clip.names
     m = BoneMapping.from_names(names)
-    sk = Skeleton(names, parents, offsets.astype(F) * CMU_UNIT, mapping=m)
+    sk = Skeleton(names, clip.parents, clip.skeleton.rest_positions, mapping=m)
+    assert clip.skeleton.mapping == m
     for side in ("left", "right"):
         foot = find_skeleton_bone_by_type(sk, f"foot-{side}")
         shin, thigh = int(sk.parents[foot]), int(sk.parents[sk.parents[foot]])
@@ -467,13 +415,14 @@ def test_forward_kinematics_input_errors():
 @pytest.mark.skipif(not os.path.exists(CMU_BVH), reason="assimp-testmodels not installed")
 def test_forward_kinematics_on_cmu_motion_capture():
     """Batched FK of real motion (every 40th frame of CMU 01_01) vs scipy matrices per frame."""
-    names, parents, offsets, channels, frames = read_bvh(CMU_BVH)
-    assert len(names) == 31 and frames.shape[0] == 2752
-    frames = frames[::40]
-    sk = Skeleton(names, parents, offsets.astype(F) * CMU_UNIT)
-    lp, lr = bvh_pose(offsets, channels, frames, CMU_UNIT)
+    clip = read_bvh(CMU_BVH, scale=CMU_UNIT)
+    names, parents = clip.names, clip.parents
+    assert len(names) == 31 and clip.n_frames == 2752
+    sk = Skeleton(names, parents, clip.skeleton.rest_positions)
+    lp = np.ascontiguousarray(clip.local_positions[::40])
+    lr = np.ascontiguousarray(clip.local_rotations[::40])
     wp, wr = sk.forward_kinematics(lp, lr)
-    for k in range(0, len(frames), 7):
+    for k in range(0, len(lp), 7):
         pos, mats = fk_matrices(parents, lp[k], lr[k])
         np.testing.assert_allclose(wp[k], pos, atol=2e-5)
         assert_same_rotation(wr[k], mats)

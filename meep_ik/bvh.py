@@ -1,0 +1,304 @@
+"""A small BVH (Biovision Hierarchy) motion-capture reader, pure numpy.
+
+    >>> from meep_ik.bvh import read_bvh
+    >>> clip = read_bvh("/usr/share/assimp/models/BVH/01_01.bvh", scale=0.0564)  # CMU: metres
+    >>> clip.skeleton, clip.n_frames, round(clip.fps)
+    (Skeleton(31 bones, 21 humanoid), 2752, 120)
+    >>> lp, lr = clip.pose(100)          # (n, 3), (n, 4) float32 local pose of frame 100
+
+What is read, and how:
+
+* ``HIERARCHY``: ``ROOT`` / ``JOINT`` blocks (one or more roots) with ``OFFSET x y z`` (the rest
+  offset from the parent, multiplied by ``scale``) and ``CHANNELS k name...``; an
+  ``End Site`` block holds an ``OFFSET`` only and becomes no bone (its offset is kept in
+  :attr:`BVH.end_sites`).  Joint names are the rest of the ``ROOT`` / ``JOINT`` line.
+* ``MOTION``: ``Frames: F``, ``Frame Time: t`` and F lines of channel values, the joints'
+  channels in hierarchy order (whole lines after the first F are ignored: some exporters
+  write one frame more than they count).
+* Rotation channels (``Xrotation`` ...) are degrees and apply left to right as *intrinsic*
+  rotations: ``CHANNELS 3 Zrotation Yrotation Xrotation`` is ``R = Rz(a) Ry(b) Rx(c)``, the
+  same as ``scipy.spatial.transform.Rotation.from_euler("ZYX", [a, b, c], degrees=True)``.
+  Any order and any subset of the three axes is accepted.
+* Position channels (``Xposition`` ...) are added to the joint's ``OFFSET`` (scaled alike):
+  the root's local position is its offset plus its translation channels, in model space.
+
+The rest pose has identity rotations (BVH offsets carry the rig's shape), so the local
+rotations of a frame are the channel rotations themselves.  Malformed input raises
+ValueError naming the line and what is wrong.
+"""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from .skeleton import BoneMapping, Skeleton
+
+__all__ = ["BVH", "read_bvh", "euler_to_quaternions"]
+
+_AXES = {"X": 0, "Y": 1, "Z": 2}
+_ROT = {f"{a}rotation": a for a in "XYZ"}
+_POS = {f"{a}position": a for a in "XYZ"}
+
+
+def euler_to_quaternions(axes, degrees_values):
+    """Quaternions (x, y, z, w) float64 of intrinsic rotations applied left to right.
+
+    ``axes``: a string of ``"X"``, ``"Y"``, ``"Z"`` (e.g. ``"ZYX"``); ``degrees_values``:
+    (..., len(axes)) angles in degrees.  Returns (..., 4): ``q = q(axes[0]) * q(axes[1]) * ...``
+    (Hamilton product), i.e. the matrix ``R(axes[0]) @ R(axes[1]) @ ...``.
+    """
+    a = np.asarray(degrees_values, np.float64)
+    if a.shape[-1:] != (len(axes),):
+        raise ValueError(f"degrees_values: expected last axis {len(axes)}, got shape {a.shape}")
+    q = np.zeros(a.shape[:-1] + (4,))
+    q[..., 3] = 1.0
+    half = np.radians(a) * 0.5
+    for k, ax in enumerate(axes.upper()):
+        i = _AXES[ax]
+        s, c = np.sin(half[..., k]), np.cos(half[..., k])
+        # q * (s e_i, c): vector part v*c + w*s*e_i + v x (s e_i); scalar w*c - v_i*s
+        v, w = q[..., :3], q[..., 3]
+        e = np.zeros(3)
+        e[i] = 1.0
+        nv = v * c[..., None] + (w * s)[..., None] * e + np.cross(v, e) * s[..., None]
+        nw = w * c - v[..., i] * s
+        q = np.concatenate([nv, nw[..., None]], axis=-1)
+    return q
+
+
+class BVH:
+    """A parsed BVH clip (see :func:`read_bvh`).  Fields:
+
+    * ``skeleton``: :class:`~meep_ik.skeleton.Skeleton` (names, parents, scaled rest offsets,
+      identity rest rotations, humanoid tags by :meth:`BoneMapping.from_names`).
+    * ``channels``: per joint a tuple of its channel names, in file order.
+    * ``end_sites``: {joint index: (3,) float32 scaled End Site offset}.
+    * ``frame_time``: seconds per frame (float); ``fps``: its inverse.
+    * ``values``: (F, total channels) float64, the raw MOTION numbers.
+    * ``local_positions``: (F, n, 3) float32, per frame the scaled offsets plus any position
+      channels; ``local_rotations``: (F, n, 4) float32 unit quaternions (x, y, z, w).
+    """
+
+    def __init__(self, skeleton, channels, end_sites, frame_time, values, local_positions,
+                 local_rotations):
+        self.skeleton = skeleton
+        self.channels = channels
+        self.end_sites = end_sites
+        self.frame_time = frame_time
+        self.values = values
+        self.local_positions = local_positions
+        self.local_rotations = local_rotations
+
+    names = property(lambda self: self.skeleton.names, doc="Joint names (tuple of str).")
+    parents = property(lambda self: self.skeleton.parents, doc="(n,) int32 parents, -1 root.")
+    n_frames = property(lambda self: self.local_positions.shape[0], doc="Number of frames F.")
+    fps = property(lambda self: 1.0 / self.frame_time if self.frame_time > 0 else float("inf"),
+                   doc="Frames per second (1 / frame_time).")
+
+    def __len__(self):
+        return self.n_frames
+
+    def pose(self, frame):
+        """Copies ``(local_positions (n, 3), local_rotations (n, 4))`` float32 of one frame
+        (C-contiguous, writable: ready for :class:`meep_ik.ecs.Pose`)."""
+        return self.local_positions[frame].copy(), self.local_rotations[frame].copy()
+
+    def __repr__(self):
+        return (f"BVH({self.skeleton!r}, {self.n_frames} frames at {self.fps:.6g} fps)")
+
+
+def _tokens(text):
+    """(token, line number) pairs of the text, 1-based lines."""
+    out = []
+    for no, line in enumerate(text.splitlines(), 1):
+        out.extend((t, no) for t in line.split())
+    return out
+
+
+def _is_text(x):
+    return isinstance(x, str) and ("\n" in x or x.lstrip().upper().startswith("HIERARCHY"))
+
+
+def read_bvh(path_or_text, scale=1.0) -> BVH:
+    """Read a BVH file (a path) or BVH text (a str holding ``HIERARCHY``... or newlines).
+
+    ``scale``: multiplies offsets and position channels (e.g. 0.0564 for the CMU clips'
+    units to metres).  Returns a :class:`BVH`.  Raises ValueError ``"BVH line N: ..."`` on
+    malformed input (unknown keyword, missing brace, bad number, wrong channel or frame
+    counts), FileNotFoundError for a missing file.
+    """
+    scale = float(scale)
+    if not np.isfinite(scale) or scale <= 0:
+        raise ValueError(f"scale: expected a finite number > 0, got {scale}")
+    if _is_text(path_or_text):
+        text = path_or_text
+    elif isinstance(path_or_text, (str, os.PathLike)):
+        with open(path_or_text) as f:
+            text = f.read()
+    else:
+        raise TypeError(f"path_or_text: expected a path or BVH text, got {type(path_or_text).__name__}")
+    toks = _tokens(text)
+    last_line = text.count("\n") + 1
+    pos = 0
+
+    def fail(msg, at=None):
+        line = toks[at if at is not None else min(pos, len(toks) - 1)][1] if toks else 1
+        if at is None and pos >= len(toks):
+            line = last_line
+        raise ValueError(f"BVH line {line}: {msg}")
+
+    def take(what):
+        nonlocal pos
+        if pos >= len(toks):
+            fail(f"file ends where {what} was expected")
+        t = toks[pos][0]
+        pos += 1
+        return t
+
+    def number(what, kind=float):
+        t = take(what)
+        try:
+            return kind(t)
+        except ValueError:
+            fail(f"expected {what}, got {t!r}", pos - 1)
+
+    def expect(word):
+        t = take(repr(word))
+        if t != word:
+            fail(f"expected {word!r}, got {t!r}", pos - 1)
+
+    names, parents, offsets, channels, end_sites = [], [], [], [], {}
+
+    def joint(parent, keyword_at):
+        """Parse a ROOT / JOINT block whose keyword is at toks[keyword_at]; pos is after it."""
+        nonlocal pos
+        line = toks[keyword_at][1]
+        parts = []
+        while pos < len(toks) and toks[pos][1] == line and toks[pos][0] != "{":
+            parts.append(take("a joint name"))
+        if not parts:
+            fail(f"{toks[keyword_at][0]} without a joint name", keyword_at)
+        name = " ".join(parts)
+        if name in names:
+            fail(f"joint name {name!r} is used twice", keyword_at)
+        me = len(names)
+        names.append(name)
+        parents.append(parent)
+        offsets.append(None)
+        channels.append(())
+        expect("{")
+        while True:
+            at = pos
+            t = take("'}' closing joint " + repr(name))
+            if t == "}":
+                break
+            if t == "OFFSET":
+                if offsets[me] is not None:
+                    fail(f"joint {name!r} has two OFFSETs", at)
+                offsets[me] = [number(f"an OFFSET number of {name!r}") for _ in range(3)]
+            elif t == "CHANNELS":
+                if channels[me]:
+                    fail(f"joint {name!r} has two CHANNELS lines", at)
+                k = number(f"the channel count of {name!r}", int)
+                if k < 0:
+                    fail(f"negative channel count {k}", at)
+                chs = tuple(take(f"channel {i + 1} of {k} of {name!r}") for i in range(k))
+                for i, c in enumerate(chs):
+                    if c not in _ROT and c not in _POS:
+                        fail(f"unknown channel {c!r} of {name!r} (expected X/Y/Z + rotation/"
+                             "position)", at + 2 + i)
+                if len(set(chs)) != len(chs):
+                    fail(f"joint {name!r} lists a channel twice: {list(chs)}", at)
+                channels[me] = chs
+            elif t == "JOINT":
+                joint(me, at)
+            elif t == "End":
+                expect("Site")
+                expect("{")
+                expect("OFFSET")
+                end_sites[me] = np.array([number("an End Site OFFSET number") for _ in range(3)],
+                                         np.float64)
+                expect("}")
+            else:
+                fail(f"unexpected {t!r} in joint {name!r} (expected OFFSET, CHANNELS, JOINT, "
+                     "End Site or '}')", at)
+        if offsets[me] is None:
+            fail(f"joint {name!r} has no OFFSET", keyword_at)
+
+    expect("HIERARCHY")
+    while True:
+        at = pos
+        t = take("ROOT or MOTION")
+        if t == "ROOT":
+            joint(-1, at)
+        elif t == "MOTION":
+            if not names:
+                fail("MOTION before any ROOT joint", at)
+            break
+        else:
+            fail(f"expected ROOT or MOTION, got {t!r}", at)
+    expect("Frames:")
+    n_frames = number("the frame count after 'Frames:'", int)
+    if n_frames < 0:
+        fail(f"negative frame count {n_frames}", pos - 1)
+    expect("Frame")
+    expect("Time:")
+    frame_time = number("the frame time after 'Frame Time:'")
+    if not np.isfinite(frame_time) or frame_time < 0:
+        fail(f"frame time must be finite and >= 0, got {frame_time}", pos - 1)
+
+    width = sum(len(c) for c in channels)
+    rest = toks[pos:]
+    need = n_frames * width
+    if len(rest) > need and (need == 0 or rest[need][1] != rest[need - 1][1]):
+        rest = rest[:need]       # whole frame lines beyond 'Frames:' (real files have them): ignored
+    if len(rest) != need:
+        # name the first frame line whose count is off (frames are one line each)
+        lines = {}
+        for t, no in rest:
+            lines[no] = lines.get(no, 0) + 1
+        for i, (no, cnt) in enumerate(sorted(lines.items())):
+            if cnt != width:
+                raise ValueError(f"BVH line {no}: frame {i} has {cnt} values, expected {width} "
+                                 f"(the channels of {len(names)} joints)")
+        raise ValueError(f"BVH line {last_line}: 'Frames: {n_frames}' but {len(lines)} frame "
+                         f"lines of {width} values follow")
+    try:
+        values = np.array([t for t, _ in rest], np.float64).reshape(n_frames, width)
+    except ValueError:
+        bad = next(i for i, (t, _) in enumerate(rest) if not _float_ok(t))
+        raise ValueError(f"BVH line {rest[bad][1]}: frame value {rest[bad][0]!r} is not a "
+                         "number") from None
+    if not np.isfinite(values).all():
+        bad = int(np.flatnonzero(~np.isfinite(values.ravel()))[0])
+        raise ValueError(f"BVH line {rest[bad][1]}: frame value {rest[bad][0]!r} is not finite")
+
+    off = np.array(offsets, np.float64) * scale
+    n = len(names)
+    lp = np.broadcast_to(off, (n_frames, n, 3)).copy()
+    lr = np.zeros((n_frames, n, 4))
+    lr[..., 3] = 1.0
+    col = 0
+    for j, chs in enumerate(channels):
+        rot_axes = "".join(_ROT[c] for c in chs if c in _ROT)
+        rot_cols = [col + k for k, c in enumerate(chs) if c in _ROT]
+        for k, c in enumerate(chs):
+            if c in _POS:
+                lp[:, j, _AXES[_POS[c]]] += values[:, col + k] * scale
+        if rot_axes:
+            lr[:, j] = euler_to_quaternions(rot_axes, values[:, rot_cols])
+        col += len(chs)
+    skeleton = Skeleton(names, parents, off.astype(np.float32),
+                        mapping=BoneMapping.from_names(names))
+    ends = {j: (o * scale).astype(np.float32) for j, o in end_sites.items()}
+    return BVH(skeleton, tuple(channels), ends, float(frame_time), values,
+               lp.astype(np.float32), lr.astype(np.float32))
+
+
+def _float_ok(t):
+    try:
+        float(t)
+        return True
+    except ValueError:
+        return False

@@ -90,11 +90,15 @@ _CS4 = F(-2.6299076711305347e-07)
 
 # --------------------------------------------------------------------- argument picking
 def pick(x, i):  # pragma: no cover - replaced by the overload in njit code
-    """``x`` for a scalar (one value for every item), ``x[i]`` for a per-item array."""
+    """``x`` for a scalar (one value for every item), ``x[i]`` for a per-item array, as
+    float32.  Also the two-bone batch's per-limb or single weight.  A scalar is a compiled
+    variant, not a placeholder array: LLVM's runtime overlap check cannot tell a placeholder
+    is never read (see ``two_bone``).  Inlined at numba IR level: a call left inside a large
+    batch loop keeps it scalar."""
     raise NotImplementedError
 
 
-@overload(pick, jit_options=dict(cache=True))
+@overload(pick, jit_options=dict(cache=True), inline="always")
 def _pick_impl(x, i):
     if isinstance(x, types.Array):
         return lambda x, i: F(x[i])

@@ -38,6 +38,7 @@ from numba.extending import overload
 from ._jit import jit, jit_inline, jit_parallel
 from ._llvm import prefer_512_bit_vectors
 from . import quat as _quat
+from .one_bone import pick
 
 # ---- status bits (documented again in meep_ik.two_bone) ----
 OK = 0
@@ -503,20 +504,6 @@ def two_joint_ik_kernel(a, b, c, t, eps, a_gr, b_gr, a_lr, b_lr, pole, has_pole,
 # the caller's arrays.
 
 
-def weight_at(weight, u):  # pragma: no cover - replaced by the overload in njit code
-    """``weight[u]`` for a per-limb (N,) array, ``weight`` itself for a scalar."""
-    raise NotImplementedError
-
-
-@overload(weight_at, jit_options=dict(cache=True), inline="always")
-def _weight_at_impl(weight, u):
-    if isinstance(weight, types.Array):
-        return lambda weight, u: weight[u]
-    if isinstance(weight, types.Float):
-        return lambda weight, u: weight
-    return None
-
-
 def put_reached(reached, u, value):  # pragma: no cover
     """``reached[u] = value``; nothing when ``reached`` is None."""
     raise NotImplementedError
@@ -540,7 +527,7 @@ def _solve_row(i, a, b, c, t, pole, has_pole, eps, soften, weight, a_gr, b_gr, a
     u = np.uint64(i)
     j = _U3 * u
     k = _U4 * u
-    w = weight_at(weight, u)
+    w = pick(weight, u)
     o = solve_limb((a[j], a[j + _U1], a[j + _U2]), (b[j], b[j + _U1], b[j + _U2]),
                    (c[j], c[j + _U1], c[j + _U2]), (t[j], t[j + _U1], t[j + _U2]),
                    (pole[j], pole[j + _U1], pole[j + _U2]), has_pole, eps, soften, w,

@@ -610,6 +610,57 @@ def test_update_errors_name_the_entity_and_write_nothing(hill_terrain):
         system.update(math.nan)
 
 
+def test_pose_buffers_shared_between_entities(hill_terrain):
+    """An output pose array shared with another entity's output or animated pose is refused
+    before anything is written; a shared animated pose and slices of one big buffer work."""
+    specs, f2, f1 = crowd_specs(hill_terrain, 3, seed=11)
+
+    def fresh():
+        world, system, meshes = build(hill_terrain, specs, f2, f1)
+        for m in meshes:
+            m.pose.local_rotations[:] = 0.5          # sentinel: must survive a refused update
+        return world, system, meshes
+
+    world, system, meshes = fresh()
+    meshes[2].pose = meshes[0].pose                  # two entities, one output pose
+    with pytest.raises(ValueError, match=r"entity 0: pose.local_positions: shares memory with "
+                                         r"entity 2's pose.local_positions; both get IK results"):
+        world.update(1 / 60)
+    assert all((m.pose.local_rotations == 0.5).all() for m in meshes)
+    meshes[2].in_view = False                        # not written while out of view: fine
+    world.update(1 / 60)
+    assert not (meshes[0].pose.local_rotations == 0.5).all()
+    meshes[2].in_view = True
+    with pytest.raises(ValueError, match="both get IK results"):
+        world.update(1 / 60)
+
+    world, system, meshes = fresh()
+    # one entity's output as another's animation input, partly overlapping (a view)
+    meshes[1].animated.local_rotations = meshes[0].pose.local_rotations[:]
+    with pytest.raises(ValueError, match=r"entity 0: pose.local_rotations: shares memory with "
+                                         r"entity 1's animated.local_rotations; IK writes the first"):
+        world.update(1 / 60)
+    assert all((m.pose.local_rotations == 0.5).all() for m in meshes)
+
+    # reference: every entity with buffers of its own
+    world, system, meshes = build(hill_terrain, specs, f2, f1)
+    world.update(1 / 60)
+    want = [m.pose.local_rotations.copy() for m in meshes]
+
+    # all output poses carved from one buffer, and one animated pose read by two entities
+    world, system, meshes = build(hill_terrain, specs, f2, f1)
+    n = len(SK)
+    big_p, big_r = np.zeros((3 * n, 3), F), np.zeros((3 * n, 4), F)
+    for i, m in enumerate(meshes):
+        m.pose = Pose(big_p[i * n:(i + 1) * n], big_r[i * n:(i + 1) * n])
+    shared = specs[0]["animated"]
+    meshes[0].animated = meshes[2].animated = shared
+    world.update(1 / 60)
+    got = [m.pose.local_rotations for m in meshes]
+    np.testing.assert_array_equal(got[1], want[1])
+    assert np.isfinite(big_r).all() and not np.array_equal(got[0], got[2])  # own positions
+
+
 # ------------------------------------------------------------------ real motion capture
 
 @pytest.mark.skipif(not os.path.exists(CMU_BVH), reason="assimp-testmodels not installed")

@@ -286,7 +286,10 @@ class InverseKinematicsSystem:
             if blocks[j] is None:
                 blocks[j] = self._resolve(eids[j], iks[j], meshes[j], cons[j], registry)
 
+        if prev is None or cols is not prev.cols or vis != prev.vis:
+            _check_shared_buffers(eids, cols, vis)
         plan = _Plan(basis, eids, iks, meshes, cols, cons, blocks)
+        plan.vis = vis
         self._last = plan
         plan.iks, plan.cons = _pick(iks, vis), _pick(cons, vis)
         plan.meshes = _pick(meshes, vis)
@@ -441,6 +444,89 @@ class _Block:
 
     def __init__(self):
         self.base, self.by_key = 0, {}
+
+
+_POSE_BUFFERS = ("animated.local_positions", "animated.local_rotations",
+                 "pose.local_positions", "pose.local_rotations")     # cols[4:8], in this order
+
+
+def _root(a):
+    """The object that owns ``a``'s memory (the end of its ``base`` chain)."""
+    while True:
+        b = getattr(a, "base", None)
+        if b is None:
+            return a
+        a = b
+
+
+_BASE = operator.attrgetter("base")
+
+
+def _check_shared_buffers(eids, cols, vis):
+    """Across the visible entities, no output pose array may share memory with another
+    entity's animated or output pose array.
+
+    ``update`` writes every output pose, so such sharing would make one entity's result the
+    next frame's animated input of another (drift between entities) or let two entities'
+    results overwrite each other.  One animated pose shared by many entities is fine (it is
+    only read).  Distinct arrays that own their memory cannot overlap, so the common case is
+    one identity test per array; only arrays that are views, or are used twice, have their
+    byte ranges compared (they are C-contiguous, checked before, so sharing is overlap).
+    """
+    arrs, who = [], []
+    ents = _pick(eids, vis)
+    for c, name in enumerate(_POSE_BUFFERS):
+        arrs.extend(_pick(cols[4 + c], vis))
+        who.extend(zip(ents, repeat(name), repeat(c >= 2)))
+    if (not any(map(operator.is_not, map(_BASE, arrs), repeat(None)))
+            and len(set(map(id, arrs))) == len(arrs)):
+        return
+    groups = {}                  # owner of the memory -> the arrays in it
+    for k, a in enumerate(arrs):
+        if a.nbytes:
+            groups.setdefault(id(_root(a)), []).append(k)
+    for ks in groups.values():
+        if len(ks) < 2:
+            continue
+        # one array read by many entities is one range; an array that is written stays in
+        # once per use, so that a second use of it overlaps
+        written = {id(arrs[k]) for k in ks if who[k][2]}
+        seen, keep = set(), []
+        for k in ks:
+            i = id(arrs[k])
+            if i in written or i not in seen:
+                keep.append(k)
+                seen.add(i)
+        if len(keep) > 1:
+            _overlaps([arrs[k] for k in keep], [who[k] for k in keep])
+
+
+def _overlaps(arrs, who):
+    """Raise for the first output range that overlaps another range (input or output)."""
+    m = len(arrs)
+    start = np.fromiter((a.__array_interface__["data"][0] for a in arrs), np.int64, m)
+    end = start + np.fromiter((a.nbytes for a in arrs), np.int64, m)
+    out = np.fromiter((w[2] for w in who), np.bool_, m)
+    order = np.argsort(start, kind="stable")
+    s, e, o = start[order], end[order], out[order]
+    low = np.iinfo(np.int64).min
+    # furthest end of any earlier range, and of any earlier output range (sorted by start)
+    any_end = np.concatenate(([low], np.maximum.accumulate(e)[:-1]))
+    out_end = np.concatenate(([low], np.maximum.accumulate(np.where(o, e, low))[:-1]))
+    bad = np.flatnonzero(np.where(o, s < any_end, s < out_end))
+    if not bad.size:
+        return
+    k = int(bad[0])
+    for q in range(k):           # the earlier range it overlaps (an output one for an input)
+        if e[q] > s[k] and (o[k] or o[q]):
+            break
+    (ea, na, oa), (eb, nb, ob) = who[order[q]], who[order[k]]
+    if not oa:                   # name the output first
+        (ea, na, oa), (eb, nb, ob) = (eb, nb, ob), (ea, na, oa)
+    why = ("both get IK results written into them" if ob else
+           "IK writes the first every update while the second is read as animation input")
+    raise ValueError(f"entity {ea}: {na}: shares memory with entity {eb}'s {nb}; {why}; "
+                     "give each entity its own output pose (Pose.rest(skeleton) or copies)")
 
 
 class _Plan:

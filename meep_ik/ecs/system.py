@@ -43,8 +43,10 @@ class InverseKinematicsSystem:
     2. skips meshes not ``in_view`` (both their poses stay untouched);
     3. checks every visible entity (poses: shapes, dtypes, finite values; solver keys;
        effector bones present with enough ancestors; no two constraints of one solver writing
-       the same bone, or each writing a bone the other reads) -- a problem raises
-       TypeError / ValueError naming the entity and constraint before anything is written;
+       the same bone, or each writing a bone the other reads; no output pose array sharing
+       memory with another visible entity's output or animated pose, while one animated pose
+       may be read by many) -- a problem raises TypeError / ValueError naming the entity and
+       constraint before anything is written;
     4. copies each animated pose into one flat frame (:class:`~meep_ik.ecs.IKFrame`) and
        queues one :class:`~meep_ik.ecs.IKProblem` per constraint under its solver key;
     5. runs each solver of the registry, in its order (2BIK, then 1BSA), on its whole queue

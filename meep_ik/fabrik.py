@@ -62,16 +62,17 @@ _tls = threading.local()
 _NO_ROT = np.zeros((0, 4), np.float32)
 _NO_CONE = np.zeros(0, np.float32)
 _NO_HINGE = np.zeros((0, 3), np.float32)
-_ROWS = np.arange(4 * 1024 + 64, dtype=np.int64)
-_ROWS.setflags(write=False)
 
 
-def _row_table(n):
-    """Row index table ``R[i] == i`` covering a workspace of n joints (see backward_pass)."""
-    rows = K.workspace_rows(n)
-    if rows > _ROWS.shape[0]:
-        return np.arange(rows, dtype=np.int64)
-    return _ROWS
+_TOKENS = {}
+
+
+def _token(n):
+    """``(0,) * n``: the lock-step kernels are compiled per chain length, read from its type."""
+    t = _TOKENS.get(n)
+    if t is None:
+        t = _TOKENS[n] = (0,) * n
+    return t
 
 
 def _scratch():
@@ -204,8 +205,7 @@ def fabrik3d_solve_primitive(positions, lengths, origin, target, max_iterations=
         V.no_alias([("positions", positions)], [("lengths", lengths), ("origin", origin), ("target", target),
                                                 ("cone_limits", cone), ("hinge_axes", hinge)])
         _check_values(pos, lengths, origin, target)
-        i, d2 = K.solve_single(pos, lengths, origin, target, _NO_ROT, False, it, tol, _scratch(), _row_table(n),
-                               limited, cone, hinge)
+        i, d2 = K.solve_single(pos, lengths, origin, target, _NO_ROT, False, it, tol, _scratch(), cone, hinge)
     else:
         # the kernel checks values and aliasing before writing anything
         i, d2 = K.solve_chain(pos, lengths, origin, target, it, tol)
@@ -243,7 +243,7 @@ def fabrik_solve(positions, rotations, lengths, origin, target, max_iterations=4
         _check_values(positions, lengths, origin, target)
         V.finite("rotations", rotations)
         i, d2 = K.solve_single(positions, lengths, origin, target, rotations, True, it, tol, _scratch(),
-                               _row_table(n), limited, cone, hinge)
+                               cone, hinge)
     else:
         # the kernel checks values and aliasing before writing anything
         i, d2 = K.solve_chain_rot(positions, rotations, lengths, origin, target, it, tol, _before(n))
@@ -306,10 +306,13 @@ def fabrik_solve_batch(positions, lengths, origins, targets, max_iterations=4, d
                 ("cone_limits", cone if limited else None), ("hinge_axes", hinge if limited else None)])
     do_rot = rotations is not None
     rot = rotations if do_rot else np.zeros((m, 0, 4), np.float32)
-    if m:
+    if m and limited:
+        kernel = K.solve_batch_limited_parallel if parallel else K.solve_batch_limited
+        kernel(positions, lens, origins, targets, rot, do_rot, it, tol, iterations, distance_sq, cone, hinge)
+    elif m:
+        # compiled once per chain length (the length of the tuple is part of its type)
         kernel = K.solve_batch_parallel if parallel else K.solve_batch
-        kernel(positions, lens, origins, targets, rot, do_rot, it, tol, iterations, distance_sq,
-               _row_table(n), limited, cone, hinge)
+        kernel(positions, lens, origins, targets, rot, do_rot, it, tol, iterations, distance_sq, _token(n))
     return FabrikBatchResult(iterations, distance_sq)
 
 

@@ -42,6 +42,12 @@ TINY2 = np.float32(1e-30)
 LEN_RTOL = np.float32(1e-5)
 EXTRA_ROWS = 14   # rows B .. B+13; the finished-chain copy follows at D = B + EXTRA_ROWS
 BLOCK = 256  # chains per workspace block: a block's workspace stays in L1/L2 over all iterations
+# The unconstrained lock-step path keeps every block's workspace S = BLOCK columns wide and is
+# compiled per chain length (``tok``, a tuple of n zeros: its length is part of its type).
+# With both known at compile time every row address in a pass is a constant offset from the
+# workspace, so LLVM vectorises the passes with no runtime alias checks or row views: measured
+# 0.46 -> 0.40 ns per chain and bone at 8 joints.
+S = BLOCK
 
 
 @jit
@@ -171,28 +177,26 @@ def prepare(W, n, cnt, tol, allow_straight):
 
 
 @jit
-def backward_pass(W, R, n, cnt):
+def backward_pass(F, tok, cnt):
     """Tip onto the target, then each joint toward its child at bone length (every column).
 
-    Finished chains run along unmasked: their joints were copied when they finished (see
-    ``keep_done``), and neither swapping them out (one cache line per row per swap) nor
-    masking them (30% slower) paid.
+    ``F`` is the workspace flattened: row r, column c at ``F[r * S + c]``.  Finished chains run
+    along unmasked: their joints were copied when they finished (see ``keep_done``), and
+    neither swapping them out (one cache line per row per swap) nor masking them (30% slower)
+    paid.
     """
+    n = len(tok)
     B = 4 * n - 1
     for c in range(cnt):
-        W[n - 1, c] = W[B + 3, c]
-        W[2 * n - 1, c] = W[B + 4, c]
-        W[3 * n - 1, c] = W[B + 5, c]
-    ux, uy, uz = W[R[B + 6]], W[R[B + 7]], W[R[B + 8]]
+        F[(n - 1) * S + c] = F[(B + 3) * S + c]
+        F[(2 * n - 1) * S + c] = F[(B + 4) * S + c]
+        F[(3 * n - 1) * S + c] = F[(B + 5) * S + c]
     for j in range(n - 2, -1, -1):
-        # Rows go through the index table R (R[i] == i): with affine row addresses LLVM's
-        # runtime alias check always failed and the loop ran scalar (4.2 -> 1.1 us a pass).
-        X, Y, Z = W[R[j]], W[R[n + j]], W[R[2 * n + j]]
-        Xn, Yn, Zn = W[R[j + 1]], W[R[n + j + 1]], W[R[2 * n + j + 1]]
-        L = W[R[3 * n + j]]
         for c in range(cnt):
-            # all loads first: after a store LLVM must assume the rows may alias
-            x, y, z, xn, yn, zn, l = X[c], Y[c], Z[c], Xn[c], Yn[c], Zn[c], L[c]
+            # all loads first, then the stores
+            x, y, z = F[j * S + c], F[(n + j) * S + c], F[(2 * n + j) * S + c]
+            xn, yn, zn = F[(j + 1) * S + c], F[(n + j + 1) * S + c], F[(2 * n + j + 1) * S + c]
+            l = F[(3 * n + j) * S + c]
             dx = x - xn
             dy = y - yn
             dz = z - zn
@@ -202,43 +206,42 @@ def backward_pass(W, R, n, cnt):
             # -u and s = l / 1.  Chosen *before* the sqrt and the division, not after: uops
             # waiting on the divider fill the scheduler and stall the loop (18.9 -> 15.5
             # cycles per 8 chains); the bits are those of ``xn - u * l``.
-            ex = dx if ok else -ux[c]
-            ey = dy if ok else -uy[c]
-            ez = dz if ok else -uz[c]
+            ex = dx if ok else -F[(B + 6) * S + c]
+            ey = dy if ok else -F[(B + 7) * S + c]
+            ez = dz if ok else -F[(B + 8) * S + c]
             s = l / np.sqrt(d2 if ok else F1)
-            X[c] = xn + ex * s
-            Y[c] = yn + ey * s
-            Z[c] = zn + ez * s
+            F[j * S + c] = xn + ex * s
+            F[(n + j) * S + c] = yn + ey * s
+            F[(2 * n + j) * S + c] = zn + ez * s
 
 
 @jit
-def forward_pass(W, R, n, cnt):
+def forward_pass(F, tok, cnt):
     """Root pinned on the origin, each joint toward its old spot at bone length (every column,
     as in ``backward_pass``)."""
+    n = len(tok)
     B = 4 * n - 1
     for c in range(cnt):
-        W[0, c] = W[B, c]
-        W[n, c] = W[B + 1, c]
-        W[2 * n, c] = W[B + 2, c]
-    ux, uy, uz = W[R[B + 6]], W[R[B + 7]], W[R[B + 8]]
+        F[c] = F[B * S + c]
+        F[n * S + c] = F[(B + 1) * S + c]
+        F[2 * n * S + c] = F[(B + 2) * S + c]
     for j in range(n - 1):
-        X, Y, Z = W[R[j]], W[R[n + j]], W[R[2 * n + j]]
-        Xn, Yn, Zn = W[R[j + 1]], W[R[n + j + 1]], W[R[2 * n + j + 1]]
-        L = W[R[3 * n + j]]
         for c in range(cnt):
-            x, y, z, xn, yn, zn, l = X[c], Y[c], Z[c], Xn[c], Yn[c], Zn[c], L[c]
+            x, y, z = F[j * S + c], F[(n + j) * S + c], F[(2 * n + j) * S + c]
+            xn, yn, zn = F[(j + 1) * S + c], F[(n + j + 1) * S + c], F[(2 * n + j + 1) * S + c]
+            l = F[(3 * n + j) * S + c]
             dx = xn - x
             dy = yn - y
             dz = zn - z
             d2 = dx * dx + dy * dy + dz * dz
             ok = d2 > TINY2
-            ex = dx if ok else ux[c]      # selected before the divider, as in backward_pass
-            ey = dy if ok else uy[c]
-            ez = dz if ok else uz[c]
+            ex = dx if ok else F[(B + 6) * S + c]      # selected before the divider, as above
+            ey = dy if ok else F[(B + 7) * S + c]
+            ez = dz if ok else F[(B + 8) * S + c]
             s = l / np.sqrt(d2 if ok else F1)
-            Xn[c] = x + ex * s
-            Yn[c] = y + ey * s
-            Zn[c] = z + ez * s
+            F[(j + 1) * S + c] = x + ex * s
+            F[(n + j + 1) * S + c] = y + ey * s
+            F[(2 * n + j + 1) * S + c] = z + ez * s
 
 
 @jit
@@ -269,15 +272,18 @@ def converge(W, n, cnt, it, tol, iters):
 
 
 @jit
-def lockstep(W, R, n, cnt, max_iter, tol, iters):
-    """Unconstrained FABRIK on the first ``cnt`` columns of ``W``; ``iters`` (cnt,) int32 out."""
+def lockstep(W, tok, cnt, max_iter, tol, iters):
+    """Unconstrained FABRIK on the first ``cnt`` columns of ``W`` (rows, S) for chains of
+    ``len(tok)`` joints; ``iters`` (cnt,) int32 out."""
+    n = len(tok)
     for k in range(cnt):
         iters[k] = 0
     left = prepare(W, n, cnt, tol, True) > 0
+    F = W.ravel()
     it = 0
     while it < max_iter and left:
-        backward_pass(W, R, n, cnt)
-        forward_pass(W, R, n, cnt)
+        backward_pass(F, tok, cnt)
+        forward_pass(F, tok, cnt)
         it += 1
         left = converge(W, n, cnt, it, tol, iters)
 
@@ -596,9 +602,9 @@ def solve_chain_rot(pos, rot, lengths, origin, target, max_iter, tol, before):
 # ---------------------------------------------------------------- entry points
 
 @jit
-def solve_block(W, R, pos, lengths, origins, targets, rot, do_rot, c0, cnt, max_iter, tol,
-                iters, dist2, limited, cone, hinge):
-    """Solve chains c0 .. c0+cnt of the batch arrays with workspace ``W`` (rows, >= cnt).
+def solve_block(W, pos, lengths, origins, targets, rot, do_rot, c0, cnt, max_iter, tol, iters, dist2, tok):
+    """Solve chains c0 .. c0+cnt of the batch arrays, unconstrained, with workspace ``W``
+    (rows, S), for chains of ``len(tok)`` joints.
 
     ``pos`` (m, n, 3); ``lengths`` (1 or m, n-1); ``origins``/``targets`` (m, 3);
     ``rot`` (m, n, 4) when ``do_rot``; ``iters`` (m,) int32 and ``dist2`` (m,) float32 out.
@@ -606,17 +612,24 @@ def solve_block(W, R, pos, lengths, origins, targets, rot, do_rot, c0, cnt, max_
     n = pos.shape[1]
     tmp = np.empty((n, 3), np.float32)
     load_block(W, pos, lengths, origins, targets, c0, cnt)
-    it = iters[c0:c0 + cnt]
-    if limited:
-        lockstep_limited(W, n, cnt, max_iter, tol, it, cone, hinge)
-    else:
-        lockstep(W, R, n, cnt, max_iter, tol, it)
+    lockstep(W, tok, cnt, max_iter, tol, iters[c0:c0 + cnt])
     unload_block(W, pos, rot, do_rot, c0, cnt, dist2, tmp)
 
 
 @jit
-def solve_single(pos, lengths, origin, target, rot, do_rot, max_iter, tol, scratch, R, limited, cone, hinge):
-    """One chain through the workspace path (used with joint limits), ``pos`` (n, 3).
+def solve_block_limited(W, pos, lengths, origins, targets, rot, do_rot, c0, cnt, max_iter, tol,
+                        iters, dist2, cone, hinge):
+    """As ``solve_block`` with joint limits (``lockstep_limited``); any workspace width."""
+    n = pos.shape[1]
+    tmp = np.empty((n, 3), np.float32)
+    load_block(W, pos, lengths, origins, targets, c0, cnt)
+    lockstep_limited(W, n, cnt, max_iter, tol, iters[c0:c0 + cnt], cone, hinge)
+    unload_block(W, pos, rot, do_rot, c0, cnt, dist2, tmp)
+
+
+@jit
+def solve_single(pos, lengths, origin, target, rot, do_rot, max_iter, tol, scratch, cone, hinge):
+    """One chain with joint limits through the workspace path, ``pos`` (n, 3).
 
     ``scratch`` (rows(64), 1) float32 is used when n <= 64, longer chains allocate."""
     n = pos.shape[0]
@@ -624,35 +637,59 @@ def solve_single(pos, lengths, origin, target, rot, do_rot, max_iter, tol, scrat
     W = scratch[:rows] if rows <= scratch.shape[0] else np.empty((rows, 1), np.float32)
     iters = np.zeros(1, np.int32)
     dist2 = np.zeros(1, np.float32)
-    solve_block(W, R, pos.reshape((1, n, 3)), lengths.reshape((1, n - 1)), origin.reshape((1, 3)),
-                target.reshape((1, 3)), rot.reshape((1, rot.shape[0], 4)), do_rot, 0, 1, max_iter, tol,
-                iters, dist2, limited, cone, hinge)
+    solve_block_limited(W, pos.reshape((1, n, 3)), lengths.reshape((1, n - 1)), origin.reshape((1, 3)),
+                        target.reshape((1, 3)), rot.reshape((1, rot.shape[0], 4)), do_rot, 0, 1, max_iter,
+                        tol, iters, dist2, cone, hinge)
     return iters[0], dist2[0]
 
 
 @jit
-def solve_batch(pos, lengths, origins, targets, rot, do_rot, max_iter, tol, iters, dist2, R, limited, cone, hinge):
-    """Chains of one length, serial, in blocks of BLOCK chains."""
+def solve_batch(pos, lengths, origins, targets, rot, do_rot, max_iter, tol, iters, dist2, tok):
+    """Unconstrained chains of ``len(tok)`` joints, serial, in blocks of BLOCK chains."""
+    m = pos.shape[0]
+    nb = (m + BLOCK - 1) // BLOCK
+    W = np.empty((workspace_rows(len(tok)), S), np.float32)
+    for b in range(nb):
+        c0 = b * BLOCK
+        solve_block(W, pos, lengths, origins, targets, rot, do_rot, c0, min(BLOCK, m - c0),
+                    max_iter, tol, iters, dist2, tok)
+
+
+@jit_parallel
+def solve_batch_parallel(pos, lengths, origins, targets, rot, do_rot, max_iter, tol, iters, dist2, tok):
+    """As ``solve_batch`` with blocks on threads; each block owns its workspace slice."""
+    m = pos.shape[0]
+    nb = (m + BLOCK - 1) // BLOCK
+    W = np.empty((nb, workspace_rows(len(tok)), S), np.float32)
+    for b in prange(nb):
+        c0 = b * BLOCK
+        solve_block(W[b], pos, lengths, origins, targets, rot, do_rot, c0, min(BLOCK, m - c0),
+                    max_iter, tol, iters, dist2, tok)
+
+
+@jit
+def solve_batch_limited(pos, lengths, origins, targets, rot, do_rot, max_iter, tol, iters, dist2, cone, hinge):
+    """Chains of one length with joint limits, serial, in blocks of BLOCK chains."""
     m, n = pos.shape[0], pos.shape[1]
     nb = (m + BLOCK - 1) // BLOCK
     W = np.empty((workspace_rows(n), min(m, BLOCK)), np.float32)
     for b in range(nb):
         c0 = b * BLOCK
-        solve_block(W, R, pos, lengths, origins, targets, rot, do_rot, c0, min(BLOCK, m - c0),
-                    max_iter, tol, iters, dist2, limited, cone, hinge)
+        solve_block_limited(W, pos, lengths, origins, targets, rot, do_rot, c0, min(BLOCK, m - c0),
+                            max_iter, tol, iters, dist2, cone, hinge)
 
 
 @jit_parallel
-def solve_batch_parallel(pos, lengths, origins, targets, rot, do_rot, max_iter, tol, iters, dist2, R,
-                         limited, cone, hinge):
-    """As ``solve_batch`` with blocks on threads; each block owns its workspace slice."""
+def solve_batch_limited_parallel(pos, lengths, origins, targets, rot, do_rot, max_iter, tol, iters, dist2,
+                                 cone, hinge):
+    """As ``solve_batch_limited`` with blocks on threads; each block owns its workspace slice."""
     m, n = pos.shape[0], pos.shape[1]
     nb = (m + BLOCK - 1) // BLOCK
     W = np.empty((nb, workspace_rows(n), BLOCK), np.float32)
     for b in prange(nb):
         c0 = b * BLOCK
-        solve_block(W[b], R, pos, lengths, origins, targets, rot, do_rot, c0, min(BLOCK, m - c0),
-                    max_iter, tol, iters, dist2, limited, cone, hinge)
+        solve_block_limited(W[b], pos, lengths, origins, targets, rot, do_rot, c0, min(BLOCK, m - c0),
+                            max_iter, tol, iters, dist2, cone, hinge)
 
 
 @jit

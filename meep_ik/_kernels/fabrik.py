@@ -42,12 +42,14 @@ TINY2 = np.float32(1e-30)
 LEN_RTOL = np.float32(1e-5)
 EXTRA_ROWS = 14   # rows B .. B+13; the finished-chain copy follows at D = B + EXTRA_ROWS
 BLOCK = 256  # chains per workspace block: a block's workspace stays in L1/L2 over all iterations
-# The unconstrained lock-step path keeps every block's workspace S = BLOCK columns wide and is
+# The unconstrained lock-step path keeps every block's workspace rows S floats apart and is
 # compiled per chain length (``tok``, a tuple of n zeros: its length is part of its type).
 # With both known at compile time every row address in a pass is a constant offset from the
 # workspace, so LLVM vectorises the passes with no runtime alias checks or row views: measured
-# 0.46 -> 0.40 ns per chain and bone at 8 joints.
-S = BLOCK
+# 0.46 -> 0.40 ns per chain and bone at 8 joints.  S is not a power of two: with rows 1 KiB
+# apart, every fourth row shared its address bits 0-11 with the others, and loads stalled on
+# unrelated stores (4K aliasing); 16 floats of padding made the whole 10k x 8 solve 5% faster.
+S = BLOCK + 16
 
 
 @jit
@@ -66,49 +68,69 @@ def keep_done(W, n, k):
 
 @jit
 def load_block(W, pos, lengths, origins, targets, c0, cnt):
-    """Transpose chains c0 .. c0+cnt of ``pos`` (m, n, 3) into the first cnt columns of W."""
+    """Transpose chains c0 .. c0+cnt of ``pos`` (m, n, 3) into the first cnt columns of W and
+    fill the per-chain rows (lengths, origin, target, fallback direction, flag, root reference,
+    total length).  Row-wise loops: each vectorises (one loop over chains writing 13 rows at
+    once did not)."""
     n = pos.shape[1]
     B = 4 * n - 1
-    for j in range(n):
-        for k in range(cnt):
-            W[j, k] = pos[c0 + k, j, 0]
-            W[n + j, k] = pos[c0 + k, j, 1]
-            W[2 * n + j, k] = pos[c0 + k, j, 2]
+    # eight chains at a time: their 8 * 3n floats are contiguous, so every load in the inner
+    # loop hits a cache line the group already brought in (88 -> 70 us per 10k x 8 chains)
+    k = 0
+    while k + 8 <= cnt:
+        for j in range(n):
+            for d in range(3):
+                r = d * n + j
+                for q in range(8):
+                    W[r, k + q] = pos[c0 + k + q, j, d]
+        k += 8
+    for q in range(k, cnt):
+        for j in range(n):
+            W[j, q], W[n + j, q], W[2 * n + j, q] = pos[c0 + q, j, 0], pos[c0 + q, j, 1], pos[c0 + q, j, 2]
+    T = W[B + 13]
     for k in range(cnt):
-        W[B + 13, k] = F0
+        T[k] = F0
     for j in range(n - 1):
+        Lr = W[3 * n + j]
         if lengths.shape[0] == 1:
+            v = lengths[0, j]
             for k in range(cnt):
-                W[3 * n + j, k] = lengths[0, j]
+                Lr[k] = v
         else:
             for k in range(cnt):
-                W[3 * n + j, k] = lengths[c0 + k, j]
+                Lr[k] = lengths[c0 + k, j]
         for k in range(cnt):
-            W[B + 13, k] += W[3 * n + j, k]   # summed in bone order: same bits in every path
+            T[k] += Lr[k]   # summed in bone order: same bits in every path
+    for d in range(3):
+        Or, Tr = W[B + d], W[B + 3 + d]
+        for k in range(cnt):
+            Or[k] = origins[c0 + k, d]
+            Tr[k] = targets[c0 + k, d]
+    OX, OY, OZ, TX, TY, TZ = W[B], W[B + 1], W[B + 2], W[B + 3], W[B + 4], W[B + 5]
+    UX, UY, UZ = W[B + 6], W[B + 7], W[B + 8]
     for k in range(cnt):
-        ox, oy, oz = origins[c0 + k, 0], origins[c0 + k, 1], origins[c0 + k, 2]
-        tx, ty, tz = targets[c0 + k, 0], targets[c0 + k, 1], targets[c0 + k, 2]
-        W[B, k], W[B + 1, k], W[B + 2, k] = ox, oy, oz
-        W[B + 3, k], W[B + 4, k], W[B + 5, k] = tx, ty, tz
-        dx, dy, dz = tx - ox, ty - oy, tz - oz
+        dx, dy, dz = TX[k] - OX[k], TY[k] - OY[k], TZ[k] - OZ[k]
         d2 = dx * dx + dy * dy + dz * dz
         ok = d2 > TINY2
         inv = F1 / np.sqrt(d2 if ok else F1)
-        ux = dx * inv if ok else F0
-        uy = dy * inv if ok else F1   # target on the origin: +Y
-        uz = dz * inv if ok else F0
-        W[B + 6, k], W[B + 7, k], W[B + 8, k] = ux, uy, uz
-        # root reference for the root cone limit: bone 0's direction before the solve
-        if n > 1:
-            ex, ey, ez = W[1, k] - W[0, k], W[n + 1, k] - W[n, k], W[2 * n + 1, k] - W[2 * n, k]
+        UX[k] = dx * inv if ok else F0
+        UY[k] = dy * inv if ok else F1   # target on the origin: +Y
+        UZ[k] = dz * inv if ok else F0
+    # root reference for the root cone limit: bone 0's direction before the solve
+    RX, RY, RZ = W[B + 10], W[B + 11], W[B + 12]
+    if n > 1:
+        X0, X1, Y0, Y1, Z0, Z1 = W[0], W[1], W[n], W[n + 1], W[2 * n], W[2 * n + 1]
+        for k in range(cnt):
+            ex, ey, ez = X1[k] - X0[k], Y1[k] - Y0[k], Z1[k] - Z0[k]
             e2 = ex * ex + ey * ey + ez * ez
             ok = e2 > TINY2
             inv = F1 / np.sqrt(e2 if ok else F1)
-            W[B + 10, k] = ex * inv if ok else ux
-            W[B + 11, k] = ey * inv if ok else uy
-            W[B + 12, k] = ez * inv if ok else uz
-        else:
-            W[B + 10, k], W[B + 11, k], W[B + 12, k] = ux, uy, uz
+            RX[k] = ex * inv if ok else UX[k]
+            RY[k] = ey * inv if ok else UY[k]
+            RZ[k] = ez * inv if ok else UZ[k]
+    else:
+        for k in range(cnt):
+            RX[k], RY[k], RZ[k] = UX[k], UY[k], UZ[k]
 
 
 @jit
@@ -421,11 +443,11 @@ def unload_block(W, pos, rot, do_rot, c0, cnt, dist2, tmp):
     """
     n = pos.shape[1]
     B = 4 * n - 1
+    D = B + EXTRA_ROWS
     # every chain's solved joints into the live rows first (a done chain's from its copy),
     # so the loops below read one place
     for k in range(cnt):
         if W[B + 9, k] == F0:
-            D = B + EXTRA_ROWS
             for r in range(3 * n):
                 W[r, k] = W[D + r, k]
     for k in range(cnt):

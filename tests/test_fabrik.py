@@ -210,6 +210,47 @@ def test_batch_equals_loop_of_singles_and_parallel_equals_serial(per_chain, limi
     assert early.sum() > 100 and (res.iterations == 10).any() and len(np.unique(res.iterations[early])) >= 5
 
 
+@given(st.floats(0.0, 1e39, allow_nan=False) | st.sampled_from([0.0, 1e-7, 1e-45, 3.4028235e38, 1e300]))
+def test_tolerance_rounded_down_to_float32_decides_as_float64(tol):
+    # the lock-step convergence test compares float32 distances with the largest float32 <= tol
+    from meep_ik._kernels.fabrik import round_down_f32
+    t = round_down_f32(tol)
+    assert isinstance(t, (float, np.floating)) and np.float32(t) == t and float(t) <= tol
+    with np.errstate(over="ignore"):        # FLT_MAX's successor is inf
+        up = np.nextafter(np.float32(t), np.float32(np.inf))
+    assert float(up) > tol
+
+
+def test_batch_with_chains_solved_on_entry_equals_singles():
+    """Chains already solved on entry (root on the origin, tip within tolerance, bones at
+    their lengths) sit in one block with chains whose tip is on target but whose bones are
+    wrong, with unreachable targets and with ordinary ones: each is what its single solve
+    gives, and only the first kind uses no pass."""
+    rng = np.random.default_rng(21)
+    m, n = 300, 6
+    P, L, O, T = make_batch(rng, m, n)
+    kinds = np.arange(m) % 4           # 0 solved, 1 tip on target with a wrong bone, 2 far, 3 as made
+    T[kinds == 0] = P[kinds == 0, -1]
+    T[kinds == 1] = P[kinds == 1, -1]
+    P[kinds == 1, 1:] += np.float32(0.01)   # bone 0 stretched: the shortcut must not apply
+    T[kinds == 1] = P[kinds == 1, -1]
+    d = rng.normal(size=(m, 3))
+    far = (O + d / np.linalg.norm(d, axis=1, keepdims=True) * 2.0 * L.sum()).astype(f32)
+    T[kinds == 2] = far[kinds == 2]
+    Pb = P.copy()
+    res = F.fabrik_solve_batch(Pb, L, O, T, 10, 1e-7)
+    for k in range(m):
+        p = P[k].copy()
+        one = F.fabrik3d_solve_primitive(p.reshape(-1), L, O[k], T[k], 10, 1e-7)
+        assert np.array_equal(p, Pb[k]) and one.iterations == res.iterations[k], k
+    # (a made chain's float32 bones can miss their lengths by more than rtol 1e-5: those iterate)
+    zero = (kinds == 0) & (res.iterations == 0)
+    assert zero.sum() > 0.5 * (kinds == 0).sum() and np.array_equal(Pb[zero], P[zero])
+    assert (res.iterations[kinds == 1] >= 1).all() and (res.iterations[kinds == 2] == 0).all()
+    np.testing.assert_allclose(np.linalg.norm(np.diff(Pb[kinds == 1], axis=1), axis=2),
+                               np.broadcast_to(L, (int((kinds == 1).sum()), n - 1)), rtol=1e-5)
+
+
 def test_positions_only_batch_equals_primitive():
     rng = np.random.default_rng(5)
     P, L, O, T = make_batch(rng, 300, 5)

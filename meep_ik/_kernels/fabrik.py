@@ -174,27 +174,37 @@ def prepare(W, n, cnt, tol, allow_straight):
 
     Done before any pass: an unreachable target (when ``allow_straight``) or a chain whose root
     already sits on the origin with its tip within tolerance and every bone at its length
-    (``bones_kept``).  Returns the count to iterate.
+    (``bones_kept``).  Returns the count to iterate.  One vectorised loop finds the
+    candidates; only they go through the per-chain work.
     """
     B = 4 * n - 1
-    nact = 0
+    OX, OY, OZ, TX, TY, TZ = W[B], W[B + 1], W[B + 2], W[B + 3], W[B + 4], W[B + 5]
+    X0, Y0, Z0, XT, YT, ZT = W[0], W[n], W[2 * n], W[n - 1], W[2 * n - 1], W[3 * n - 1]
+    TOT, FL = W[B + 13], W[B + 9]
+    special = 0
     for k in range(cnt):
-        dx = W[B + 3, k] - W[B, k]
-        dy = W[B + 4, k] - W[B + 1, k]
-        dz = W[B + 5, k] - W[B + 2, k]
-        far = np.sqrt(dx * dx + dy * dy + dz * dz) > W[B + 13, k]
-        pinned = W[0, k] == W[B, k] and W[n, k] == W[B + 1, k] and W[2 * n, k] == W[B + 2, k]
-        solved = pinned and tip_distance_sq(W, n, k) <= tol and bones_kept(W, n, k)
-        if far and allow_straight:
-            straighten(W, n, k)
-            W[B + 9, k] = F0
-            keep_done(W, n, k)
-        elif solved:
-            W[B + 9, k] = F0
-            keep_done(W, n, k)
-        else:
-            W[B + 9, k] = F1
-            nact += 1
+        dx, dy, dz = TX[k] - OX[k], TY[k] - OY[k], TZ[k] - OZ[k]
+        far = (np.sqrt(dx * dx + dy * dy + dz * dz) > TOT[k]) & allow_straight
+        pinned = (X0[k] == OX[k]) & (Y0[k] == OY[k]) & (Z0[k] == OZ[k])
+        ex, ey, ez = XT[k] - TX[k], YT[k] - TY[k], ZT[k] - TZ[k]     # as tip_distance_sq
+        near = ex * ex + ey * ey + ez * ez <= tol
+        cand = far | (pinned & near)
+        FL[k] = F0 if cand else F1
+        special += 1 if cand else 0
+    nact = cnt - special
+    if special:
+        for k in range(cnt):
+            if FL[k] != F0:
+                continue
+            dx, dy, dz = TX[k] - OX[k], TY[k] - OY[k], TZ[k] - OZ[k]
+            if allow_straight and np.sqrt(dx * dx + dy * dy + dz * dz) > TOT[k]:
+                straighten(W, n, k)
+                keep_done(W, n, k)
+            elif bones_kept(W, n, k):
+                keep_done(W, n, k)
+            else:
+                FL[k] = F1
+                nact += 1
     return nact
 
 
@@ -267,30 +277,45 @@ def forward_pass(F, tok, cnt):
 
 
 @jit
-def converge(W, n, cnt, it, tol, iters):
+def converge(W, F, tok, cnt, it, tol32, iters):
     """Count a pass for active chains, retire those within tolerance (copying their joints,
-    see ``keep_done``); returns whether any chain is still active."""
+    see ``keep_done``); returns whether any chain is still active.
+
+    ``tol32`` is the largest float32 <= the float64 tolerance, so ``d2 <= tol32`` decides as
+    ``d2 <= tol`` does for every float32 d2, without widening 8 lanes to float64.
+    """
+    n = len(tok)
     B = 4 * n - 1
+    for c in range(cnt):
+        dx = F[(n - 1) * S + c] - F[(B + 3) * S + c]
+        dy = F[(2 * n - 1) * S + c] - F[(B + 4) * S + c]
+        dz = F[(3 * n - 1) * S + c] - F[(B + 5) * S + c]
+        flag = F[(B + 9) * S + c]
+        a = flag > F0
+        done = dx * dx + dy * dy + dz * dz <= tol32
+        iters[c] = it if a else iters[c]
+        # -1 marks a chain finishing now; its copy is taken below, outside this SIMD loop
+        F[(B + 9) * S + c] = -F1 if (a and done) else flag
+    # counted from the flag row apart: int64 counters in the loop above halved its width
     nact = 0
     fin = 0
     for c in range(cnt):
-        dx = W[n - 1, c] - W[B + 3, c]
-        dy = W[2 * n - 1, c] - W[B + 4, c]
-        dz = W[3 * n - 1, c] - W[B + 5, c]
-        a = W[B + 9, c] > F0
-        done = dx * dx + dy * dy + dz * dz <= tol
-        iters[c] = it if a else iters[c]
-        # -1 marks a chain finishing now; its copy is taken below, outside this SIMD loop
-        # (int counts: bool |= reductions here measured 9% slower for the whole solve)
-        W[B + 9, c] = -F1 if (a and done) else W[B + 9, c]
-        nact += 1 if (a and not done) else 0
-        fin += 1 if (a and done) else 0
+        flag = F[(B + 9) * S + c]
+        nact += 1 if flag > F0 else 0
+        fin += 1 if flag < F0 else 0
     if fin:
         for c in range(cnt):
             if W[B + 9, c] < F0:
                 W[B + 9, c] = F0
                 keep_done(W, n, c)
     return nact > 0
+
+
+@jit
+def round_down_f32(x):
+    """The largest float32 <= the float64 ``x``."""
+    y = np.float32(x)
+    return np.nextafter(y, np.float32(-np.inf)) if np.float64(y) > x else y
 
 
 @jit
@@ -302,12 +327,13 @@ def lockstep(W, tok, cnt, max_iter, tol, iters):
         iters[k] = 0
     left = prepare(W, n, cnt, tol, True) > 0
     F = W.ravel()
+    tol32 = round_down_f32(tol)
     it = 0
     while it < max_iter and left:
         backward_pass(F, tok, cnt)
         forward_pass(F, tok, cnt)
         it += 1
-        left = converge(W, n, cnt, it, tol, iters)
+        left = converge(W, F, tok, cnt, it, tol32, iters)
 
 
 # ---------------------------------------------------------------- joint limits (opt-in)

@@ -105,6 +105,9 @@ _BAD = {1: ("positions", "contains NaN or inf; pass finite values"),
         10: ("rotations", "shares memory with positions, lengths, origin or target; pass separate arrays")}
 
 
+_BAD_BATCH = {1: _BAD[1], 2: _BAD[2], 3: _BAD[3], 4: ("origins", _BAD[4][1]), 5: ("targets", _BAD[5][1])}
+
+
 def _raise_bad(code):
     name, why = _BAD[code]
     raise ValueError(f"{name}: {why}")
@@ -283,17 +286,20 @@ def fabrik_solve_batch(positions, lengths, origins, targets, max_iterations=4, d
     m, n = positions.shape[0], positions.shape[1]
     if n == 0:
         raise ValueError("positions: each chain needs at least one joint")
-    V.finite("positions", positions)
     if isinstance(lengths, np.ndarray) and lengths.ndim == 2:
-        _check_lengths(lengths, n, (m, None))
+        _check_lengths(lengths, n, (m, None), values=False)
         lens = lengths
     else:
-        _check_lengths(lengths, n, (None,))
+        _check_lengths(lengths, n, (None,), values=False)
         lens = lengths.reshape(1, n - 1)
     V.array("origins", origins, (m, 3))
     V.array("targets", targets, (m, 3))
-    V.finite("origins", origins)
-    V.finite("targets", targets)
+    # values in one njit scan (positions, lengths, origins, targets): cheaper than numpy's
+    # isfinite reductions, which allocate a temporary per array
+    code = K.check_batch(positions, lens, origins, targets)
+    if code:
+        name, why = _BAD_BATCH[code]
+        raise ValueError(f"{name}: {why}")
     if rotations is not None:
         V.array("rotations", rotations, (m, n, 4), writable=True)
         V.finite("rotations", rotations)

@@ -248,16 +248,21 @@ def backward_pass(F, tok, cnt):
 
 
 @jit
-def forward_pass(F, tok, cnt):
+def forward_pass(F, tok, cnt, it, tol32, iters):
     """Root pinned on the origin, each joint toward its old spot at bone length (every column,
-    as in ``backward_pass``)."""
+    as in ``backward_pass``).  The loop that places the tip also runs the convergence test
+    of ``converge`` on it and counts the chains still active and finishing now (the
+    caller retires those)."""
     n = len(tok)
     B = 4 * n - 1
     for c in range(cnt):
         F[c] = F[B * S + c]
         F[n * S + c] = F[(B + 1) * S + c]
         F[2 * n * S + c] = F[(B + 2) * S + c]
+    nact = np.int32(0)
+    fin = np.int32(0)
     for j in range(n - 1):
+        last = j == n - 2
         for c in range(cnt):
             x, y, z = F[j * S + c], F[(n + j) * S + c], F[(2 * n + j) * S + c]
             xn, yn, zn = F[(j + 1) * S + c], F[(n + j + 1) * S + c], F[(2 * n + j + 1) * S + c]
@@ -271,21 +276,37 @@ def forward_pass(F, tok, cnt):
             ey = dy if ok else F[(B + 7) * S + c]
             ez = dz if ok else F[(B + 8) * S + c]
             s = l / np.sqrt(d2 if ok else F1)
-            F[(j + 1) * S + c] = x + ex * s
-            F[(n + j + 1) * S + c] = y + ey * s
-            F[(2 * n + j + 1) * S + c] = z + ez * s
+            X, Y, Z = x + ex * s, y + ey * s, z + ez * s
+            F[(j + 1) * S + c] = X
+            F[(n + j + 1) * S + c] = Y
+            F[(2 * n + j + 1) * S + c] = Z
+            if last:
+                tx, ty, tz = X - F[(B + 3) * S + c], Y - F[(B + 4) * S + c], Z - F[(B + 5) * S + c]
+                flag = F[(B + 9) * S + c]
+                a = flag > F0
+                done = tx * tx + ty * ty + tz * tz <= tol32
+                iters[c] = it if a else iters[c]
+                F[(B + 9) * S + c] = -F1 if (a and done) else flag
+                # int32 counts (numba widens int arithmetic to int64; the casts keep the
+                # vector loop 8 lanes wide)
+                nact = np.int32(nact + (1 if (a and not done) else 0))
+                fin = np.int32(fin + (1 if (a and done) else 0))
+    return nact, fin
 
 
 @jit
 def converge(W, F, tok, cnt, it, tol32, iters):
-    """Count a pass for active chains, retire those within tolerance (copying their joints,
-    see ``keep_done``); returns whether any chain is still active.
+    """The convergence test of a pass for chains of one joint (for longer chains it runs in
+    ``forward_pass``): count the pass for active chains, retire those within tolerance;
+    returns whether any chain is still active.
 
     ``tol32`` is the largest float32 <= the float64 tolerance, so ``d2 <= tol32`` decides as
     ``d2 <= tol`` does for every float32 d2, without widening 8 lanes to float64.
     """
     n = len(tok)
     B = 4 * n - 1
+    nact = np.int32(0)
+    fin = np.int32(0)
     for c in range(cnt):
         dx = F[(n - 1) * S + c] - F[(B + 3) * S + c]
         dy = F[(2 * n - 1) * S + c] - F[(B + 4) * S + c]
@@ -294,21 +315,23 @@ def converge(W, F, tok, cnt, it, tol32, iters):
         a = flag > F0
         done = dx * dx + dy * dy + dz * dz <= tol32
         iters[c] = it if a else iters[c]
-        # -1 marks a chain finishing now; its copy is taken below, outside this SIMD loop
+        # -1 marks a chain finishing now; ``retire`` takes its copy, outside this SIMD loop
         F[(B + 9) * S + c] = -F1 if (a and done) else flag
-    # counted from the flag row apart: int64 counters in the loop above halved its width
-    nact = 0
-    fin = 0
-    for c in range(cnt):
-        flag = F[(B + 9) * S + c]
-        nact += 1 if flag > F0 else 0
-        fin += 1 if flag < F0 else 0
+        nact = np.int32(nact + (1 if (a and not done) else 0))
+        fin = np.int32(fin + (1 if (a and done) else 0))
     if fin:
-        for c in range(cnt):
-            if W[B + 9, c] < F0:
-                W[B + 9, c] = F0
-                keep_done(W, n, c)
+        retire(W, n, cnt)
     return nact > 0
+
+
+@jit
+def retire(W, n, cnt):
+    """Chains marked -1 (finishing now) get flag 0 and a copy of their joints (``keep_done``)."""
+    B = 4 * n - 1
+    for c in range(cnt):
+        if W[B + 9, c] < F0:
+            W[B + 9, c] = F0
+            keep_done(W, n, c)
 
 
 @jit
@@ -331,9 +354,14 @@ def lockstep(W, tok, cnt, max_iter, tol, iters):
     it = 0
     while it < max_iter and left:
         backward_pass(F, tok, cnt)
-        forward_pass(F, tok, cnt)
         it += 1
-        left = converge(W, F, tok, cnt, it, tol32, iters)
+        nact, fin = forward_pass(F, tok, cnt, it, tol32, iters)
+        if n == 1:
+            left = converge(W, F, tok, cnt, it, tol32, iters)
+        else:
+            if fin:
+                retire(W, n, cnt)
+            left = nact > 0
 
 
 # ---------------------------------------------------------------- joint limits (opt-in)
@@ -525,6 +553,38 @@ def check_chain(pos, lengths, origin, target):
             return 4
         if not np.isfinite(target[k]):
             return 5
+    return 0
+
+
+@jit
+def count_non_finite(a):
+    """How many of the values of the 1-D array ``a`` are NaN or inf (x - x is 0 only for
+    finite x; an integer count vectorises, an early exit would not)."""
+    bad = 0
+    for i in range(a.shape[0]):
+        bad += 0 if a[i] - a[i] == 0 else 1
+    return bad
+
+
+@jit
+def check_batch(pos, lengths, origins, targets):
+    """0 if usable, else which input is bad: 1 positions non-finite, 2 lengths non-finite,
+    3 lengths negative, 4 origins non-finite, 5 targets non-finite.  Reads only; every array
+    C-contiguous (the wrapper checked)."""
+    if count_non_finite(pos.ravel()):
+        return 1
+    L = lengths.ravel()
+    if count_non_finite(L):
+        return 2
+    neg = 0
+    for i in range(L.shape[0]):
+        neg += 1 if L[i] < 0 else 0
+    if neg:
+        return 3
+    if count_non_finite(origins.ravel()):
+        return 4
+    if count_non_finite(targets.ravel()):
+        return 5
     return 0
 
 

@@ -8,14 +8,15 @@ one column per chain:
     rows [n, 2n)     y of joint j        row B = 4n-1, then B+0..2 origin, B+3..5 target,
     rows [2n, 3n)    z of joint j        B+6..8 unit fallback direction, B+9 active flag,
                                          B+10..12 root reference direction, B+13 chain length
-    rows [D, D+3n)   a finished chain's joints (x, y, z as rows [0, 3n)), D = B + 14
 
 The inner loops run over chains (columns), so chains of one length advance in lock-step and
 LLVM vectorises the passes (measured ~20x faster than a loop over chains).  Chains that are
-done (converged, straightened, already solved) get flag 0 and a copy of their joints in rows
-[D, D+3n) at that moment; the passes then run on every column without masks (a masked pass
-cost 30% more: 0.61 vs 0.44 ns per chain-step) and the unload takes a done chain's joints
-from its copy, so what the passes do to it afterwards never reaches the caller.  An unconstrained
+done (converged, straightened, already solved) get flag 0 and a copy of their joints in the
+block's *done store* at that moment (``done`` (bs, 3n) float32, one row per done chain in
+the order they finished, joints as in ``pos``; ``dcol`` (bs + 1,) int64: ``dcol[0]`` the count,
+``dcol[1 + q]`` row q's column).  The passes then run on every column without masks (a
+masked pass cost 30% more: 0.61 vs 0.44 ns per chain-step) and the unload writes a done
+chain from its copy, so what the passes do to it afterwards never reaches the caller.  An unconstrained
 single chain runs in ``solve_chain``, a scalar kernel straight on its (n, 3) rows whose float32
 operations are exactly those of the lock-step path; with joint limits a single chain is the
 workspace path with one column.  Either way batch results are bit-identical to a loop of single
@@ -40,7 +41,7 @@ F2 = np.float32(2.0)
 TINY2 = np.float32(1e-30)
 # A chain already on its target is left alone only if its bones have their lengths (rtol).
 LEN_RTOL = np.float32(1e-5)
-EXTRA_ROWS = 14   # rows B .. B+13; the finished-chain copy follows at D = B + EXTRA_ROWS
+EXTRA_ROWS = 14   # rows B .. B+13
 BLOCK = 256  # chains per workspace block: a block's workspace stays in L1/L2 over all iterations
 # The unconstrained lock-step path keeps every block's workspace rows S floats apart and is
 # compiled per chain length (``tok``, a tuple of n zeros: its length is part of its type).
@@ -54,16 +55,23 @@ S = BLOCK + 16
 
 @jit
 def workspace_rows(n):
-    return 4 * n - 1 + EXTRA_ROWS + 3 * n
+    return 4 * n - 1 + EXTRA_ROWS
 
 
 @jit
-def keep_done(W, n, k):
-    """Copy chain k's joints (rows [0, 3n)) to its finished-chain rows [D, D+3n): called when
-    the chain is done, before any later pass moves its column."""
-    D = 4 * n - 1 + EXTRA_ROWS
-    for r in range(3 * n):
-        W[D + r, k] = W[r, k]
+def keep_done(W, n, k, done, dcol):
+    """Copy chain k's joints to the next row of the done store (``done``, ``dcol``: see the
+    module doc): called when the chain is done, before any later pass moves its column.
+    One row per chain, in ``pos`` order: two cache lines written, and the unload copies it
+    out whole (a copy into 3n more workspace rows cost 3n lines each way, ~15% of a solve
+    where a third of the chains finished early)."""
+    q = dcol[0]
+    for j in range(n):
+        done[q, 3 * j] = W[j, k]
+        done[q, 3 * j + 1] = W[n + j, k]
+        done[q, 3 * j + 2] = W[2 * n + j, k]
+    dcol[1 + q] = k
+    dcol[0] = q + 1
 
 
 @jit
@@ -169,7 +177,7 @@ def straighten(W, n, k):
 
 
 @jit
-def prepare(W, n, cnt, tol, allow_straight):
+def prepare(W, n, cnt, tol, allow_straight, done, dcol):
     """Set the flag row (1 = iterate, 0 = done) and straighten unreachable chains.
 
     Done before any pass: an unreachable target (when ``allow_straight``) or a chain whose root
@@ -199,9 +207,9 @@ def prepare(W, n, cnt, tol, allow_straight):
             dx, dy, dz = TX[k] - OX[k], TY[k] - OY[k], TZ[k] - OZ[k]
             if allow_straight and np.sqrt(dx * dx + dy * dy + dz * dz) > TOT[k]:
                 straighten(W, n, k)
-                keep_done(W, n, k)
+                keep_done(W, n, k, done, dcol)
             elif bones_kept(W, n, k):
-                keep_done(W, n, k)
+                keep_done(W, n, k, done, dcol)
             else:
                 FL[k] = F1
                 nact += 1
@@ -295,7 +303,7 @@ def forward_pass(F, tok, cnt, it, tol32, iters):
 
 
 @jit
-def converge(W, F, tok, cnt, it, tol32, iters):
+def converge(W, F, tok, cnt, it, tol32, iters, done, dcol):
     """The convergence test of a pass for chains of one joint (for longer chains it runs in
     ``forward_pass``): count the pass for active chains, retire those within tolerance;
     returns whether any chain is still active.
@@ -313,25 +321,25 @@ def converge(W, F, tok, cnt, it, tol32, iters):
         dz = F[(3 * n - 1) * S + c] - F[(B + 5) * S + c]
         flag = F[(B + 9) * S + c]
         a = flag > F0
-        done = dx * dx + dy * dy + dz * dz <= tol32
+        hit = dx * dx + dy * dy + dz * dz <= tol32
         iters[c] = it if a else iters[c]
         # -1 marks a chain finishing now; ``retire`` takes its copy, outside this SIMD loop
-        F[(B + 9) * S + c] = -F1 if (a and done) else flag
-        nact = np.int32(nact + (1 if (a and not done) else 0))
-        fin = np.int32(fin + (1 if (a and done) else 0))
+        F[(B + 9) * S + c] = -F1 if (a and hit) else flag
+        nact = np.int32(nact + (1 if (a and not hit) else 0))
+        fin = np.int32(fin + (1 if (a and hit) else 0))
     if fin:
-        retire(W, n, cnt)
+        retire(W, n, cnt, done, dcol)
     return nact > 0
 
 
 @jit
-def retire(W, n, cnt):
+def retire(W, n, cnt, done, dcol):
     """Chains marked -1 (finishing now) get flag 0 and a copy of their joints (``keep_done``)."""
     B = 4 * n - 1
     for c in range(cnt):
         if W[B + 9, c] < F0:
             W[B + 9, c] = F0
-            keep_done(W, n, c)
+            keep_done(W, n, c, done, dcol)
 
 
 @jit
@@ -342,13 +350,13 @@ def round_down_f32(x):
 
 
 @jit
-def lockstep(W, tok, cnt, max_iter, tol, iters):
+def lockstep(W, tok, cnt, max_iter, tol, iters, done, dcol):
     """Unconstrained FABRIK on the first ``cnt`` columns of ``W`` (rows, S) for chains of
     ``len(tok)`` joints; ``iters`` (cnt,) int32 out."""
     n = len(tok)
     for k in range(cnt):
         iters[k] = 0
-    left = prepare(W, n, cnt, tol, True) > 0
+    left = prepare(W, n, cnt, tol, True, done, dcol) > 0
     F = W.ravel()
     tol32 = round_down_f32(tol)
     it = 0
@@ -357,10 +365,10 @@ def lockstep(W, tok, cnt, max_iter, tol, iters):
         it += 1
         nact, fin = forward_pass(F, tok, cnt, it, tol32, iters)
         if n == 1:
-            left = converge(W, F, tok, cnt, it, tol32, iters)
+            left = converge(W, F, tok, cnt, it, tol32, iters, done, dcol)
         else:
             if fin:
-                retire(W, n, cnt)
+                retire(W, n, cnt, done, dcol)
             left = nact > 0
 
 
@@ -419,7 +427,7 @@ def _bone_dir(W, n, c, j0, j1, fx, fy, fz):
 
 
 @jit
-def lockstep_limited(W, n, cnt, max_iter, tol, iters, cone, hinge):
+def lockstep_limited(W, n, cnt, max_iter, tol, iters, cone, hinge, done, dcol):
     """FABRIK with per-bone cone limits ``cone`` (n-1,) and hinge axes ``hinge`` (n-1, 3).
 
     Limits are enforced inside both passes at every iteration; the forward pass, which places
@@ -427,7 +435,7 @@ def lockstep_limited(W, n, cnt, max_iter, tol, iters, cone, hinge):
     break the limits).  Chains run one after another (the limit logic does not vectorise).
     """
     B = 4 * n - 1
-    prepare(W, n, cnt, tol, False)
+    prepare(W, n, cnt, tol, False, done, dcol)
     for c in range(cnt):
         iters[c] = 0
         if W[B + 9, c] == F0:
@@ -490,33 +498,46 @@ def rotate_bones(before, after, rot):
 
 
 @jit
-def unload_block(W, pos, rot, do_rot, c0, cnt, dist2, tmp):
-    """Write the columns back to chains c0 .. c0+cnt of ``pos``; with ``do_rot`` update ``rot``.
+def unload_block(W, pos, rot, do_rot, c0, cnt, dist2, tmp, done, dcol):
+    """Write the columns back to chains c0 .. c0+cnt of ``pos`` (done chains from their copies
+    in the done store); with ``do_rot`` update ``rot``.
 
     ``tmp`` (n, 3) float32 holds one chain's solved joints while its rotations are updated.
     """
     n = pos.shape[1]
     B = 4 * n - 1
-    D = B + EXTRA_ROWS
-    # every chain's solved joints into the live rows first (a done chain's from its copy),
-    # so the loops below read one place
-    for k in range(cnt):
-        if W[B + 9, k] == F0:
-            for r in range(3 * n):
-                W[r, k] = W[D + r, k]
+    nd = dcol[0]
     for k in range(cnt):
         dist2[c0 + k] = tip_distance_sq(W, n, k)
+    for q in range(nd):
+        k = dcol[1 + q]
+        dx = done[q, 3 * n - 3] - W[B + 3, k]      # the operations of tip_distance_sq
+        dy = done[q, 3 * n - 2] - W[B + 4, k]
+        dz = done[q, 3 * n - 1] - W[B + 5, k]
+        dist2[c0 + k] = dx * dx + dy * dy + dz * dz
     if do_rot:
+        row = np.full(cnt, -1, np.int64)
+        for q in range(nd):
+            row[dcol[1 + q]] = q
         for k in range(cnt):
-            for j in range(n):
-                tmp[j, 0], tmp[j, 1], tmp[j, 2] = W[j, k], W[n + j, k], W[2 * n + j, k]
-            rotate_bones(pos[c0 + k], tmp, rot[c0 + k])
+            q = row[k]
+            if q >= 0:
+                after = done[q].reshape((n, 3))
+            else:
+                for j in range(n):
+                    tmp[j, 0], tmp[j, 1], tmp[j, 2] = W[j, k], W[n + j, k], W[2 * n + j, k]
+                after = tmp
+            rotate_bones(pos[c0 + k], after, rot[c0 + k])
     for j in range(n):
         for k in range(cnt):
             c = c0 + k
             pos[c, j, 0] = W[j, k]
             pos[c, j, 1] = W[n + j, k]
             pos[c, j, 2] = W[2 * n + j, k]
+    for q in range(nd):      # done chains: their copies over what the passes left
+        p = pos[c0 + dcol[1 + q]]
+        for j in range(n):
+            p[j, 0], p[j, 1], p[j, 2] = done[q, 3 * j], done[q, 3 * j + 1], done[q, 3 * j + 2]
 
 
 # ---------------------------------------------------------------- one chain, scalar
@@ -719,9 +740,11 @@ def solve_block(W, pos, lengths, origins, targets, rot, do_rot, c0, cnt, max_ite
     """
     n = pos.shape[1]
     tmp = np.empty((n, 3), np.float32)
+    done = np.empty((cnt, 3 * n), np.float32)
+    dcol = np.zeros(cnt + 1, np.int64)
     load_block(W, pos, lengths, origins, targets, c0, cnt)
-    lockstep(W, tok, cnt, max_iter, tol, iters[c0:c0 + cnt])
-    unload_block(W, pos, rot, do_rot, c0, cnt, dist2, tmp)
+    lockstep(W, tok, cnt, max_iter, tol, iters[c0:c0 + cnt], done, dcol)
+    unload_block(W, pos, rot, do_rot, c0, cnt, dist2, tmp, done, dcol)
 
 
 @jit
@@ -730,9 +753,11 @@ def solve_block_limited(W, pos, lengths, origins, targets, rot, do_rot, c0, cnt,
     """As ``solve_block`` with joint limits (``lockstep_limited``); any workspace width."""
     n = pos.shape[1]
     tmp = np.empty((n, 3), np.float32)
+    done = np.empty((cnt, 3 * n), np.float32)
+    dcol = np.zeros(cnt + 1, np.int64)
     load_block(W, pos, lengths, origins, targets, c0, cnt)
-    lockstep_limited(W, n, cnt, max_iter, tol, iters[c0:c0 + cnt], cone, hinge)
-    unload_block(W, pos, rot, do_rot, c0, cnt, dist2, tmp)
+    lockstep_limited(W, n, cnt, max_iter, tol, iters[c0:c0 + cnt], cone, hinge, done, dcol)
+    unload_block(W, pos, rot, do_rot, c0, cnt, dist2, tmp, done, dcol)
 
 
 @jit

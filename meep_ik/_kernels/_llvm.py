@@ -38,3 +38,60 @@ def prefer_512_bit_vectors(typingctx):
             pass
         return context.get_dummy_value()
     return types.none(), codegen
+
+
+_LO = (0, 8, 1, 9, 4, 12, 5, 13)          # unpacklo: pairs of floats
+_HI = (2, 10, 3, 11, 6, 14, 7, 15)        # unpackhi
+_Q0 = (0, 1, 8, 9, 4, 5, 12, 13)          # pairs of pairs
+_Q1 = (2, 3, 10, 11, 6, 7, 14, 15)
+_H0 = (0, 1, 2, 3, 8, 9, 10, 11)          # 128-bit halves
+_H1 = (4, 5, 6, 7, 12, 13, 14, 15)
+
+
+@intrinsic
+def transpose8(typingctx, src, soffs, dst, doffs):
+    """Copy an 8 x 8 block of float32 transposed: ``dst[doffs[i] + j] = src[soffs[j] + i]``.
+
+    ``src``, ``dst``: 1-D float32 arrays; ``soffs``, ``doffs``: tuples of 8 ints, the start of
+    each source and destination row of 8 values (every row must lie inside its array: not
+    checked).  Eight vector loads, the 24 shuffles of an in-register transpose, eight vector
+    stores: numba has no vector types, and its loops transposing one value at a time cost
+    about 1.3 cycles a value where this costs ~0.5.  Pure data movement, so the same bits.
+    """
+    ok = (isinstance(src, types.Array) and isinstance(dst, types.Array) and src.ndim == 1
+          and dst.ndim == 1 and src.dtype == types.float32 and dst.dtype == types.float32
+          and isinstance(soffs, types.UniTuple) and isinstance(doffs, types.UniTuple)
+          and soffs.count == 8 and doffs.count == 8
+          and isinstance(soffs.dtype, types.Integer) and isinstance(doffs.dtype, types.Integer))
+    if not ok:
+        return None
+
+    def codegen(context, builder, sig, args):
+        from llvmlite import ir
+        sv, so, dv, do = args
+        sdata = context.make_array(sig.args[0])(context, builder, sv).data
+        ddata = context.make_array(sig.args[2])(context, builder, dv).data
+        f32 = ir.FloatType()
+        vec = ir.VectorType(f32, 8)
+        i64 = ir.IntType(64)
+
+        def ptr(data, offs, ty, i):
+            off = builder.sext(builder.extract_value(offs, i), i64) if ty.bitwidth < 64 else \
+                builder.extract_value(offs, i)
+            p = builder.gep(data, [off], inbounds=True, source_etype=f32)
+            return builder.bitcast(p, vec.as_pointer())
+
+        def shuf(a, b, m):
+            return builder.shuffle_vector(a, b, ir.Constant(ir.VectorType(ir.IntType(32), 8), list(m)))
+
+        r = [builder.load(ptr(sdata, so, sig.args[1].dtype, i), align=4, typ=vec) for i in range(8)]
+        t = []
+        for i in range(0, 8, 2):
+            t += [shuf(r[i], r[i + 1], _LO), shuf(r[i], r[i + 1], _HI)]
+        u = [shuf(t[0], t[2], _Q0), shuf(t[0], t[2], _Q1), shuf(t[1], t[3], _Q0), shuf(t[1], t[3], _Q1),
+             shuf(t[4], t[6], _Q0), shuf(t[4], t[6], _Q1), shuf(t[5], t[7], _Q0), shuf(t[5], t[7], _Q1)]
+        for i in range(4):
+            builder.store(shuf(u[i], u[i + 4], _H0), ptr(ddata, do, sig.args[3].dtype, i), align=4)
+            builder.store(shuf(u[i], u[i + 4], _H1), ptr(ddata, do, sig.args[3].dtype, i + 4), align=4)
+        return context.get_dummy_value()
+    return types.none(src, soffs, dst, doffs), codegen

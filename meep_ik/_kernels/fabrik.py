@@ -30,7 +30,8 @@ import math
 import numpy as np
 from numba import prange
 
-from ._jit import jit, jit_parallel
+from ._jit import jit, jit_inline, jit_parallel
+from ._llvm import transpose8
 from .quat import q_from_unit_vectors, q_mul, q_normalize, v_normalize, v_dot, v_any_perpendicular
 
 F0 = np.float32(0.0)
@@ -74,23 +75,37 @@ def keep_done(W, n, k, done, dcol):
     dcol[0] = q + 1
 
 
+@jit_inline
+def value_row(v, n):
+    """The workspace row of value v of a chain's (n, 3) joints, flattened (v = 3 j + d)."""
+    return (v % 3) * n + v // 3
+
+
 @jit
-def load_block(W, pos, lengths, origins, targets, c0, cnt):
+def load_block(W, pos, lengths, origins, targets, c0, cnt, with_ref):
     """Transpose chains c0 .. c0+cnt of ``pos`` (m, n, 3) into the first cnt columns of W and
-    fill the per-chain rows (lengths, origin, target, fallback direction, flag, root reference,
-    total length).  Row-wise loops: each vectorises (one loop over chains writing 13 rows at
+    fill the per-chain rows (lengths, origin, target, fallback direction, total length, and
+    with ``with_ref`` the root reference).  Row-wise loops: each vectorises (one loop over chains writing 13 rows at
     once did not)."""
     n = pos.shape[1]
     B = 4 * n - 1
-    # eight chains at a time: their 8 * 3n floats are contiguous, so every load in the inner
-    # loop hits a cache line the group already brought in (88 -> 70 us per 10k x 8 chains)
+    # eight chains at a time, as 8 x 8 blocks transposed in registers (``transpose8``)
+    P, Wf, ws, V3 = pos.ravel(), W.ravel(), W.shape[1], 3 * n
+    full = V3 // 8 * 8
     k = 0
     while k + 8 <= cnt:
-        for j in range(n):
-            for d in range(3):
-                r = d * n + j
-                for q in range(8):
-                    W[r, k + q] = pos[c0 + k + q, j, d]
+        b = (c0 + k) * V3
+        for t in range(0, full, 8):
+            transpose8(P, (b + t, b + V3 + t, b + 2 * V3 + t, b + 3 * V3 + t, b + 4 * V3 + t,
+                           b + 5 * V3 + t, b + 6 * V3 + t, b + 7 * V3 + t),
+                       Wf, (value_row(t, n) * ws + k, value_row(t + 1, n) * ws + k,
+                            value_row(t + 2, n) * ws + k, value_row(t + 3, n) * ws + k,
+                            value_row(t + 4, n) * ws + k, value_row(t + 5, n) * ws + k,
+                            value_row(t + 6, n) * ws + k, value_row(t + 7, n) * ws + k))
+        for v in range(full, V3):
+            r = value_row(v, n)
+            for q in range(8):
+                W[r, k + q] = P[b + q * V3 + v]
         k += 8
     for q in range(k, cnt):
         for j in range(n):
@@ -124,7 +139,10 @@ def load_block(W, pos, lengths, origins, targets, c0, cnt):
         UX[k] = dx * inv if ok else F0
         UY[k] = dy * inv if ok else F1   # target on the origin: +Y
         UZ[k] = dz * inv if ok else F0
-    # root reference for the root cone limit: bone 0's direction before the solve
+    # root reference for the root cone limit: bone 0's direction before the solve (only the
+    # joint-limit path reads it)
+    if not with_ref:
+        return
     RX, RY, RZ = W[B + 10], W[B + 11], W[B + 12]
     if n > 1:
         X0, X1, Y0, Y1, Z0, Z1 = W[0], W[1], W[n], W[n + 1], W[2 * n], W[2 * n + 1]
@@ -528,12 +546,28 @@ def unload_block(W, pos, rot, do_rot, c0, cnt, dist2, tmp, done, dcol):
                     tmp[j, 0], tmp[j, 1], tmp[j, 2] = W[j, k], W[n + j, k], W[2 * n + j, k]
                 after = tmp
             rotate_bones(pos[c0 + k], after, rot[c0 + k])
-    for j in range(n):
-        for k in range(cnt):
-            c = c0 + k
-            pos[c, j, 0] = W[j, k]
-            pos[c, j, 1] = W[n + j, k]
-            pos[c, j, 2] = W[2 * n + j, k]
+    # eight chains at a time, as in load_block
+    P, Wf, ws, V3 = pos.ravel(), W.ravel(), W.shape[1], 3 * n
+    full = V3 // 8 * 8
+    k = 0
+    while k + 8 <= cnt:
+        b = (c0 + k) * V3
+        for t in range(0, full, 8):
+            transpose8(Wf, (value_row(t, n) * ws + k, value_row(t + 1, n) * ws + k,
+                            value_row(t + 2, n) * ws + k, value_row(t + 3, n) * ws + k,
+                            value_row(t + 4, n) * ws + k, value_row(t + 5, n) * ws + k,
+                            value_row(t + 6, n) * ws + k, value_row(t + 7, n) * ws + k),
+                       P, (b + t, b + V3 + t, b + 2 * V3 + t, b + 3 * V3 + t, b + 4 * V3 + t,
+                           b + 5 * V3 + t, b + 6 * V3 + t, b + 7 * V3 + t))
+        for v in range(full, V3):
+            r = value_row(v, n)
+            for q in range(8):
+                P[b + q * V3 + v] = W[r, k + q]
+        k += 8
+    for q in range(k, cnt):
+        c = c0 + q
+        for j in range(n):
+            pos[c, j, 0], pos[c, j, 1], pos[c, j, 2] = W[j, q], W[n + j, q], W[2 * n + j, q]
     for q in range(nd):      # done chains: their copies over what the passes left
         p = pos[c0 + dcol[1 + q]]
         for j in range(n):
@@ -742,7 +776,7 @@ def solve_block(W, pos, lengths, origins, targets, rot, do_rot, c0, cnt, max_ite
     tmp = np.empty((n, 3), np.float32)
     done = np.empty((cnt, 3 * n), np.float32)
     dcol = np.zeros(cnt + 1, np.int64)
-    load_block(W, pos, lengths, origins, targets, c0, cnt)
+    load_block(W, pos, lengths, origins, targets, c0, cnt, False)
     lockstep(W, tok, cnt, max_iter, tol, iters[c0:c0 + cnt], done, dcol)
     unload_block(W, pos, rot, do_rot, c0, cnt, dist2, tmp, done, dcol)
 
@@ -755,7 +789,7 @@ def solve_block_limited(W, pos, lengths, origins, targets, rot, do_rot, c0, cnt,
     tmp = np.empty((n, 3), np.float32)
     done = np.empty((cnt, 3 * n), np.float32)
     dcol = np.zeros(cnt + 1, np.int64)
-    load_block(W, pos, lengths, origins, targets, c0, cnt)
+    load_block(W, pos, lengths, origins, targets, c0, cnt, True)
     lockstep_limited(W, n, cnt, max_iter, tol, iters[c0:c0 + cnt], cone, hinge, done, dcol)
     unload_block(W, pos, rot, do_rot, c0, cnt, dist2, tmp, done, dcol)
 

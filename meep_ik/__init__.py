@@ -39,15 +39,18 @@ from .skeleton import (  # noqa: F401
 from .ecs import IKConstraint, InverseKinematics, InverseKinematicsSystem  # noqa: F401
 
 
-def warmup():
+def warmup(chain_lengths=()):
     """Compile or load from numba's disk cache every kernel, ahead of the first frame.
 
     The first jitted call in a process also pays numba's own start-up (a few hundred ms);
-    after ``warmup()`` every solver's first call costs what later calls cost.
+    after ``warmup()`` every solver's first call costs what later calls cost.  The
+    unconstrained FABRIK batch kernels are compiled per chain length (joints per chain):
+    pass the lengths your batches use in ``chain_lengths`` (e.g. ``(8,)``) to load those too;
+    a length never seen before compiles in ~3 s once, then loads from the disk cache.
     """
     from . import fabrik, one_bone, terrain, two_bone
 
-    fabrik.warmup()
+    fabrik.warmup(chain_lengths)
     two_bone.warmup()
     terrain.warmup()
     one_bone.warmup()

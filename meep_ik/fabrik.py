@@ -280,7 +280,9 @@ def fabrik_solve_batch(positions, lengths, origins, targets, max_iterations=4, d
     results bit-identical to serial (worth it from a few thousand chains; it costs 1-2 us to
     start).  Joint limits, shared by all chains, as in :func:`fabrik3d_solve_primitive`.
     ``iterations`` (m,) int32 and ``distance_sq`` (m,) float32 may be passed to be filled.
-    Returns :class:`FabrikBatchResult`.
+    Returns :class:`FabrikBatchResult`.  Without joint limits the kernels are compiled per
+    chain length n: the first batch of a new n in a process loads it from the disk cache
+    (a first-ever n compiles for ~3 s; ``meep_ik.warmup(chain_lengths=...)`` does it ahead).
     """
     V.array("positions", positions, (None, None, 3), writable=True)
     m, n = positions.shape[0], positions.shape[1]
@@ -371,8 +373,17 @@ def fabrik_solve_ragged(positions, lengths, offsets, origins, targets, max_itera
     return FabrikBatchResult(iterations, distance_sq)
 
 
-def warmup():
-    """Compile (or load from the disk cache) every FABRIK kernel on a tiny chain."""
+def warmup(chain_lengths=()):
+    """Compile (or load from the disk cache) every FABRIK kernel on a tiny chain, and the
+    unconstrained batch kernels (serial and parallel) for each joint count in
+    ``chain_lengths``: those are compiled per chain length."""
+    for n in chain_lengths:
+        n = V.integer("chain_lengths", n, minimum=1)
+        p = np.zeros((1, n, 3), np.float32)
+        p[0, :, 1] = np.arange(n)
+        for par in (False, True):
+            fabrik_solve_batch(p.copy(), np.ones(n - 1, np.float32), np.zeros((1, 3), np.float32),
+                               np.ones((1, 3), np.float32), parallel=par)
     f = np.float32
     pos = np.zeros((1, 3, 3), f)
     pos[0, :, 1] = [0, 1, 2]

@@ -3,6 +3,7 @@ import pathlib
 import re
 
 import numpy as np
+import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -36,11 +37,18 @@ def test_main_job_reports_reach_and_kept_lengths():
     assert ecs and int(ecs.group(1)) > 0.9 * int(ecs.group(2)) and float(ecs.group(3)) < 0.09
 
 
-def test_warmup_runs():
+def test_warmup_loads_the_batch_kernels_for_the_given_chain_lengths():
     import meep_ik
+    from meep_ik._kernels import fabrik as K
 
-    meep_ik.warmup()
-    assert np.float32  # warmup compiled/loaded every kernel without raising
+    def lengths(kernel):     # chain lengths (the token tuple's size) the kernel has loaded
+        return {len(sig[-1]) for sig in kernel.signatures}
+
+    meep_ik.warmup(chain_lengths=(7,))
+    assert 7 in lengths(K.solve_batch) and 7 in lengths(K.solve_batch_parallel)
+    assert 3 in lengths(K.solve_batch)          # the tiny chain every warmup solves
+    with pytest.raises(ValueError, match="chain_lengths: expected an int >= 1"):
+        meep_ik.warmup(chain_lengths=(0,))
 
 
 def test_crowd_on_terrain_example_places_feet():

@@ -221,6 +221,28 @@ def test_tolerance_rounded_down_to_float32_decides_as_float64(tol):
     assert float(up) > tol
 
 
+def test_transpose8_moves_an_8x8_block():
+    # the register transpose used by the batch load/unload, at scattered row offsets
+    from numba import njit
+    from meep_ik._kernels._llvm import transpose8
+
+    @njit
+    def run(src, so, dst, do):
+        transpose8(src, so, dst, do)
+
+    rng = np.random.default_rng(3)
+    src = rng.normal(size=200).astype(f32)
+    dst = np.zeros(300, f32)
+    so = tuple(int(x) for x in rng.choice(192, 8, replace=False))
+    do = tuple(int(x) for x in np.arange(8) * 37 + 5)
+    run(src, so, dst, do)
+    want = np.zeros(300, f32)
+    for i in range(8):
+        for j in range(8):
+            want[do[i] + j] = src[so[j] + i]
+    assert np.array_equal(dst, want)
+
+
 def test_batch_with_chains_solved_on_entry_equals_singles():
     """Chains already solved on entry (root on the origin, tip within tolerance, bones at
     their lengths) sit in one block with chains whose tip is on target but whose bones are

@@ -81,6 +81,21 @@ def value_row(v, n):
     return (v % 3) * n + v // 3
 
 
+@jit_inline
+def value_rows8(t, n, ws, k):
+    """Flat workspace offsets of values t .. t+7 of columns k .. k+7 (``transpose8`` rows)."""
+    return (value_row(t, n) * ws + k, value_row(t + 1, n) * ws + k, value_row(t + 2, n) * ws + k,
+            value_row(t + 3, n) * ws + k, value_row(t + 4, n) * ws + k, value_row(t + 5, n) * ws + k,
+            value_row(t + 6, n) * ws + k, value_row(t + 7, n) * ws + k)
+
+
+@jit_inline
+def chain_rows8(b, V3, t):
+    """Flat ``pos`` offsets of value t of eight consecutive chains, the first at b."""
+    return (b + t, b + V3 + t, b + 2 * V3 + t, b + 3 * V3 + t, b + 4 * V3 + t, b + 5 * V3 + t,
+            b + 6 * V3 + t, b + 7 * V3 + t)
+
+
 @jit
 def load_block(W, pos, lengths, origins, targets, c0, cnt, with_ref):
     """Transpose chains c0 .. c0+cnt of ``pos`` (m, n, 3) into the first cnt columns of W and
@@ -96,12 +111,7 @@ def load_block(W, pos, lengths, origins, targets, c0, cnt, with_ref):
     while k + 8 <= cnt:
         b = (c0 + k) * V3
         for t in range(0, full, 8):
-            transpose8(P, (b + t, b + V3 + t, b + 2 * V3 + t, b + 3 * V3 + t, b + 4 * V3 + t,
-                           b + 5 * V3 + t, b + 6 * V3 + t, b + 7 * V3 + t),
-                       Wf, (value_row(t, n) * ws + k, value_row(t + 1, n) * ws + k,
-                            value_row(t + 2, n) * ws + k, value_row(t + 3, n) * ws + k,
-                            value_row(t + 4, n) * ws + k, value_row(t + 5, n) * ws + k,
-                            value_row(t + 6, n) * ws + k, value_row(t + 7, n) * ws + k))
+            transpose8(P, chain_rows8(b, V3, t), Wf, value_rows8(t, n, ws, k))
         for v in range(full, V3):
             r = value_row(v, n)
             for q in range(8):
@@ -324,7 +334,9 @@ def forward_pass(F, tok, cnt, it, tol32, iters):
 def converge(W, F, tok, cnt, it, tol32, iters, done, dcol):
     """The convergence test of a pass for chains of one joint (for longer chains it runs in
     ``forward_pass``): count the pass for active chains, retire those within tolerance;
-    returns whether any chain is still active.
+    returns whether any chain is still active.  The same lines as the test in the forward
+    pass's tip loop, on purpose: as an inlined helper there it cost that loop its SIMD form
+    (4x slower solve).
 
     ``tol32`` is the largest float32 <= the float64 tolerance, so ``d2 <= tol32`` decides as
     ``d2 <= tol`` does for every float32 d2, without widening 8 lanes to float64.
@@ -553,12 +565,7 @@ def unload_block(W, pos, rot, do_rot, c0, cnt, dist2, tmp, done, dcol):
     while k + 8 <= cnt:
         b = (c0 + k) * V3
         for t in range(0, full, 8):
-            transpose8(Wf, (value_row(t, n) * ws + k, value_row(t + 1, n) * ws + k,
-                            value_row(t + 2, n) * ws + k, value_row(t + 3, n) * ws + k,
-                            value_row(t + 4, n) * ws + k, value_row(t + 5, n) * ws + k,
-                            value_row(t + 6, n) * ws + k, value_row(t + 7, n) * ws + k),
-                       P, (b + t, b + V3 + t, b + 2 * V3 + t, b + 3 * V3 + t, b + 4 * V3 + t,
-                           b + 5 * V3 + t, b + 6 * V3 + t, b + 7 * V3 + t))
+            transpose8(Wf, value_rows8(t, n, ws, k), P, chain_rows8(b, V3, t))
         for v in range(full, V3):
             r = value_row(v, n)
             for q in range(8):

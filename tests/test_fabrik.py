@@ -317,30 +317,45 @@ def test_long_chain_beyond_scratch_matches_reference():
     np.testing.assert_allclose(got, np.array(want), atol=1e-3)
 
 
+def threads_disagreeing(solve, wants, reps):
+    """Run ``solve(i)`` ``reps`` times on one thread per case, all started together; returns
+    the cases whose result (a tuple of arrays) ever differed from ``wants[i]``."""
+    bad = []
+    barrier = threading.Barrier(len(wants))
+
+    def work(i):
+        barrier.wait()
+        for _ in range(reps):
+            if not all(np.array_equal(g, w) for g, w in zip(solve(i), wants[i])):
+                bad.append(i)
+                return
+
+    ts = [threading.Thread(target=work, args=(i,)) for i in range(len(wants))]
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join()
+    return bad
+
+
 def test_threads_do_not_share_scratch():
     rng = np.random.default_rng(4)
-    cases = []
+    cases, wants = [], []
     for _ in range(8):
         pos, lengths = random_chain(rng, 40)
         target = (pos[0] + rng.normal(size=3) * 5).astype(f32)
         want = pos.copy()
         F.fabrik3d_solve_primitive(want.reshape(-1), lengths, pos[0].copy(), target, 50, 0.0)
-        cases.append((pos, lengths, target, want))
-    bad = []
+        cases.append((pos, lengths, target))
+        wants.append((want,))
 
-    def work(i):
-        pos, lengths, target, want = cases[i]
-        for _ in range(200):
-            p = pos.copy()
-            F.fabrik3d_solve_primitive(p.reshape(-1), lengths, pos[0].copy(), target, 50, 0.0)
-            if not np.array_equal(p, want):
-                bad.append(i)
-                return
+    def solve(i):
+        pos, lengths, target = cases[i]
+        p = pos.copy()
+        F.fabrik3d_solve_primitive(p.reshape(-1), lengths, pos[0].copy(), target, 50, 0.0)
+        return (p,)
 
-    ts = [threading.Thread(target=work, args=(i,)) for i in range(8)]
-    [t.start() for t in ts]
-    [t.join() for t in ts]
-    assert not bad
+    assert not threads_disagreeing(solve, wants, 200)
 
 
 # ------------------------------------------------------------------ joint limits
@@ -700,7 +715,7 @@ def test_threads_do_not_share_the_limit_and_rotation_scratch():
     # fabrik_solve keeps the old pose, and the joint-limit path its workspace, in per-thread
     # scratch buffers; threads solving different chains at once must not see each other's.
     rng = np.random.default_rng(6)
-    cases = []
+    cases, wants = [], []
     for i in range(8):
         pos, lengths = random_chain(rng, 40)
         rot = random_rotations(rng, 40)
@@ -708,24 +723,16 @@ def test_threads_do_not_share_the_limit_and_rotation_scratch():
         kw = dict(cone_limits=np.full(39, 0.6, f32)) if i % 2 else {}
         p, r = pos.copy(), rot.copy()
         F.fabrik_solve(p, r, lengths, pos[0].copy(), target, 30, 0.0, **kw)
-        cases.append((pos, rot, lengths, target, kw, p, r))
-    bad = []
-    barrier = threading.Barrier(8)
+        cases.append((pos, rot, lengths, target, kw))
+        wants.append((p, r))
 
-    def work(i):
-        pos, rot, lengths, target, kw, pw, rw = cases[i]
-        barrier.wait()
-        for _ in range(100):
-            p, r = pos.copy(), rot.copy()
-            F.fabrik_solve(p, r, lengths, pos[0].copy(), target, 30, 0.0, **kw)
-            if not (np.array_equal(p, pw) and np.array_equal(r, rw)):
-                bad.append(i)
-                return
+    def solve(i):
+        pos, rot, lengths, target, kw = cases[i]
+        p, r = pos.copy(), rot.copy()
+        F.fabrik_solve(p, r, lengths, pos[0].copy(), target, 30, 0.0, **kw)
+        return p, r
 
-    ts = [threading.Thread(target=work, args=(i,)) for i in range(8)]
-    [t.start() for t in ts]
-    [t.join() for t in ts]
-    assert not bad
+    assert not threads_disagreeing(solve, wants, 100)
 
 
 @settings(max_examples=40, deadline=None)

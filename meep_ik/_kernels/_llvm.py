@@ -1,6 +1,7 @@
-"""LLVM-level helpers for njit kernels: exact fused multiply-add and 512-bit vector tuning.
+"""LLVM-level helpers for njit kernels: exact fused multiply-add, 512-bit vector tuning and
+an 8 x 8 register transpose.
 
-Both keep results bit-identical between the scalar and SIMD forms of a loop (and so between
+All keep results bit-identical between the scalar and SIMD forms of a loop (and so between
 single, batch, serial and parallel paths), which ``fastmath`` does not promise.
 """
 from numba import types

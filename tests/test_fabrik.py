@@ -221,6 +221,33 @@ def test_tolerance_rounded_down_to_float32_decides_as_float64(tol):
     assert float(up) > tol
 
 
+@pytest.mark.parametrize("n", [8, 32])
+def test_straight_start_flushes_denormals_alike_in_every_path(n):
+    """From a straight, axis-aligned start, float32 FABRIK makes values like 1e-45 (each one a
+    slow microcode assist); the kernels flush denormals to zero, the same way in the batch,
+    the parallel batch and single solves, and leave the caller's floating-point mode as it
+    was."""
+    rng = np.random.default_rng(n)
+    m = 300
+    L = np.full(n - 1, 0.5, f32)
+    P = np.zeros((m, n, 3), f32)
+    P[:, :, 1] = np.arange(n) * 0.5
+    d = rng.normal(size=(m, 3))
+    T = (d / np.linalg.norm(d, axis=1, keepdims=True) * rng.uniform(0.2, 0.95, (m, 1)) * L.sum()).astype(f32)
+    O = np.zeros((m, 3), f32)
+    Pb, Pp = P.copy(), P.copy()
+    rb = F.fabrik_solve_batch(Pb, L, O, T, 10, 0.0)
+    rp = F.fabrik_solve_batch(Pp, L, O, T, 10, 0.0, parallel=True)
+    assert np.array_equal(Pb, Pp) and np.array_equal(rb.iterations, rp.iterations)
+    for k in range(0, m, 7):
+        p = P[k].copy()
+        one = F.fabrik3d_solve_primitive(p.reshape(-1), L, O[k], T[k], 10, 0.0)
+        assert np.array_equal(p, Pb[k]) and one.iterations == rb.iterations[k], k
+    tiny = np.finfo(f32).tiny
+    assert not ((Pb != 0) & (np.abs(Pb) < tiny)).any()      # no denormal left in the output
+    assert np.float32(1e-30) * np.float32(1e-10) != 0         # the caller's mode is back (IEEE)
+
+
 def test_transpose8_moves_an_8x8_block():
     # the register transpose used by the batch load/unload, at scattered row offsets
     from numba import njit

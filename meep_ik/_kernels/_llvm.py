@@ -5,6 +5,7 @@ All keep results bit-identical between the scalar and SIMD forms of a loop (and 
 single, batch, serial and parallel paths), which ``fastmath`` does not promise.
 """
 from numba import types
+from numba.core import cgutils
 from numba.extending import intrinsic
 
 
@@ -96,3 +97,57 @@ def transpose8(typingctx, src, soffs, dst, doffs):
             builder.store(shuf(u[i], u[i + 4], _H1), ptr(ddata, do, sig.args[3].dtype, i + 4), align=4)
         return context.get_dummy_value()
     return types.none(src, soffs, dst, doffs), codegen
+
+
+_FTZ_DAZ = 0x8040      # MXCSR bits: flush-to-zero (15) and denormals-are-zero (6)
+
+
+def _mxcsr(builder, name, slot):
+    from llvmlite import ir
+    i8p = ir.IntType(8).as_pointer()
+    fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.VoidType(), [i8p]), name)
+    builder.call(fn, [builder.bitcast(slot, i8p)])
+
+
+def _is_x86(builder):
+    return "x86_64" in (builder.module.triple or "") or "i686" in (builder.module.triple or "")
+
+
+@intrinsic
+def flush_denormals(typingctx):
+    """Turn on flush-to-zero and denormals-are-zero for this thread (x86 MXCSR); returns the
+    previous mode for ``restore_fp_mode``.  A no-op returning 0 on other CPUs.
+
+    float32 FABRIK from a straight (axis-aligned) start makes coordinates like 1e-45 and
+    squares below 1e-38; every such operand or result costs a microcode assist (~100+ cycles)
+    and a 32-joint batch ran at less than half speed.  With both bits set, values below
+    1.2e-38 count as 0, the same in scalar and SIMD code, so every path that sets them gives
+    the same bits."""
+    def codegen(context, builder, sig, args):
+        from llvmlite import ir
+        i32 = ir.IntType(32)
+        if not _is_x86(builder):
+            return ir.Constant(i32, 0)
+        slot = cgutils.alloca_once(builder, i32)
+        _mxcsr(builder, "llvm.x86.sse.stmxcsr", slot)
+        old = builder.load(slot)
+        builder.store(builder.or_(old, ir.Constant(i32, _FTZ_DAZ)), slot)
+        _mxcsr(builder, "llvm.x86.sse.ldmxcsr", slot)
+        return old
+    return types.int32(), codegen
+
+
+@intrinsic
+def restore_fp_mode(typingctx, old):
+    """Put back the floating-point mode ``flush_denormals`` returned (x86; no-op elsewhere)."""
+    if old != types.int32:
+        return None
+
+    def codegen(context, builder, sig, args):
+        from llvmlite import ir
+        if _is_x86(builder):
+            slot = cgutils.alloca_once(builder, ir.IntType(32))
+            builder.store(args[0], slot)
+            _mxcsr(builder, "llvm.x86.sse.ldmxcsr", slot)
+        return context.get_dummy_value()
+    return types.none(old), codegen

@@ -31,7 +31,7 @@ import numpy as np
 from numba import prange
 
 from ._jit import jit, jit_inline, jit_parallel
-from ._llvm import transpose8
+from ._llvm import flush_denormals, restore_fp_mode, transpose8
 from .quat import q_from_unit_vectors, q_mul, q_normalize, v_normalize, v_dot, v_any_perpendicular
 
 F0 = np.float32(0.0)
@@ -659,8 +659,18 @@ def solve_chain(pos, lengths, origin, target, max_iter, tol):
     The float32 operations, and their order, are exactly those of the lock-step kernel
     (load_block, prepare, backward_pass, forward_pass, converge), so a chain solved here is
     bit-identical to the same chain solved in a batch; tests check it.  No workspace: a single
-    chain is fastest straight on its (n, 3) rows.
+    chain is fastest straight on its (n, 3) rows.  Runs with denormals flushed, as every
+    FABRIK kernel does (``flush_denormals``).
     """
+    mode = flush_denormals()
+    res = _solve_chain(pos, lengths, origin, target, max_iter, tol)
+    restore_fp_mode(mode)
+    return res
+
+
+@jit
+def _solve_chain(pos, lengths, origin, target, max_iter, tol):
+    """``solve_chain``'s work, in the floating-point mode its caller set."""
     n = pos.shape[0]
     bad = check_chain(pos, lengths, origin, target)
     if bad:
@@ -763,9 +773,11 @@ def solve_chain_rot(pos, rot, lengths, origin, target, max_iter, tol, before):
     b = before[:n]
     for j in range(n):
         b[j, 0], b[j, 1], b[j, 2] = pos[j, 0], pos[j, 1], pos[j, 2]
-    it, e = solve_chain(pos, lengths, origin, target, max_iter, tol)
+    mode = flush_denormals()           # the rotations too, as in the batch's unload
+    it, e = _solve_chain(pos, lengths, origin, target, max_iter, tol)
     if it >= 0:
         rotate_bones(b, pos, rot)
+    restore_fp_mode(mode)
     return it, e
 
 
@@ -783,9 +795,11 @@ def solve_block(W, pos, lengths, origins, targets, rot, do_rot, c0, cnt, max_ite
     tmp = np.empty((n, 3), np.float32)
     done = np.empty((cnt, 3 * n), np.float32)
     dcol = np.zeros(cnt + 1, np.int64)
+    mode = flush_denormals()           # per block: on whichever thread runs it
     load_block(W, pos, lengths, origins, targets, c0, cnt, False)
     lockstep(W, tok, cnt, max_iter, tol, iters[c0:c0 + cnt], done, dcol)
     unload_block(W, pos, rot, do_rot, c0, cnt, dist2, tmp, done, dcol)
+    restore_fp_mode(mode)
 
 
 @jit
@@ -796,9 +810,11 @@ def solve_block_limited(W, pos, lengths, origins, targets, rot, do_rot, c0, cnt,
     tmp = np.empty((n, 3), np.float32)
     done = np.empty((cnt, 3 * n), np.float32)
     dcol = np.zeros(cnt + 1, np.int64)
+    mode = flush_denormals()
     load_block(W, pos, lengths, origins, targets, c0, cnt, True)
     lockstep_limited(W, n, cnt, max_iter, tol, iters[c0:c0 + cnt], cone, hinge, done, dcol)
     unload_block(W, pos, rot, do_rot, c0, cnt, dist2, tmp, done, dcol)
+    restore_fp_mode(mode)
 
 
 @jit

@@ -311,10 +311,15 @@ def test_positions_only_batch_equals_primitive():
         assert np.array_equal(p, Pb[k])
 
 
+@pytest.mark.parametrize("rotations", [True, False])
 @pytest.mark.parametrize("parallel", [False, True])
-def test_ragged_equals_singles(parallel):
+def test_ragged_equals_singles(parallel, rotations, monkeypatch):
+    # scattered lengths (one at a time) mixed with lengths common enough for the lock-step
+    # kernels (RAGGED_LOCKSTEP_MIN chains or more, single-joint chains included)
     rng = np.random.default_rng(8)
-    sizes = rng.integers(1, 20, 150)
+    sizes = np.concatenate([rng.integers(1, 20, 150), np.full(300, 8), np.full(F.RAGGED_LOCKSTEP_MIN, 1),
+                            np.full(F.RAGGED_LOCKSTEP_MIN + 1, 5)])
+    rng.shuffle(sizes)
     sizes[3] = 80  # longer than the 64-joint scratch
     chains = [random_chain(rng, int(s)) for s in sizes]
     pos = np.concatenate([c[0] for c in chains])
@@ -323,15 +328,24 @@ def test_ragged_equals_singles(parallel):
     O = np.array([c[0][0] for c in chains], f32)
     T = (O + rng.normal(size=(len(sizes), 3)) * 2).astype(f32)
     rot = random_rotations(rng, len(pos))
+    locked = []
+    name = "solve_batch_parallel" if parallel else "solve_batch"
+    real = getattr(F.K, name)
+    monkeypatch.setattr(F.K, name, lambda *a: (locked.append(a[0].shape[1]), real(*a))[1])
     P2, R2 = pos.copy(), rot.copy()
-    res = F.fabrik_solve_ragged(P2, lengths, offsets, O, T, 9, rotations=R2, parallel=parallel)
+    kw = dict(rotations=R2) if rotations else {}
+    res = F.fabrik_solve_ragged(P2, lengths, offsets, O, T, 9, parallel=parallel, **kw)
+    assert sorted(locked) == [1, 5, 8]
     for k, (p, l) in enumerate(chains):
         p = p.copy()
         r = rot[offsets[k]:offsets[k + 1]].copy()
         one = F.fabrik_solve(p, r, l, O[k], T[k], 9)
-        assert np.array_equal(p, P2[offsets[k]:offsets[k + 1]])
-        assert np.array_equal(r, R2[offsets[k]:offsets[k + 1]])
-        assert one.iterations == res.iterations[k]
+        assert np.array_equal(p, P2[offsets[k]:offsets[k + 1]]), k
+        if rotations:
+            assert np.array_equal(r, R2[offsets[k]:offsets[k + 1]]), k
+        assert one.iterations == res.iterations[k] and np.float32(one.distance_sq) == res.distance_sq[k]
+    if not rotations:
+        assert np.array_equal(R2, rot)
 
 
 def test_long_chain_beyond_scratch_matches_reference():

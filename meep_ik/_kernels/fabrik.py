@@ -898,13 +898,56 @@ def _solve_ragged_chain(k, pos, lengths, offsets, origins, targets, rot, do_rot,
 
 
 @jit
-def solve_ragged(pos, lengths, offsets, origins, targets, rot, do_rot, max_iter, tol, iters, dist2):
-    """Chains of mixed lengths packed in ``pos`` (total, 3); chain k is offsets[k]:offsets[k+1]."""
-    for k in range(offsets.shape[0] - 1):
-        _solve_ragged_chain(k, pos, lengths, offsets, origins, targets, rot, do_rot, max_iter, tol, iters, dist2)
+def solve_ragged(pos, lengths, offsets, ids, origins, targets, rot, do_rot, max_iter, tol, iters, dist2):
+    """Chains ``ids`` of mixed lengths packed in ``pos`` (total, 3), one at a time; chain k is
+    rows offsets[k]:offsets[k+1]."""
+    for g in range(ids.shape[0]):
+        _solve_ragged_chain(ids[g], pos, lengths, offsets, origins, targets, rot, do_rot, max_iter, tol,
+                            iters, dist2)
 
 
 @jit_parallel
-def solve_ragged_parallel(pos, lengths, offsets, origins, targets, rot, do_rot, max_iter, tol, iters, dist2):
-    for k in prange(offsets.shape[0] - 1):
-        _solve_ragged_chain(k, pos, lengths, offsets, origins, targets, rot, do_rot, max_iter, tol, iters, dist2)
+def solve_ragged_parallel(pos, lengths, offsets, ids, origins, targets, rot, do_rot, max_iter, tol, iters,
+                          dist2):
+    for g in prange(ids.shape[0]):
+        _solve_ragged_chain(ids[g], pos, lengths, offsets, origins, targets, rot, do_rot, max_iter, tol,
+                            iters, dist2)
+
+
+@jit
+def gather_chains(pos, lengths, offsets, origins, targets, rot, do_rot, ids, P, L, O, T, Rg):
+    """Chains ``ids`` of a ragged batch, all of n = P.shape[1] joints, into batch arrays:
+    ``P`` (k, n, 3), ``L`` (k, n-1), ``O``/``T`` (k, 3), and with ``do_rot`` ``Rg`` (k, n, 4)."""
+    n = P.shape[1]
+    for g in range(ids.shape[0]):
+        k = ids[g]
+        s = offsets[k]
+        for j in range(n):
+            for d in range(3):
+                P[g, j, d] = pos[s + j, d]
+            if do_rot:
+                for d in range(4):
+                    Rg[g, j, d] = rot[s + j, d]
+        for j in range(n - 1):
+            L[g, j] = lengths[s - k + j]
+        for d in range(3):
+            O[g, d] = origins[k, d]
+            T[g, d] = targets[k, d]
+
+
+@jit
+def scatter_chains(pos, offsets, rot, do_rot, ids, P, Rg, it_g, d2_g, iters, dist2):
+    """The inverse of ``gather_chains`` for the results: joints (and rotations), passes and
+    squared tip errors back to the ragged batch's rows."""
+    n = P.shape[1]
+    for g in range(ids.shape[0]):
+        k = ids[g]
+        s = offsets[k]
+        for j in range(n):
+            for d in range(3):
+                pos[s + j, d] = P[g, j, d]
+            if do_rot:
+                for d in range(4):
+                    rot[s + j, d] = Rg[g, j, d]
+        iters[k] = it_g[g]
+        dist2[k] = d2_g[g]

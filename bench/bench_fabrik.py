@@ -106,6 +106,32 @@ ratio("fabrik batch: reference / njit (one call)", f"fabrik batch {M}x{N}, 10 it
 limit("fabrik batch: njit ns per joint-iteration, one core", f"fabrik batch {M}x{N}, 10 it [njit] per joint-iteration", 1.2)
 
 
+# --------------------------------------------------------------- mixed lengths (ragged)
+
+@pytest.mark.parametrize("layout", ["ragged, one length", "ragged, 8-16 joints"])
+def test_ragged_10k(benchmark, record, layout):
+    """fabrik_solve_ragged: lengths with >= 64 chains go lock-step (own aim, no issue target)."""
+    rng = np.random.default_rng(2)
+    sizes = np.full(M, N) if layout == "ragged, one length" else rng.integers(8, 17, M)
+    pos0 = np.zeros((int(sizes.sum()), 3), f32)
+    offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    for k in range(M):
+        pos0[offsets[k]:offsets[k + 1], 1] = np.arange(sizes[k]) * 0.5
+    lengths = np.full(int(sizes.sum()) - M, 0.5, f32)
+    d = rng.normal(size=(M, 3))
+    targets = (d / np.linalg.norm(d, axis=1, keepdims=True) * rng.uniform(0.2, 0.95, (M, 1))
+               * (0.5 * (sizes[:, None] - 1))).astype(f32)
+    origins = np.zeros((M, 3), f32)
+    pos = pos0.copy()
+    F.fabrik_solve_ragged(pos, lengths, offsets, origins, targets, ITER, TOL)
+
+    def setup():
+        pos[:] = pos0
+    benchmark.pedantic(F.fabrik_solve_ragged, args=(pos, lengths, offsets, origins, targets, ITER, TOL),
+                       setup=setup, rounds=20, iterations=1)
+    record(f"fabrik {layout}, {M} chains, 10 it [njit] per joint-iteration", benchmark, int(sizes.sum()) * ITER)
+
+
 # --------------------------------------------------------------- cold start
 
 COLD = r"""

@@ -24,6 +24,10 @@ solves, and a parallel batch (blocks of chains on threads, each block with its o
 is bit-identical to a serial one.  Arithmetic in the unconstrained passes is float32 on purpose:
 it vectorises twice as wide, and every pass re-imposes each bone length, so rounding does not
 pile up.  The joint-limit path (``lockstep_limited``) computes in float64 and stores float32.
+
+The unconstrained batch path is compiled once per chain length (``tok``) and addresses its
+workspace flat, ``F[r * S + c]`` (see ``S`` below); every entry point runs with denormals
+flushed to zero (``flush_denormals``), so all paths round alike.
 """
 import math
 

@@ -339,8 +339,10 @@ def fabrik_solve_ragged(positions, lengths, offsets, origins, targets, max_itera
     origins, targets: float32 (m, 3); rotations: optional float32 (total, 4).
     Same per-chain results as :func:`fabrik_solve` (bit-identical); no joint limits here.
     Chains of a length shared by at least ``RAGGED_LOCKSTEP_MIN`` (64) chains are gathered
-    and solved in lock-step by the batch kernels (10,000 x 8 joints: ~16 -> ~1.5 ms); the
-    others one at a time.  Returns :class:`FabrikBatchResult`.
+    and solved in lock-step by the batch kernels (10,000 x 8 joints: ~16 -> ~1.5 ms), which
+    are compiled per chain length as in :func:`fabrik_solve_batch` (a length new to the disk
+    cache compiles for a few seconds once: ``meep_ik.warmup(chain_lengths=...)``); the others
+    one at a time.  Returns :class:`FabrikBatchResult`.
     """
     V.array("positions", positions, (None, 3), writable=True)
     total = positions.shape[0]

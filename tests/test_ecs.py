@@ -623,8 +623,9 @@ def test_pose_buffers_shared_between_entities(hill_terrain):
 
     world, system, meshes = fresh()
     meshes[2].pose = meshes[0].pose                  # two entities, one output pose
-    with pytest.raises(ValueError, match=r"entity 0: pose.local_positions: shares memory with "
-                                         r"entity 2's pose.local_positions; both get IK results"):
+    # (which of the two shared arrays is named first depends on their addresses)
+    with pytest.raises(ValueError, match=r"entity 0: pose.local_(positions|rotations): shares memory "
+                                         r"with entity 2's pose.local_\1; both get IK results"):
         world.update(1 / 60)
     assert all((m.pose.local_rotations == 0.5).all() for m in meshes)
     meshes[2].in_view = False                        # not written while out of view: fine
@@ -641,6 +642,15 @@ def test_pose_buffers_shared_between_entities(hill_terrain):
                                          r"entity 1's animated.local_rotations; IK writes the first"):
         world.update(1 / 60)
     assert all((m.pose.local_rotations == 0.5).all() for m in meshes)
+
+    world, system, meshes = fresh()
+    # two arrays over one memoryview's bytes: neither has an ndarray base to compare
+    raw = memoryview(bytearray(len(SK) * 16))
+    meshes[0].pose.local_rotations = np.frombuffer(raw, dtype=F).reshape(-1, 4)
+    meshes[1].pose.local_rotations = np.frombuffer(raw, dtype=F).reshape(-1, 4)
+    with pytest.raises(ValueError, match="entity 0: pose.local_rotations: shares memory with "
+                                         "entity 1's pose.local_rotations"):
+        world.update(1 / 60)
 
     # reference: every entity with buffers of its own
     world, system, meshes = build(hill_terrain, specs, f2, f1)

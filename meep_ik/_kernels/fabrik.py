@@ -1,19 +1,22 @@
 """FABRIK kernels (njit only; the public wrappers in ``meep_ik.fabrik`` validate input).
 
-Layout.  Every solve, single or batched, runs on a *workspace* ``W`` of shape
-``(rows(n), bs)`` float32 holding up to ``bs`` chains of ``n`` joints in struct-of-arrays form,
-one column per chain:
+Layout.  Every batched solve, and a single chain with joint limits, runs on a *workspace*
+``W`` of shape ``(rows(n), bs)`` float32 holding up to ``bs`` chains of ``n`` joints in
+struct-of-arrays form, one column per chain:
 
     rows [0, n)      x of joint j        rows [3n, 4n-1)  length of bone j (joint j -> j+1)
     rows [n, 2n)     y of joint j        row B = 4n-1, then B+0..2 origin, B+3..5 target,
-    rows [2n, 3n)    z of joint j        B+6..8 unit fallback direction, B+9 active flag,
-                                         B+10..12 root reference direction, B+13 chain length
+    rows [2n, 3n)    z of joint j        B+6..8 unit fallback direction, B+9 flag (1 active,
+                                         0 done, -1 finishing in this pass), B+10..12 root
+                                         reference direction (joint-limit path only),
+                                         B+13 chain length
 
 The inner loops run over chains (columns), so chains of one length advance in lock-step and
 LLVM vectorises the passes (measured ~20x faster than a loop over chains).  Chains that are
 done (converged, straightened, already solved) get flag 0 and a copy of their joints in the
-block's *done store* at that moment (``done`` (bs, 3n) float32, one row per done chain in
-the order they finished, joints as in ``pos``; ``dcol`` (bs + 1,) int64: ``dcol[0]`` the count,
+block's *done store* at that moment (``done`` (cnt, 3n) float32 for a block of cnt chains, one
+row per done chain in the order they finished, joints as in ``pos``; ``dcol`` (cnt + 1,) int64:
+``dcol[0]`` the count,
 ``dcol[1 + q]`` row q's column).  The passes then run on every column without masks (a
 masked pass cost 30% more: 0.61 vs 0.44 ns per chain-step) and the unload writes a done
 chain from its copy, so what the passes do to it afterwards never reaches the caller.  An unconstrained
@@ -109,7 +112,7 @@ def load_block(W, pos, lengths, origins, targets, c0, cnt, with_ref):
     n = pos.shape[1]
     B = 4 * n - 1
     # eight chains at a time, as 8 x 8 blocks transposed in registers (``transpose8``)
-    P, Wf, ws, V3 = pos.ravel(), W.ravel(), W.shape[1], 3 * n
+    P, Wf, ws, V3 = pos.reshape(pos.size), W.reshape(W.size), W.shape[1], 3 * n
     full = V3 // 8 * 8
     k = 0
     while k + 8 <= cnt:
@@ -391,7 +394,7 @@ def lockstep(W, tok, cnt, max_iter, tol, iters, done, dcol):
     for k in range(cnt):
         iters[k] = 0
     left = prepare(W, n, cnt, tol, True, done, dcol) > 0
-    F = W.ravel()
+    F = W.reshape(W.size)   # a view (a copy would lose the writes: reshape refuses instead)
     tol32 = round_down_f32(tol)
     it = 0
     while it < max_iter and left:
@@ -532,11 +535,13 @@ def rotate_bones(before, after, rot):
 
 
 @jit
-def unload_block(W, pos, rot, do_rot, c0, cnt, dist2, tmp, done, dcol):
+def unload_block(W, pos, rot, do_rot, c0, cnt, dist2, tmp, done, dcol, row):
     """Write the columns back to chains c0 .. c0+cnt of ``pos`` (done chains from their copies
     in the done store); with ``do_rot`` update ``rot``.
 
-    ``tmp`` (n, 3) float32 holds one chain's solved joints while its rotations are updated.
+    ``tmp`` (n, 3) float32 holds one chain's solved joints while its rotations are updated;
+    ``row`` (>= cnt,) int64 scratch (allocated by the caller before the floating-point mode
+    changes, so that nothing here can raise with denormals flushed).
     """
     n = pos.shape[1]
     B = 4 * n - 1
@@ -550,7 +555,8 @@ def unload_block(W, pos, rot, do_rot, c0, cnt, dist2, tmp, done, dcol):
         dz = done[q, 3 * n - 1] - W[B + 5, k]
         dist2[c0 + k] = dx * dx + dy * dy + dz * dz
     if do_rot:
-        row = np.full(cnt, -1, np.int64)
+        for k in range(cnt):
+            row[k] = -1
         for q in range(nd):
             row[dcol[1 + q]] = q
         for k in range(cnt):
@@ -563,7 +569,7 @@ def unload_block(W, pos, rot, do_rot, c0, cnt, dist2, tmp, done, dcol):
                 after = tmp
             rotate_bones(pos[c0 + k], after, rot[c0 + k])
     # eight chains at a time, as in load_block
-    P, Wf, ws, V3 = pos.ravel(), W.ravel(), W.shape[1], 3 * n
+    P, Wf, ws, V3 = pos.reshape(pos.size), W.reshape(W.size), W.shape[1], 3 * n
     full = V3 // 8 * 8
     k = 0
     while k + 8 <= cnt:
@@ -799,10 +805,12 @@ def solve_block(W, pos, lengths, origins, targets, rot, do_rot, c0, cnt, max_ite
     tmp = np.empty((n, 3), np.float32)
     done = np.empty((cnt, 3 * n), np.float32)
     dcol = np.zeros(cnt + 1, np.int64)
-    mode = flush_denormals()           # per block: on whichever thread runs it
+    row = np.empty(cnt, np.int64)
+    mode = flush_denormals()           # per block, on whichever thread runs it; no allocation
+    # from here to restore_fp_mode, so nothing in between can raise in the flushed mode
     load_block(W, pos, lengths, origins, targets, c0, cnt, False)
     lockstep(W, tok, cnt, max_iter, tol, iters[c0:c0 + cnt], done, dcol)
-    unload_block(W, pos, rot, do_rot, c0, cnt, dist2, tmp, done, dcol)
+    unload_block(W, pos, rot, do_rot, c0, cnt, dist2, tmp, done, dcol, row)
     restore_fp_mode(mode)
 
 
@@ -814,10 +822,11 @@ def solve_block_limited(W, pos, lengths, origins, targets, rot, do_rot, c0, cnt,
     tmp = np.empty((n, 3), np.float32)
     done = np.empty((cnt, 3 * n), np.float32)
     dcol = np.zeros(cnt + 1, np.int64)
+    row = np.empty(cnt, np.int64)
     mode = flush_denormals()
     load_block(W, pos, lengths, origins, targets, c0, cnt, True)
     lockstep_limited(W, n, cnt, max_iter, tol, iters[c0:c0 + cnt], cone, hinge, done, dcol)
-    unload_block(W, pos, rot, do_rot, c0, cnt, dist2, tmp, done, dcol)
+    unload_block(W, pos, rot, do_rot, c0, cnt, dist2, tmp, done, dcol, row)
     restore_fp_mode(mode)
 
 

@@ -452,16 +452,7 @@ _POSE_BUFFERS = ("animated.local_positions", "animated.local_rotations",
                  "pose.local_positions", "pose.local_rotations")     # cols[4:8], in this order
 
 
-def _root(a):
-    """The object that owns ``a``'s memory (the end of its ``base`` chain)."""
-    while True:
-        b = getattr(a, "base", None)
-        if b is None:
-            return a
-        a = b
-
-
-_BASE = operator.attrgetter("base")
+_OWNDATA = operator.attrgetter("flags.owndata")
 
 
 def _check_shared_buffers(eids, cols, vis):
@@ -472,35 +463,28 @@ def _check_shared_buffers(eids, cols, vis):
     next frame's animated input of another (drift between entities) or let two entities'
     results overwrite each other.  One animated pose shared by many entities is fine (it is
     only read).  Distinct arrays that own their memory cannot overlap, so the common case is
-    one identity test per array; only arrays that are views, or are used twice, have their
-    byte ranges compared (they are C-contiguous, checked before, so sharing is overlap).
+    one identity test per array; when some array is a view (of any buffer: another array, a
+    memoryview, an mmap) or is used twice, every byte range is compared (the arrays are
+    C-contiguous, checked before, so sharing is overlap).
     """
     arrs, who = [], []
     ents = _pick(eids, vis)
     for c, name in enumerate(_POSE_BUFFERS):
         arrs.extend(_pick(cols[4 + c], vis))
         who.extend(zip(ents, repeat(name), repeat(c >= 2)))
-    if (not any(map(operator.is_not, map(_BASE, arrs), repeat(None)))
-            and len(set(map(id, arrs))) == len(arrs)):
+    if all(map(_OWNDATA, arrs)) and len(set(map(id, arrs))) == len(arrs):
         return
-    groups = {}                  # owner of the memory -> the arrays in it
+    # one array read by many entities is one range; an array that is written stays in once
+    # per use, so that a second use of it overlaps
+    written = {id(a) for a, w in zip(arrs, who) if w[2]}
+    seen, keep = set(), []
     for k, a in enumerate(arrs):
-        if a.nbytes:
-            groups.setdefault(id(_root(a)), []).append(k)
-    for ks in groups.values():
-        if len(ks) < 2:
-            continue
-        # one array read by many entities is one range; an array that is written stays in
-        # once per use, so that a second use of it overlaps
-        written = {id(arrs[k]) for k in ks if who[k][2]}
-        seen, keep = set(), []
-        for k in ks:
-            i = id(arrs[k])
-            if i in written or i not in seen:
-                keep.append(k)
-                seen.add(i)
-        if len(keep) > 1:
-            _overlaps([arrs[k] for k in keep], [who[k] for k in keep])
+        i = id(a)
+        if a.nbytes and (i in written or i not in seen):
+            keep.append(k)
+            seen.add(i)
+    if len(keep) > 1:
+        _overlaps([arrs[k] for k in keep], [who[k] for k in keep])
 
 
 def _overlaps(arrs, who):

@@ -793,6 +793,15 @@ def solve_chain_rot(pos, rot, lengths, origin, target, max_iter, tol, before):
 
 # ---------------------------------------------------------------- entry points
 
+@jit_inline
+def block_scratch(n, cnt):
+    """Per-block scratch of ``solve_block`` / ``solve_block_limited``: ``tmp`` (n, 3) for one
+    chain's joints, the done store ``done`` (cnt, 3n) and ``dcol`` (cnt + 1,) (empty), and
+    ``row`` (cnt,) for ``unload_block``."""
+    return (np.empty((n, 3), np.float32), np.empty((cnt, 3 * n), np.float32),
+            np.zeros(cnt + 1, np.int64), np.empty(cnt, np.int64))
+
+
 @jit
 def solve_block(W, pos, lengths, origins, targets, rot, do_rot, c0, cnt, max_iter, tol, iters, dist2, tok):
     """Solve chains c0 .. c0+cnt of the batch arrays, unconstrained, with workspace ``W``
@@ -801,11 +810,7 @@ def solve_block(W, pos, lengths, origins, targets, rot, do_rot, c0, cnt, max_ite
     ``pos`` (m, n, 3); ``lengths`` (1 or m, n-1); ``origins``/``targets`` (m, 3);
     ``rot`` (m, n, 4) when ``do_rot``; ``iters`` (m,) int32 and ``dist2`` (m,) float32 out.
     """
-    n = pos.shape[1]
-    tmp = np.empty((n, 3), np.float32)
-    done = np.empty((cnt, 3 * n), np.float32)
-    dcol = np.zeros(cnt + 1, np.int64)
-    row = np.empty(cnt, np.int64)
+    tmp, done, dcol, row = block_scratch(pos.shape[1], cnt)
     mode = flush_denormals()           # per block, on whichever thread runs it; no allocation
     # from here to restore_fp_mode, so nothing in between can raise in the flushed mode
     load_block(W, pos, lengths, origins, targets, c0, cnt, False)
@@ -819,10 +824,7 @@ def solve_block_limited(W, pos, lengths, origins, targets, rot, do_rot, c0, cnt,
                         iters, dist2, cone, hinge):
     """As ``solve_block`` with joint limits (``lockstep_limited``); any workspace width."""
     n = pos.shape[1]
-    tmp = np.empty((n, 3), np.float32)
-    done = np.empty((cnt, 3 * n), np.float32)
-    dcol = np.zeros(cnt + 1, np.int64)
-    row = np.empty(cnt, np.int64)
+    tmp, done, dcol, row = block_scratch(n, cnt)
     mode = flush_denormals()
     load_block(W, pos, lengths, origins, targets, c0, cnt, True)
     lockstep_limited(W, n, cnt, max_iter, tol, iters[c0:c0 + cnt], cone, hinge, done, dcol)

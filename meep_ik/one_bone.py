@@ -112,7 +112,11 @@ def _check_align(rotations, axes, normals, strength, influence, limit, parent_ro
     if out is None:
         out = rotations
     V.array("out", out, (n, 4), np.float32, writable=True)
-    inplace = out is rotations or (out.ctypes.data == rotations.ctypes.data and n > 0)
+    # the same memory under another array object counts as in place (ctypes costs ~1.3 us
+    # a call, so only asked when one of the two is a view: arrays that own their data and
+    # are distinct never share it)
+    inplace = out is rotations or (n > 0 and (out.base is not None or rotations.base is not None)
+                                   and out.ctypes.data == rotations.ctypes.data)
     inputs = [("axes", axes), ("normals", normals), ("parent_rotations", parent_rotations)]
     for name, a in (("strength", st), ("influence", inf), ("limit", lim)):
         if isinstance(a, np.ndarray):

@@ -122,6 +122,63 @@ def _pick3_impl(a, af, j):
     return None
 
 
+def axis_norm2(axes, ax, ay, az):  # pragma: no cover
+    """``|a|^2`` of the world axis: the constant 1 for a shared (3,) axis (normalised by
+    ``unit_shared_axis``; a unit rotation keeps it unit), the dot product for (n, 3) axes."""
+    raise NotImplementedError
+
+
+@overload(axis_norm2, jit_options=dict(cache=True), inline="always")
+def _axis_norm2_impl(axes, ax, ay, az):
+    if isinstance(axes, types.Array) and axes.ndim == 1:
+        return lambda axes, ax, ay, az: _ONE
+    if isinstance(axes, types.Array) and axes.ndim == 2:
+        return lambda axes, ax, ay, az: _dot3(ax, ay, az, ax, ay, az)
+    return None
+
+
+def is_shared(axes):  # pragma: no cover
+    """True (a compile-time constant) for a shared (3,) axis."""
+    raise NotImplementedError
+
+
+@overload(is_shared, jit_options=dict(cache=True), inline="always")
+def _is_shared_impl(axes):
+    if isinstance(axes, types.Array):
+        shared = axes.ndim == 1
+        return lambda axes: shared
+    return None
+
+
+def unit_shared_axis(axes):  # pragma: no cover
+    """``(axes / |axes|, True)`` for a shared (3,) axis (``(axes, False)`` for a zero or
+    non-finite one: every bone stays as it was), ``(axes, True)`` for (n, 3) axes."""
+    raise NotImplementedError
+
+
+@overload(unit_shared_axis, jit_options=dict(cache=True))
+def _unit_shared_axis_impl(axes):
+    if isinstance(axes, types.Array) and axes.ndim == 1:
+        def impl(axes):
+            x = np.float64(axes[0])
+            y = np.float64(axes[1])
+            z = np.float64(axes[2])
+            l2 = x * x + y * y + z * z
+            u = np.empty(3, np.float32)
+            if not (l2 > 1e-12 and l2 < 1e30):      # zero, NaN or inf: no bone moves
+                u[:] = axes
+                return u, False
+            r = 1.0 / math.sqrt(l2)
+            u[0] = x * r
+            u[1] = y * r
+            u[2] = z * r
+            return u, True
+        return impl
+    if isinstance(axes, types.Array) and axes.ndim == 2:
+        return lambda axes: (axes, True)
+    return None
+
+
 # --------------------------------------------------------------------- float32 math
 
 
@@ -145,11 +202,13 @@ def _qmul(ax, ay, az, aw, bx, by, bz, bw):
 
 @jit_inline
 def _rotate(qx, qy, qz, qw, vx, vy, vz):
-    """q v q* for a unit q: v + 2 (w t + q_v x t), t = q_v x v."""
-    tx, ty, tz = _cross(qx, qy, qz, vx, vy, vz)
-    ux, uy, uz = _cross(qx, qy, qz, tx, ty, tz)
-    return (fma(_TWO, fma(qw, tx, ux), vx), fma(_TWO, fma(qw, ty, uy), vy),
-            fma(_TWO, fma(qw, tz, uz), vz))
+    """q v q* for a unit q: v + w t + q_v x t with t = q_v x 2v (``2v`` is loop-invariant
+    for a shared axis, and ``v + w t`` rides in the cross product's fma chain: 15 operations
+    instead of 18)."""
+    tx, ty, tz = _cross(qx, qy, qz, vx + vx, vy + vy, vz + vz)
+    return (fma(qy, tz, fma(-qz, ty, fma(qw, tx, vx))),
+            fma(qz, tx, fma(-qx, tz, fma(qw, ty, vy))),
+            fma(qx, ty, fma(-qy, tx, fma(qw, tz, vz))))
 
 
 @jit_inline
@@ -163,22 +222,25 @@ def _half_limit(lim):
 
 
 @jit_inline
-def _arc_axis(ax, ay, az, nx, ny, nz, w):
+def _arc_axis(ax, ay, az, nx, ny, nz, w, la, check_d):
     """Step 1 of the shortest arc turning a toward n (neither needs unit length).
 
+    ``la`` is ``|a|^2``: computed by the caller, or the constant 1 for a shared axis the
+    kernel has normalised (a unit q keeps it unit); ``check_d`` (a compile-time constant,
+    True with that constant) catches NaN / inf in ``a`` through ``a . n`` instead of ``la``.
     Returns ``(cx, cy, cz, xs, ms, ym, wa)``: the rotation axis ``a x n`` made exactly
     perpendicular to ``a`` and scaled by ``|a|^2``, ``xs = (a . n) |a|^2`` and
     ``ms = |a| |n| |a|^2`` (the same scale), ``ym`` = 0 for (near) parallel or opposite
     vectors (then the caller replaces the axis by ``_perpendicular(a)``), else 1, and the
     weight ``wa`` (0 for an inactive bone: w == 0, a zero vector, or NaN / inf anywhere).
     """
-    la = _dot3(ax, ay, az, ax, ay, az)
     ln = _dot3(nx, ny, nz, nx, ny, nz)
     cx, cy, cz = _cross(ax, ay, az, nx, ny, nz)
     cc = _dot3(cx, cy, cz, cx, cy, cz)
     d = _dot3(ax, ay, az, nx, ny, nz)
     active = ((w > _ZERO) & (la > F(1e-12)) & (ln > F(1e-12))
-              & (la < _BIG) & (ln < _BIG))      # NaN / inf anywhere: inactive
+              & (la < _BIG) & (ln < _BIG)       # NaN / inf anywhere: inactive
+              & ((abs(d) < _BIG) | (not check_d)))
     # make the axis exactly perpendicular to a: near 180 degrees a x n is tiny and its
     # rounding tilts it toward a, and a half turn about a tilted axis misses by twice the
     # tilt (measured 0.1 rad at 180 - 1e-5 degrees without this)
@@ -273,6 +335,80 @@ def _arc_sincos(z, b2, s2, wa, hl):
     return _sincos(wa * min(h, hl))
 
 
+# The exact-arc path.  A full-weight bone whose arc is within its limit needs no angle: its
+# delta is the arc itself, (a x n, |a||n| + a . n) normalised, which is algebraic.  Skipping
+# the atan / half-angle / sin / cos polynomials saves ~10% of a full-weight batch (the
+# common case: a foot in contact at strength 1).  Both paths give the same rotation to
+# float32 rounding (2e-7); which one a bone takes depends on its own values only, so a batch
+# still equals the loop of single-bone calls bit for bit.
+_FAST_COS_MARGIN = F(2e-6)  # only arcs clearly inside the limit (the rest are clamped)
+_FAST_MS_MIN = F(1e-4)      # |a| |n| |a|^2 range where the products below stay normal
+_FAST_MS_MAX = F(1e9)       # float32 numbers (smaller or larger vectors: the angle path)
+
+
+@jit_inline
+def _limit_cos(lim):
+    """cos(limit) (limit clamped to [0, pi]) plus a margin, float32 polynomial
+    (``1 - 2 sin^2(limit / 2)``): the threshold of ``_fast_ok``.  The same function for a
+    scalar and a per-bone limit, so both give the same bits."""
+    s, _ = _sincos(_half_limit(lim))
+    return fma(-_TWO * s, s, _ONE) + _FAST_COS_MARGIN
+
+
+@jit_inline
+def _fast_ok(wa, ym, xs, ms, cl):
+    """Whether a bone takes the exact-arc path: full weight, not (near) parallel / opposite,
+    vectors in the range of ``_FAST_MS_*``, and an arc within the limit (``a . n >= |a| |n|
+    cos(limit)``, cos with the margin)."""
+    return ((wa >= _ONE) & (ym != _ZERO) & (ms >= _FAST_MS_MIN) & (ms <= _FAST_MS_MAX)
+            & (xs >= ms * cl))
+
+
+@jit_inline
+def _fast_arc(cx, cy, cz, xs, ms):
+    """The shortest arc's quaternion ``(dx, dy, dz, dw)`` from ``_arc_axis``'s outputs (all
+    scaled by ``|a|^2``): with ``P = m + |x|``, ``(c, P)`` for ``x >= 0`` and
+    ``(c P, |c|^2)`` for ``x < 0`` (``m + x = |c|^2 / (m - x)``: no cancellation near 180
+    degrees), normalised.  One sqrt and one division."""
+    P = ms + abs(xs)
+    cc = _dot3(cx, cy, cz, cx, cy, cz)
+    E = fma(P, P, cc)
+    pos = xs >= _ZERO
+    N2 = E if pos else cc * E
+    inv = _ONE / math.sqrt(max(N2, _TINY))    # (no inf for the batch's ineligible bones)
+    Pi = P * inv
+    sc = inv if pos else Pi
+    return cx * sc, cy * sc, cz * sc, (Pi if pos else cc * inv)
+
+
+def limit_cos(limit, cl, k):  # pragma: no cover
+    """``cl`` (the scalar limit's ``_limit_cos``, computed once) or ``_limit_cos(limit[k])``."""
+    raise NotImplementedError
+
+
+@overload(limit_cos, jit_options=dict(cache=True), inline="always")
+def _limit_cos_impl(limit, cl, k):
+    if isinstance(limit, types.Array):
+        return lambda limit, cl, k: _limit_cos(F(limit[k]))
+    if isinstance(limit, (types.Float, types.Integer)):
+        return lambda limit, cl, k: cl
+    return None
+
+
+def scalar_limit_cos(limit):  # pragma: no cover
+    """``_limit_cos(limit)`` for a scalar limit, 0 (unused) for an array."""
+    raise NotImplementedError
+
+
+@overload(scalar_limit_cos, jit_options=dict(cache=True), inline="always")
+def _scalar_limit_cos_impl(limit):
+    if isinstance(limit, types.Array):
+        return lambda limit: _ZERO
+    if isinstance(limit, (types.Float, types.Integer)):
+        return lambda limit: _limit_cos(F(limit))
+    return None
+
+
 def rows(x, a, b):  # pragma: no cover
     """``x[a:b]`` for an array, ``x`` itself for a scalar or None."""
     raise NotImplementedError
@@ -307,12 +443,18 @@ def shortest_arc_delta(ax, ay, az, nx, ny, nz, weight, limit):
 
     The shortest arc clamped to ``limit`` radians, then scaled by ``weight`` (slerp from
     identity); identity for weight 0.  For other kernels (2BIK) and tests.  The same inline
-    helpers as the batch loops, so the same bits.
+    helpers and the same choice of path (exact arc or angle) as the batch loops.
     """
     w = _clamp_w(F(weight))
-    cx, cy, cz, xs, ms, ym, wa = _arc_axis(F(ax), F(ay), F(az), F(nx), F(ny), F(nz), w)
+    ax = F(ax)
+    ay = F(ay)
+    az = F(az)
+    cx, cy, cz, xs, ms, ym, wa = _arc_axis(ax, ay, az, F(nx), F(ny), F(nz), w,
+                                           _dot3(ax, ay, az, ax, ay, az), False)
     if ym == _ZERO:
-        cx, cy, cz = _perpendicular(F(ax), F(ay), F(az))
+        cx, cy, cz = _perpendicular(ax, ay, az)
+    if _fast_ok(wa, ym, xs, ms, _limit_cos(F(limit))):
+        return _fast_arc(cx, cy, cz, xs, ms)
     ux, uy, uz, z, b2, s2 = _arc_angle(cx, cy, cz, xs, ms, ym)
     sn, cs = _arc_sincos(z, b2, s2, wa, _half_limit(F(limit)))
     return ux * sn, uy * sn, uz * sn, cs
@@ -394,8 +536,8 @@ def _input_rotation_impl(parents, buf, i):
 
 BLOCK = 256
 # rows of the stage buffer (structure of arrays, BLOCK floats each)
-NBUF = 22           # the last 8 rows only with parents (untouched otherwise: no cache cost)
-(_QX, _QY, _QZ, _QW, _AX, _AY, _AZ, _UX, _UY, _UZ, _Z, _B2, _S2, _WA,
+NBUF = 27           # the last 8 rows only with parents (untouched otherwise: no cache cost)
+(_QX, _QY, _QZ, _QW, _AX, _AY, _AZ, _UX, _UY, _UZ, _Z, _B2, _S2, _WA, _FA, _DX, _DY, _DZ, _DW,
  _LX, _LY, _LZ, _LW, _PX, _PY, _PZ, _PW) = (U(r * BLOCK) for r in range(NBUF))
 _SN = _Z           # loop 3 overwrites the rows it has read
 _CS = _B2
@@ -427,6 +569,11 @@ def align_range(rot, parents, axes, normals, weight, limit, out, buf):
     module docstring).
     """
     prefer_512_bit_vectors()
+    cl = scalar_limit_cos(limit)
+    axes, axis_ok = unit_shared_axis(axes)
+    if not axis_ok:              # a zero / non-finite shared axis: every bone as it was
+        out[:] = rot
+        return
     rf = rot.reshape(rot.size)
     pf = flat(parents)
     nf = normals.reshape(normals.size)
@@ -439,6 +586,7 @@ def align_range(rot, parents, axes, normals, weight, limit, out, buf):
         u4 = _U4 * ub
         u3 = _U3 * ub
         anydeg = False
+        anyfull = False
         for i in range(m):
             k = ub + i
             j = u4 + _U4 * i
@@ -450,12 +598,11 @@ def align_range(rot, parents, axes, normals, weight, limit, out, buf):
             buf[_QY + i] = qy
             buf[_QZ + i] = qz
             buf[_QW + i] = qw
-            buf[_AX + i] = ax                 # kept for the fix-up below
-            buf[_AY + i] = ay
-            buf[_AZ + i] = az
             w = _clamp_w(pick(weight, k))
             cx, cy, cz, xs, ms, ym, wa = _arc_axis(ax, ay, az,
-                                                   nf[j3], nf[j3 + _U1], nf[j3 + _U2], w)
+                                                   nf[j3], nf[j3 + _U1], nf[j3 + _U2], w,
+                                                   axis_norm2(axes, ax, ay, az),
+                                                   is_shared(axes))
             buf[_UX + i] = cx
             buf[_UY + i] = cy
             buf[_UZ + i] = cz
@@ -464,41 +611,77 @@ def align_range(rot, parents, axes, normals, weight, limit, out, buf):
             buf[_B2 + i] = ym
             buf[_WA + i] = wa
             anydeg |= ym == _ZERO     # (a bool reduction: an int64 one halves the SIMD width)
-        if anydeg:               # rare: (near) parallel / opposite bones get e x a
+            anyfull |= wa >= _ONE
+        # the exact-arc path for full-weight bones within their limit (see ``_fast_arc``)
+        allfast = False
+        anyfast = False
+        if anyfull:
+            allfast = True
             for i in range(m):
-                if buf[_B2 + i] == _ZERO:
-                    px, py, pz = _perpendicular(buf[_AX + i], buf[_AY + i], buf[_AZ + i])
-                    buf[_UX + i] = px
-                    buf[_UY + i] = py
-                    buf[_UZ + i] = pz
-        for i in range(m):
-            ux, uy, uz, z, b2, s2 = _arc_angle(buf[_UX + i], buf[_UY + i], buf[_UZ + i],
-                                               buf[_Z + i], buf[_S2 + i], buf[_B2 + i])
-            buf[_UX + i] = ux
-            buf[_UY + i] = uy
-            buf[_UZ + i] = uz
-            buf[_Z + i] = z
-            buf[_B2 + i] = b2
-            buf[_S2 + i] = s2
-        for i in range(m):
-            sn, cs = _arc_sincos(buf[_Z + i], buf[_B2 + i], buf[_S2 + i], buf[_WA + i],
-                                 _half_limit(pick(limit, ub + i)))
-            buf[_SN + i] = sn
-            buf[_CS + i] = cs
+                xs = buf[_Z + i]
+                ms = buf[_S2 + i]
+                ok = _fast_ok(buf[_WA + i], buf[_B2 + i], xs, ms, limit_cos(limit, cl, ub + i))
+                dx, dy, dz, dw = _fast_arc(buf[_UX + i], buf[_UY + i], buf[_UZ + i], xs, ms)
+                buf[_FA + i] = _ONE if ok else _ZERO
+                buf[_DX + i] = dx
+                buf[_DY + i] = dy
+                buf[_DZ + i] = dz
+                buf[_DW + i] = dw
+                allfast &= ok
+                anyfast |= ok
+        if not allfast:          # the angle path, for the other bones
+            if anydeg:               # rare: (near) parallel / opposite bones get e x a
+                for i in range(m):
+                    if buf[_B2 + i] == _ZERO:
+                        vx, vy, vz = pick3(axes, af, u3 + _U3 * i)
+                        ax, ay, az = _rotate(buf[_QX + i], buf[_QY + i], buf[_QZ + i], buf[_QW + i],
+                                             vx, vy, vz)
+                        px, py, pz = _perpendicular(ax, ay, az)
+                        buf[_UX + i] = px
+                        buf[_UY + i] = py
+                        buf[_UZ + i] = pz
+            for i in range(m):
+                ux, uy, uz, z, b2, s2 = _arc_angle(buf[_UX + i], buf[_UY + i], buf[_UZ + i],
+                                                   buf[_Z + i], buf[_S2 + i], buf[_B2 + i])
+                buf[_UX + i] = ux
+                buf[_UY + i] = uy
+                buf[_UZ + i] = uz
+                buf[_Z + i] = z
+                buf[_B2 + i] = b2
+                buf[_S2 + i] = s2
+            if anyfast:
+                for i in range(m):        # a mixed block: keep the exact arcs
+                    sn, cs = _arc_sincos(buf[_Z + i], buf[_B2 + i], buf[_S2 + i], buf[_WA + i],
+                                         _half_limit(pick(limit, ub + i)))
+                    f = buf[_FA + i] != _ZERO
+                    dx = buf[_DX + i] if f else buf[_UX + i] * sn
+                    dy = buf[_DY + i] if f else buf[_UY + i] * sn
+                    dz = buf[_DZ + i] if f else buf[_UZ + i] * sn
+                    dw = buf[_DW + i] if f else cs
+                    buf[_DX + i] = dx
+                    buf[_DY + i] = dy
+                    buf[_DZ + i] = dz
+                    buf[_DW + i] = dw
+            else:
+                for i in range(m):
+                    sn, cs = _arc_sincos(buf[_Z + i], buf[_B2 + i], buf[_S2 + i], buf[_WA + i],
+                                         _half_limit(pick(limit, ub + i)))
+                    buf[_DX + i] = buf[_UX + i] * sn
+                    buf[_DY + i] = buf[_UY + i] * sn
+                    buf[_DZ + i] = buf[_UZ + i] * sn
+                    buf[_DW + i] = cs
         for i in range(m):
             qx = buf[_QX + i]
             qy = buf[_QY + i]
             qz = buf[_QZ + i]
             qw = buf[_QW + i]
-            sn = buf[_SN + i]
-            cs = buf[_CS + i]
-            ox, oy, oz, ow = _qmul(buf[_UX + i] * sn, buf[_UY + i] * sn, buf[_UZ + i] * sn, cs,
+            ox, oy, oz, ow = _qmul(buf[_DX + i], buf[_DY + i], buf[_DZ + i], buf[_DW + i],
                                    qx, qy, qz, qw)
             ox, oy, oz, ow = in_frame(parents, buf, i, ox, oy, oz, ow)
             # renormalise to first order, il = 1 / sqrt(l2) ~ (3 - l2) / 2: removes the
             # float32 drift of a unit input and of the polynomials (|l2 - 1| ~ 1e-7 ->
             # error ~ 1e-14) without a sqrt / division
-            il = _HALF * (F(3.0) - fma(ox, ox, fma(oy, oy, fma(oz, oz, ow * ow))))
+            il = fma(-_HALF, fma(ox, ox, fma(oy, oy, fma(oz, oz, ow * ow))), F(1.5))
             active = buf[_WA + i] > _ZERO
             rx, ry, rz, rw = input_rotation(parents, buf, i)
             ox = ox * il if active else rx

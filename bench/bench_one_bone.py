@@ -3,9 +3,11 @@ pure-Python reference (on a 2,000-bone subset, compared per bone), in one run.
 
     pytest bench/bench_one_bone.py --benchmark-only -s
 
-Issue targets: <= 2 ns per bone on one core, >= 300x the reference.  Also: per-bone axes and
-weights, parent rotations, in place, parallel, per-call overhead, and the whole terrain flow
-(two raycast passes + alignment) per bone.  Warm-up calls first: compilation / cache loading
+Issue targets: <= 2 ns per bone on one core, >= 300x the reference.  The headline line is a
+shared axis at full weight (every bone within its limit takes the exact-arc path); also: the
+same at weight 0.5 (the angle path), per-bone axes and weights, parent rotations, in place,
+parallel, per-call overhead, and the whole terrain flow (two raycast passes + alignment) per
+bone.  Warm-up calls first: compilation / cache loading
 is never timed.
 """
 import math
@@ -50,6 +52,15 @@ def test_njit_shared_axis(benchmark, record, bones):
     out = np.empty_like(b["q"])
     _solve(benchmark, record, "1BSA 100k, shared axis, scalar weight [njit]",
            (b["q"], UP, b["normals"]), dict(strength=1.0, limit=math.pi, out=out))
+
+
+def test_njit_shared_axis_partial_weight(benchmark, record, bones):
+    """The same batch at weight 0.5: every bone takes the angle path (atan / sin / cos
+    polynomials) instead of the exact arc, for the cost of each path side by side."""
+    b = bones
+    out = np.empty_like(b["q"])
+    _solve(benchmark, record, "1BSA 100k, shared axis, weight 0.5 (angle path) [njit]",
+           (b["q"], UP, b["normals"]), dict(strength=0.5, limit=math.pi, out=out))
 
 
 def test_njit_per_bone(benchmark, record, bones):

@@ -17,12 +17,16 @@ Exactly opposite axis and normal have no unique shortest arc: the half turn is a
   bones whose ray finds no ground are left exactly as they were.
 * :func:`warmup` -- compile / load every kernel up front.
 
+Full-weight bones whose correction is within the limit (a foot in contact at strength 1:
+the common case) take an exact-arc path with no angle polynomials; the rest take the angle
+path.  Both agree to float32 rounding, and a bone's path depends only on its own values.
+
 Cost (one core of this project's shared 2-core Xeon, ``bench/bench_one_bone.py``, noisy by
-+-15%): 100,000 bones take ~2.5 ns per bone with a shared axis and scalar weight, ~3.5 ns
-with per-bone axes / weights / limits, ~5 ns with parent rotations too (in place costs the
-same); ~8 us per call (argument checks); ~2000x the pure-Python reference.  The kernel is
-compute-bound (the same per bone on a 4,096-bone batch that stays in cache); the issue's
-2 ns target is not reached (see ``meep_ik._kernels.one_bone``).
++-15%): 100,000 bones take ~2.0-2.1 ns per bone with a shared axis at full weight (exact
+arcs), ~2.6 ns with a shared axis at partial weight (the angle path), ~3.2 ns with per-bone
+axes / weights / limits, ~4 ns with parent rotations too; ~5 us per call (argument
+checks); ~2,700x the pure-Python reference.  The kernel is compute-bound (about the same per
+bone on a 4,096-bone batch that stays in cache; see ``meep_ik._kernels.one_bone``).
 """
 from __future__ import annotations
 
@@ -48,6 +52,9 @@ def _all_finite(name, a):
 
 def _scalar_or_array(name, x, n, lo=None, hi=None):
     """A number (returned as np.float32) or a float32 C-contiguous (n,) array (returned as is)."""
+    if type(x) is float and (lo is None or x >= lo) and (hi is None or x <= hi) \
+            and x - x == 0.0:                     # the common case, checked first (inf, NaN fail)
+        return np.float32(x)
     if isinstance(x, np.ndarray) and x.ndim > 0:
         V.array(name, x, (n,), np.float32)
         # one SIMD pass for the common, valid case (the numpy checks below cost ~0.4 ns per
@@ -73,7 +80,8 @@ def align_bones(rotations, axes, normals, strength=1.0, influence=None, limit=ma
     ``rotations``: (n, 4) float32 unit quaternions (x, y, z, w): world rotations, or local
     ones when ``parent_rotations`` (n, 4) world rotations of the parents are given (then the
     alignment happens in world space and the new local rotation is written).
-    ``axes``: bone-local unit axis, (3,) for all bones or (n, 3).
+    ``axes``: bone-local unit axis, (3,) for all bones (normalised once per call: only its
+    direction counts) or (n, 3).
     ``normals``: (n, 3) world contact normals (any non-zero length).
     ``strength`` in [0, 1], ``influence`` in [0, 1] (default 1), ``limit`` >= 0 radians: each
     a number or a float32 (n,) array.
@@ -123,7 +131,11 @@ def _check_align(rotations, axes, normals, strength, influence, limit, parent_ro
             inputs.append((name, a))
     if not inplace:
         inputs.append(("rotations", rotations))
-    V.no_alias([("out", out)], inputs)
+    # distinct arrays that own their data cannot overlap: the per-frame common case skips the
+    # general check (~1.5 us)
+    if out.base is not None or any(a is not None and (a is out or a.base is not None)
+                                   for _, a in inputs):
+        V.no_alias([("out", out)], inputs)
     return st, inf, lim, out, inplace
 
 

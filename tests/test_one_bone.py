@@ -546,3 +546,93 @@ def test_parallel_and_opposite_bones_mixed_into_a_batch():
                                     [math.pi] * 1300))
     d = np.minimum(np.abs(out - want).max(1), np.abs(out + want).max(1))
     assert d.max() < 1e-5
+
+
+# ------------------------------------------------------------------ exact-arc path
+def _eligible(q, ax, nr, w, lim):
+    """Which bones the kernel sends down its exact-arc path (its own test, float32)."""
+    from meep_ik._kernels import one_bone as K
+    a = world_axis(q, ax).astype(F)
+    got = []
+    for i in range(len(q)):
+        cx, cy, cz, xs, ms, ym, wa = K._arc_axis(*a[i], *nr[i], F(w[i]), F(np.dot(a[i], a[i])), False)
+        got.append(K._fast_ok(wa, ym, xs, ms, K._limit_cos(F(lim[i]))))
+    return np.array(got)
+
+
+def test_exact_arc_path_agrees_with_the_angle_path():
+    """Full-weight bones within their limit skip the angle polynomials (exact arc); one ulp
+    below full weight takes the angle path: the two agree to float32 rounding, with each
+    other and with the exact float64 formula, at every starting angle."""
+    rng, q, ax, nr = random_case(3000, 21)
+    n = len(q)
+    one = np.ones(n, F)
+    lim = np.full(n, math.pi, F)
+    assert _eligible(q, ax, nr, one, lim).mean() > 0.99          # the path under test is taken
+    below = np.full(n, np.nextafter(F(1), F(0)), F)
+    assert not _eligible(q, ax, nr, below, lim).any()
+    fast = align_bones(q, ax, nr, one, None, lim, out=np.empty_like(q))
+    slow = align_bones(q, ax, nr, below, None, lim, out=np.empty_like(q))
+    d = np.minimum(np.abs(fast - slow).max(1), np.abs(fast + slow).max(1))
+    assert d.max() < 6e-7, d.max()
+    assert angle(world_axis(fast, ax), nr).max() <= 1e-4
+    want = np.array(ref.align_bones(q.tolist(), ax.tolist(), nr.tolist(), [1.0] * n, [math.pi] * n))
+    d = np.minimum(np.abs(fast - want).max(1), np.abs(fast + want).max(1))
+    assert d.max() < 1e-5
+    np.testing.assert_allclose(np.linalg.norm(fast.astype(np.float64), axis=1), 1.0, atol=3e-7)
+
+
+def test_mixed_paths_in_one_batch_equal_singles_and_respect_the_limit():
+    """Blocks mixing exact-arc and angle bones (weights 1 / 0.5, limits just above and just
+    below each bone's angle, parallel and opposite bones): batch == singles (scalar
+    arguments) and parallel == serial bit for bit, and no correction passes its limit."""
+    rng, q, ax, nr = random_case(1500, 22)
+    n = len(q)
+    theta = angle(world_axis(q, ax), nr)
+    w = np.where(rng.random(n) < 0.7, 1.0, 0.5).astype(F)
+    step = rng.choice([-1e-3, -1e-6, 0.0, 1e-6, 1e-3], n)
+    lim = np.clip(theta + step, 0, math.pi).astype(F)
+    lim[::5] = math.pi
+    q[::37] = (0, 0, 0, 1)
+    nr[::37] = -ax[::37]                                  # exactly opposite
+    nr[5::37] = 3 * ax[5::37]                             # parallel to the local axis ...
+    q[5::37] = (0, 0, 0, 1)                               # ... which is the world axis
+    path = _eligible(q, ax, nr, w, lim)
+    assert 0.2 < path.mean() < 0.9
+    out = align_bones(q, ax, nr, w, None, lim, out=np.empty_like(q))
+    par = align_bones(q, ax, nr, w, None, lim, out=np.empty_like(q), parallel=True)
+    assert np.array_equal(out.view(np.uint32), par.view(np.uint32))
+    for i in range(0, n, 3):
+        one = align_bones(q[i:i + 1].copy(), ax[i:i + 1], nr[i:i + 1], float(w[i]), None,
+                          float(lim[i]))
+        assert np.array_equal(one[0].view(np.uint32), out[i].view(np.uint32)), i
+    corr = correction(q, out).magnitude()
+    assert (corr <= lim.astype(np.float64) + 1e-6).all()
+    want = np.array(ref.align_bones(q.tolist(), ax.tolist(), nr.tolist(), w.tolist(), lim.tolist()))
+    d = np.minimum(np.abs(out - want).max(1), np.abs(out + want).max(1))
+    assert d.max() < 1e-5
+
+
+def test_shared_axis_is_normalised_and_checked_once():
+    """A shared (3,) axis of any length gives the unit axis's bits; a zero or non-finite
+    shared axis leaves every bone as it was; NaN in one rotation leaves that bone alone."""
+    rng, q, _, nr = random_case(600, 23)
+    ax = unit(rng.normal(size=3)).astype(F)
+    a = align_bones(q, ax, nr, out=np.empty_like(q))
+    b = align_bones(q, (ax * F(4)).astype(F), nr, out=np.empty_like(q))
+    assert np.array_equal(a.view(np.uint32), b.view(np.uint32))
+    c = align_bones(q, np.tile(ax, (600, 1)), nr, out=np.empty_like(q))   # per-bone copies
+    d = np.minimum(np.abs(a - c).max(1), np.abs(a + c).max(1))
+    assert d.max() < 1e-6
+    for bad in (np.zeros(3, F), np.array([np.nan, 1, 0], F), np.array([np.inf, 0, 0], F)):
+        out = np.full_like(q, 7.0)
+        align_bones(q, bad, nr, out=out)
+        assert np.array_equal(out, q)
+    qq = q.copy()
+    qq[7, 2] = np.nan
+    qq[9, 0] = np.inf
+    res = align_bones(qq.copy(), ax, nr)
+    assert np.array_equal(res[[7, 9]], qq[[7, 9]], equal_nan=True)
+    good = np.setdiff1d(np.arange(600), [7, 9])
+    assert np.isfinite(res[good]).all()
+    assert angle(world_axis(res[good], ax), nr[good]).max() <= 1e-4

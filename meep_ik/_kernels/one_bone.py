@@ -23,15 +23,29 @@ Alignment, per bone (all float32, branch-free so the batch loops vectorise):
   ``|a| |n|``, one for ``|a x n|``, one division (shared by the atan argument and the axis
   normalisation), none in the renormalisation.  Products and sums go through ``fma``
   (``llvm.fma``: one rounding, the same bits in scalar and SIMD code, unlike fastmath).
+* Exact-arc path: a bone at full weight whose arc is clearly within its limit (the common
+  case: a foot in contact at strength 1) needs no angle at all; its delta is the arc itself,
+  ``(a x n, m + x)`` normalised (written without cancellation near 180 degrees, see
+  ``_fast_arc``): one sqrt, one division, no polynomials.  It agrees with the angle path to
+  float32 rounding, and which path a bone takes depends on that bone's values alone
+  (``_fast_ok``), so a batch still equals its single-bone calls bit for bit.
+* A shared (3,) axis is normalised once per call, so ``|a|^2 = 1`` is a constant and its
+  products fold away (NaN / inf in a rotation is then caught through ``a . n``).
 
 A weight <= 0 (or NaN), a zero normal or axis, or any NaN / inf in the bone's rotation, axis,
 normal or parent leaves the bone's quaternion bit-for-bit unchanged (finite in, finite out).
 
-The batch kernel (``align_range``) runs four short loops per block of ``BLOCK`` bones, joined
-by a struct-of-arrays scratch buffer that stays in L1 (see there): one loop with all the math
-is one dependency chain per bone longer than the CPU's reorder window (measured 7 ns per
-bone, latency-bound); split, 3.1 ns with 256-bit and 2.5 ns with 512-bit vectors
-(``prefer_512_bit_vectors``), 100,000 bones on one core of this project's Xeon.  What keeps
+The batch kernel (``align_range``) runs short loops per block of ``BLOCK`` bones, joined by a
+struct-of-arrays scratch buffer that stays in L1 (see there): one loop with all the math is
+one dependency chain per bone longer than the CPU's reorder window (measured 7 ns per bone,
+latency-bound); split, 3.1 ns with 256-bit and 2.5 ns with 512-bit vectors
+(``prefer_512_bit_vectors``), and ~2.0 ns with the exact-arc path, 100,000 full-weight bones
+on one core of this project's Xeon.  Measured and not kept (A/B in one process): fusing the
+exact arc into loop 1 or into the last loop (divider work next to FP work: +1..7%),
+transposing rotations in and out with explicit 8-shuffle intrinsics (the same in cache, 18%
+slower at 100k: the transposes no longer overlap the math's memory traffic), prefetching
+the next block or its output lines (+15..40%), a sqrt-free reciprocal square root (no gain),
+blocks of 64..512 bones (within noise), 256-bit vectors (+30%).  What keeps
 those loops SIMD (each measured to fall back to scalar code, 4-10x slower, otherwise): flat
 1-D indexing with unsigned indices (a signed ``b + i`` gets a negative-index fix-up that LLVM
 cannot see through), every helper inlined (``jit_inline``), selects computed into variables
@@ -554,11 +568,14 @@ def align_range(rot, parents, axes, normals, weight, limit, out, buf):
     (strength x influence) and ``limit`` (radians): scalars or (m,) arrays; ``out`` (m, 4)
     may be ``rot`` itself; ``buf``: float32 scratch of ``NBUF * BLOCK``.
 
-    Per block of ``BLOCK`` bones, four loops joined by ``buf`` (struct of arrays, in L1):
+    Per block of ``BLOCK`` bones, loops joined by ``buf`` (struct of arrays, in L1):
     (1) the world rotation (parent * local), the axis in world space and the cross / dot
-    products (``_arc_axis``), then a fix-up of the rare parallel / opposite bones, (2) the
-    sqrt and division (``_arc_angle``), (3) the polynomials (``_arc_sincos``), (4) the
-    product with the rotation, the parent frame, renormalisation and the interleaved store.
+    products (``_arc_axis``); (F) if any bone has full weight, the exact arcs and which
+    bones may use them (``_fast_ok``, ``_fast_arc``); then, unless every bone took the exact
+    arc, the angle path: a fix-up of the rare parallel / opposite bones, (2) the sqrt and
+    division (``_arc_angle``), (3) the polynomials (``_arc_sincos``) and the delta (kept
+    from (F) where a bone may use the exact arc); (4) the product of the delta with the
+    rotation, the parent frame, renormalisation and the interleaved store.
     As one loop the per-bone chain is longer than the reorder window can overlap
     (latency-bound: 7 ns per bone); split, consecutive bones overlap (3.1 ns with 256-bit
     vectors; a fifth split, rotation apart from the products, gains at 256 bits and loses

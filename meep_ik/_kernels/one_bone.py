@@ -550,8 +550,8 @@ def _input_rotation_impl(parents, buf, i):
 
 BLOCK = 256
 # rows of the stage buffer (structure of arrays, BLOCK floats each)
-NBUF = 27           # the last 8 rows only with parents (untouched otherwise: no cache cost)
-(_QX, _QY, _QZ, _QW, _AX, _AY, _AZ, _UX, _UY, _UZ, _Z, _B2, _S2, _WA, _FA, _DX, _DY, _DZ, _DW,
+NBUF = 24           # the last 8 rows only with parents (untouched otherwise: no cache cost)
+(_QX, _QY, _QZ, _QW, _UX, _UY, _UZ, _Z, _B2, _S2, _WA, _FA, _DX, _DY, _DZ, _DW,
  _LX, _LY, _LZ, _LW, _PX, _PY, _PZ, _PW) = (U(r * BLOCK) for r in range(NBUF))
 _SN = _Z           # loop 3 overwrites the rows it has read
 _CS = _B2
@@ -648,7 +648,7 @@ def align_range(rot, parents, axes, normals, weight, limit, out, buf):
                 anyfast |= ok
         if not allfast:          # the angle path, for the other bones
             if anydeg:               # rare: (near) parallel / opposite bones get e x a
-                for i in range(m):
+                for i in range(m):    # (the world axis recomputed: cheaper than 3 stored rows)
                     if buf[_B2 + i] == _ZERO:
                         vx, vy, vz = pick3(axes, af, u3 + _U3 * i)
                         ax, ay, az = _rotate(buf[_QX + i], buf[_QY + i], buf[_QZ + i], buf[_QW + i],

@@ -22,7 +22,7 @@ the common case) take an exact-arc path with no angle polynomials; the rest take
 path.  Both agree to float32 rounding, and a bone's path depends only on its own values.
 
 Cost (one core of this project's shared 2-core Xeon, ``bench/bench_one_bone.py``, noisy by
-+-15%): 100,000 bones take ~2.0-2.1 ns per bone with a shared axis at full weight (exact
++-15%): 100,000 bones take ~2.0-2.2 ns per bone with a shared axis at full weight (exact
 arcs), ~2.6 ns with a shared axis at partial weight (the angle path), ~3.2 ns with per-bone
 axes / weights / limits, ~4 ns with parent rotations too; ~5 us per call (argument
 checks); ~2,700x the pure-Python reference.  The kernel is compute-bound (about the same per

@@ -80,14 +80,15 @@ def align_bones(rotations, axes, normals, strength=1.0, influence=None, limit=ma
     ``rotations``: (n, 4) float32 unit quaternions (x, y, z, w): world rotations, or local
     ones when ``parent_rotations`` (n, 4) world rotations of the parents are given (then the
     alignment happens in world space and the new local rotation is written).
-    ``axes``: bone-local unit axis, (3,) for all bones (normalised once per call: only its
-    direction counts) or (n, 3).
-    ``normals``: (n, 3) world contact normals (any non-zero length).
+    ``axes``: bone-local unit axis, (3,) for all bones or (n, 3) (only its direction counts).
+    ``normals``: (n, 3) world contact normals (any non-zero length; see below for the range).
     ``strength`` in [0, 1], ``influence`` in [0, 1] (default 1), ``limit`` >= 0 radians: each
     a number or a float32 (n,) array.
-    A bone with weight 0, a zero axis or normal, or NaN / inf in its rotation, axis, normal or
-    parent rotation is left bit-for-bit unchanged (checked per bone inside the kernel, at no
-    extra pass over memory; a NaN / inf strength, influence or limit is a ValueError).
+    A bone with weight 0, a zero axis or normal, NaN / inf in its rotation, axis, normal or
+    parent rotation, or vectors so long that float32 products would overflow (a world axis
+    of squared length >= 1e9, e.g. a rotation of norm ~178, or |axis|^2 |normal|^2 >= 1e18)
+    is left bit-for-bit unchanged (checked per bone inside the kernel, at no extra pass over
+    memory; a NaN / inf strength, influence or limit is a ValueError).
     ``out``: (n, 4) float32, ``rotations`` itself (in place, the default) or a buffer that
     shares no memory with any input.  ``parallel``: threads over chunks of 2,048 bones;
     bit-identical to serial; worth it only for large batches on otherwise idle cores.

@@ -555,8 +555,8 @@ def _eligible(q, ax, nr, w, lim):
     a = world_axis(q, ax).astype(F)
     got = []
     for i in range(len(q)):
-        cx, cy, cz, xs, ms, ym, wa = K._arc_axis(*a[i], *nr[i], F(w[i]), F(np.dot(a[i], a[i])), False)
-        got.append(K._fast_ok(wa, ym, xs, ms, K._limit_cos(F(lim[i]))))
+        cx, cy, cz, xs, ms, ym, wa = K._arc_axis(*a[i], *nr[i], F(w[i]))
+        got.append(K._fast_ok(F(wa), F(ym), F(xs), F(ms), F(K._limit_cos(F(lim[i])))))
     return np.array(got)
 
 
@@ -613,17 +613,18 @@ def test_mixed_paths_in_one_batch_equal_singles_and_respect_the_limit():
     assert d.max() < 1e-5
 
 
-def test_shared_axis_is_normalised_and_checked_once():
-    """A shared (3,) axis of any length gives the unit axis's bits; a zero or non-finite
-    shared axis leaves every bone as it was; NaN in one rotation leaves that bone alone."""
+def test_shared_axis_equals_per_bone_copies_and_bad_values_leave_bones():
+    """A shared (3,) axis gives the bits of the same axis tiled per bone, whatever its length
+    (within float32 rounding of a rescaled axis); a zero or non-finite shared axis leaves
+    every bone as it was; NaN / inf in one rotation leaves that bone alone."""
     rng, q, _, nr = random_case(600, 23)
     ax = unit(rng.normal(size=3)).astype(F)
     a = align_bones(q, ax, nr, out=np.empty_like(q))
-    b = align_bones(q, (ax * F(4)).astype(F), nr, out=np.empty_like(q))
-    assert np.array_equal(a.view(np.uint32), b.view(np.uint32))
-    c = align_bones(q, np.tile(ax, (600, 1)), nr, out=np.empty_like(q))   # per-bone copies
-    d = np.minimum(np.abs(a - c).max(1), np.abs(a + c).max(1))
-    assert d.max() < 1e-6
+    c = align_bones(q, np.tile(ax, (600, 1)), nr, out=np.empty_like(q))
+    assert np.array_equal(a.view(np.uint32), c.view(np.uint32))
+    b = align_bones(q, (ax * F(3.7)).astype(F), nr, out=np.empty_like(q))
+    d = np.minimum(np.abs(a - b).max(1), np.abs(a + b).max(1))
+    assert d.max() < 1e-5
     for bad in (np.zeros(3, F), np.array([np.nan, 1, 0], F), np.array([np.inf, 0, 0], F)):
         out = np.full_like(q, 7.0)
         align_bones(q, bad, nr, out=out)
@@ -636,3 +637,37 @@ def test_shared_axis_is_normalised_and_checked_once():
     good = np.setdiff1d(np.arange(600), [7, 9])
     assert np.isfinite(res[good]).all()
     assert angle(world_axis(res[good], ax), nr[good]).max() <= 1e-4
+
+
+@pytest.mark.parametrize("shared_axis", [False, True])
+def test_vectors_too_long_for_float32_products_leave_the_bone(shared_axis):
+    """Finite in, finite out at any magnitude: a rotation of norm 1e4 or a normal of length
+    1e12 would overflow the float32 products (|c'|^2 grows as |a|^6 |n|^2), so such a bone is
+    left exactly as it was; moderately long ones are still solved."""
+    rng, q, ax, nr = random_case(64, 24)
+    if shared_axis:
+        ax = ax[0].copy()
+    q[:8] *= F(1e4)
+    nr[8:16] *= F(1e12)
+    nr[16:24] *= F(1e3)                                   # long, but in range: solved
+    for w, lim in ((1.0, math.pi), (0.5, 2.0)):
+        out = align_bones(q, ax, nr, w, None, lim, out=np.empty_like(q))
+        assert np.isfinite(out).all()
+        assert np.array_equal(out[:16], q[:16])
+        axx = ax if shared_axis else ax[16:]
+        if w == 1.0:
+            assert angle(world_axis(out[16:], axx), nr[16:]).max() <= 1e-4
+
+
+@pytest.mark.parametrize("shared_axis", [False, True])
+def test_limit_holds_for_slightly_non_unit_rotations(shared_axis):
+    """Rotations a little off unit length (drifted or decompressed data, |q| - 1 = 1e-4) still
+    never get a correction past the limit, on either path."""
+    rng, q, ax, nr = random_case(20000, 25)
+    if shared_axis:
+        ax = ax[0].copy()
+    q = (q * F(1 + 1e-4)).astype(F)
+    for w, lim in ((1.0, 0.3), (1.0, 1.0), (0.7, 0.3)):
+        out = align_bones(q, ax, nr, w, None, lim, out=np.empty_like(q))
+        corr = correction(q, out).magnitude()
+        assert corr.max() <= w * lim + 1e-6, (w, lim, corr.max() - w * lim)

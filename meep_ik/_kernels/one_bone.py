@@ -29,11 +29,10 @@ Alignment, per bone (all float32, branch-free so the batch loops vectorise):
   ``_fast_arc``): one sqrt, one division, no polynomials.  It agrees with the angle path to
   float32 rounding, and which path a bone takes depends on that bone's values alone
   (``_fast_ok``), so a batch still equals its single-bone calls bit for bit.
-* A shared (3,) axis is normalised once per call, so ``|a|^2 = 1`` is a constant and its
-  products fold away (NaN / inf in a rotation is then caught through ``a . n``).
 
-A weight <= 0 (or NaN), a zero normal or axis, or any NaN / inf in the bone's rotation, axis,
-normal or parent leaves the bone's quaternion bit-for-bit unchanged (finite in, finite out).
+A weight <= 0 (or NaN), a zero normal or axis, any NaN / inf in the bone's rotation, axis,
+normal or parent, or vectors too long for float32 products (``_arc_axis``) leave the bone's
+quaternion bit-for-bit unchanged (finite in, finite out).
 
 The batch kernel (``align_range``) runs short loops per block of ``BLOCK`` bones, joined by a
 struct-of-arrays scratch buffer that stays in L1 (see there): one loop with all the math is
@@ -69,6 +68,8 @@ _HALF = F(0.5)
 _ZERO = F(0.0)
 _TINY = F(1e-30)
 _BIG = F(1e30)
+_LA_MAX = F(1e9)    # |a|^2 and |a|^2 |n|^2 bounds of an active bone (see ``_arc_axis``)
+_LAL_MAX = F(1e18)
 _INF = F(np.inf)
 _TAN_PI8 = F(0.41421356237309503)
 _PI4 = F(math.pi / 4)
@@ -136,63 +137,6 @@ def _pick3_impl(a, af, j):
     return None
 
 
-def axis_norm2(axes, ax, ay, az):  # pragma: no cover
-    """``|a|^2`` of the world axis: the constant 1 for a shared (3,) axis (normalised by
-    ``unit_shared_axis``; a unit rotation keeps it unit), the dot product for (n, 3) axes."""
-    raise NotImplementedError
-
-
-@overload(axis_norm2, jit_options=dict(cache=True), inline="always")
-def _axis_norm2_impl(axes, ax, ay, az):
-    if isinstance(axes, types.Array) and axes.ndim == 1:
-        return lambda axes, ax, ay, az: _ONE
-    if isinstance(axes, types.Array) and axes.ndim == 2:
-        return lambda axes, ax, ay, az: _dot3(ax, ay, az, ax, ay, az)
-    return None
-
-
-def is_shared(axes):  # pragma: no cover
-    """True (a compile-time constant) for a shared (3,) axis."""
-    raise NotImplementedError
-
-
-@overload(is_shared, jit_options=dict(cache=True), inline="always")
-def _is_shared_impl(axes):
-    if isinstance(axes, types.Array):
-        shared = axes.ndim == 1
-        return lambda axes: shared
-    return None
-
-
-def unit_shared_axis(axes):  # pragma: no cover
-    """``(axes / |axes|, True)`` for a shared (3,) axis (``(axes, False)`` for a zero or
-    non-finite one: every bone stays as it was), ``(axes, True)`` for (n, 3) axes."""
-    raise NotImplementedError
-
-
-@overload(unit_shared_axis, jit_options=dict(cache=True))
-def _unit_shared_axis_impl(axes):
-    if isinstance(axes, types.Array) and axes.ndim == 1:
-        def impl(axes):
-            x = np.float64(axes[0])
-            y = np.float64(axes[1])
-            z = np.float64(axes[2])
-            l2 = x * x + y * y + z * z
-            u = np.empty(3, np.float32)
-            if not (l2 > 1e-12 and l2 < 1e30):      # zero, NaN or inf: no bone moves
-                u[:] = axes
-                return u, False
-            r = 1.0 / math.sqrt(l2)
-            u[0] = x * r
-            u[1] = y * r
-            u[2] = z * r
-            return u, True
-        return impl
-    if isinstance(axes, types.Array) and axes.ndim == 2:
-        return lambda axes: (axes, True)
-    return None
-
-
 # --------------------------------------------------------------------- float32 math
 
 
@@ -216,9 +160,9 @@ def _qmul(ax, ay, az, aw, bx, by, bz, bw):
 
 @jit_inline
 def _rotate(qx, qy, qz, qw, vx, vy, vz):
-    """q v q* for a unit q: v + w t + q_v x t with t = q_v x 2v (``2v`` is loop-invariant
-    for a shared axis, and ``v + w t`` rides in the cross product's fma chain: 15 operations
-    instead of 18)."""
+    """q v q* for a unit q: v + w t + q_v x t with t = q_v x 2v (``v + w t`` rides in the
+    cross product's fma chain; ``2v`` is loop-invariant for a shared axis: 15 operations per
+    bone instead of 18 there, 18 with per-bone axes)."""
     tx, ty, tz = _cross(qx, qy, qz, vx + vx, vy + vy, vz + vz)
     return (fma(qy, tz, fma(-qz, ty, fma(qw, tx, vx))),
             fma(qz, tx, fma(-qx, tz, fma(qw, ty, vy))),
@@ -236,25 +180,26 @@ def _half_limit(lim):
 
 
 @jit_inline
-def _arc_axis(ax, ay, az, nx, ny, nz, w, la, check_d):
+def _arc_axis(ax, ay, az, nx, ny, nz, w):
     """Step 1 of the shortest arc turning a toward n (neither needs unit length).
 
-    ``la`` is ``|a|^2``: computed by the caller, or the constant 1 for a shared axis the
-    kernel has normalised (a unit q keeps it unit); ``check_d`` (a compile-time constant,
-    True with that constant) catches NaN / inf in ``a`` through ``a . n`` instead of ``la``.
     Returns ``(cx, cy, cz, xs, ms, ym, wa)``: the rotation axis ``a x n`` made exactly
     perpendicular to ``a`` and scaled by ``|a|^2``, ``xs = (a . n) |a|^2`` and
     ``ms = |a| |n| |a|^2`` (the same scale), ``ym`` = 0 for (near) parallel or opposite
     vectors (then the caller replaces the axis by ``_perpendicular(a)``), else 1, and the
-    weight ``wa`` (0 for an inactive bone: w == 0, a zero vector, or NaN / inf anywhere).
+    weight ``wa`` (0 for an inactive bone: w == 0, a zero vector, NaN / inf anywhere, or
+    vectors so long that the products below would overflow float32: ``|a|^2 >= 1e9``, i.e.
+    a rotation of norm ~178 or more, or ``|a|^2 |n|^2 >= 1e18``).
     """
+    la = _dot3(ax, ay, az, ax, ay, az)
     ln = _dot3(nx, ny, nz, nx, ny, nz)
     cx, cy, cz = _cross(ax, ay, az, nx, ny, nz)
     cc = _dot3(cx, cy, cz, cx, cy, cz)
     d = _dot3(ax, ay, az, nx, ny, nz)
+    lal = la * ln
+    # |c'|^2 (below) reaches |a|^6 |n|^2 = la^2 lal: bounded by 1e36 (NaN fails every test)
     active = ((w > _ZERO) & (la > F(1e-12)) & (ln > F(1e-12))
-              & (la < _BIG) & (ln < _BIG)       # NaN / inf anywhere: inactive
-              & ((abs(d) < _BIG) | (not check_d)))
+              & (la < _LA_MAX) & (lal < _LAL_MAX))
     # make the axis exactly perpendicular to a: near 180 degrees a x n is tiny and its
     # rounding tilts it toward a, and a half turn about a tilted axis misses by twice the
     # tilt (measured 0.1 rad at 180 - 1e-5 degrees without this)
@@ -262,7 +207,6 @@ def _arc_axis(ax, ay, az, nx, ny, nz, w, la, check_d):
     cx = fma(cx, la, -(ca * ax))
     cy = fma(cy, la, -(ca * ay))
     cz = fma(cz, la, -(ca * az))
-    lal = la * ln
     ym = _ZERO if cc <= F(1e-14) * lal else _ONE
     wa = w if active else _ZERO
     return cx, cy, cz, d * la, la * math.sqrt(lal), ym, wa
@@ -456,15 +400,14 @@ def shortest_arc_delta(ax, ay, az, nx, ny, nz, weight, limit):
     """World-space delta rotation (x, y, z, w) turning ``a`` toward ``n`` (scalar form).
 
     The shortest arc clamped to ``limit`` radians, then scaled by ``weight`` (slerp from
-    identity); identity for weight 0.  For other kernels (2BIK) and tests.  The same inline
-    helpers and the same choice of path (exact arc or angle) as the batch loops.
+    identity); identity for weight 0.  For scalar callers and tests: the same inline helpers
+    and the same choice of path (exact arc or angle) as the batch loops.
     """
     w = _clamp_w(F(weight))
     ax = F(ax)
     ay = F(ay)
     az = F(az)
-    cx, cy, cz, xs, ms, ym, wa = _arc_axis(ax, ay, az, F(nx), F(ny), F(nz), w,
-                                           _dot3(ax, ay, az, ax, ay, az), False)
+    cx, cy, cz, xs, ms, ym, wa = _arc_axis(ax, ay, az, F(nx), F(ny), F(nz), w)
     if ym == _ZERO:
         cx, cy, cz = _perpendicular(ax, ay, az)
     if _fast_ok(wa, ym, xs, ms, _limit_cos(F(limit))):
@@ -587,10 +530,6 @@ def align_range(rot, parents, axes, normals, weight, limit, out, buf):
     """
     prefer_512_bit_vectors()
     cl = scalar_limit_cos(limit)
-    axes, axis_ok = unit_shared_axis(axes)
-    if not axis_ok:              # a zero / non-finite shared axis: every bone as it was
-        out[:] = rot
-        return
     rf = rot.reshape(rot.size)
     pf = flat(parents)
     nf = normals.reshape(normals.size)
@@ -617,9 +556,7 @@ def align_range(rot, parents, axes, normals, weight, limit, out, buf):
             buf[_QW + i] = qw
             w = _clamp_w(pick(weight, k))
             cx, cy, cz, xs, ms, ym, wa = _arc_axis(ax, ay, az,
-                                                   nf[j3], nf[j3 + _U1], nf[j3 + _U2], w,
-                                                   axis_norm2(axes, ax, ay, az),
-                                                   is_shared(axes))
+                                                   nf[j3], nf[j3 + _U1], nf[j3 + _U2], w)
             buf[_UX + i] = cx
             buf[_UY + i] = cy
             buf[_UZ + i] = cz

@@ -555,7 +555,8 @@ def _eligible(q, ax, nr, w, lim):
     a = world_axis(q, ax).astype(F)
     got = []
     for i in range(len(q)):
-        cx, cy, cz, xs, ms, ym, wa = K._arc_axis(*a[i], *nr[i], F(w[i]))
+        cx, cy, cz, xs, ms, wa = K._arc_axis(*a[i], *nr[i], F(w[i]))
+        ym = K._nondegenerate(F(F(cx) * F(cx) + F(cy) * F(cy) + F(cz) * F(cz)), F(ms))
         got.append(K._fast_ok(F(wa), F(ym), F(xs), F(ms), F(K._limit_cos(F(lim[i])))))
     return np.array(got)
 

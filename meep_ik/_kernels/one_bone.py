@@ -183,10 +183,10 @@ def _half_limit(lim):
 def _arc_axis(ax, ay, az, nx, ny, nz, w):
     """Step 1 of the shortest arc turning a toward n (neither needs unit length).
 
-    Returns ``(cx, cy, cz, xs, ms, ym, wa)``: the rotation axis ``a x n`` made exactly
+    Returns ``(cx, cy, cz, xs, ms, wa)``: the rotation axis ``a x n`` made exactly
     perpendicular to ``a`` and scaled by ``|a|^2``, ``xs = (a . n) |a|^2`` and
-    ``ms = |a| |n| |a|^2`` (the same scale), ``ym`` = 0 for (near) parallel or opposite
-    vectors (then the caller replaces the axis by ``_perpendicular(a)``), else 1, and the
+    ``ms = |a| |n| |a|^2`` (the same scale; ``_nondegenerate`` then tells (near) parallel and
+    opposite vectors), and the
     weight ``wa`` (0 for an inactive bone: w == 0, a zero vector, NaN / inf anywhere, or
     vectors so long that the products below would overflow float32: ``|a|^2 >= 1e9``, i.e.
     a rotation of norm ~178 or more, or ``|a|^2 |n|^2 >= 1e18``).
@@ -194,7 +194,6 @@ def _arc_axis(ax, ay, az, nx, ny, nz, w):
     la = _dot3(ax, ay, az, ax, ay, az)
     ln = _dot3(nx, ny, nz, nx, ny, nz)
     cx, cy, cz = _cross(ax, ay, az, nx, ny, nz)
-    cc = _dot3(cx, cy, cz, cx, cy, cz)
     d = _dot3(ax, ay, az, nx, ny, nz)
     lal = la * ln
     # |c'|^2 (below) reaches |a|^6 |n|^2 = la^2 lal: bounded by 1e36 (NaN fails every test)
@@ -207,9 +206,17 @@ def _arc_axis(ax, ay, az, nx, ny, nz, w):
     cx = fma(cx, la, -(ca * ax))
     cy = fma(cy, la, -(ca * ay))
     cz = fma(cz, la, -(ca * az))
-    ym = _ZERO if cc <= F(1e-14) * lal else _ONE
     wa = w if active else _ZERO
-    return cx, cy, cz, d * la, la * math.sqrt(lal), ym, wa
+    return cx, cy, cz, d * la, la * math.sqrt(lal), wa
+
+
+@jit_inline
+def _nondegenerate(cc, ms):
+    """1 for an ordinary arc, 0 for (near) parallel or opposite vectors (``|a x n|^2 <=
+    1e-14 |a|^2 |n|^2``, from ``cc = |c|^2`` and ``ms`` of ``_arc_axis``, both scaled by
+    ``|a|^4``): then the axis is ``_perpendicular(a)``.  Tested where ``|c|^2`` is needed
+    anyway (the exact arc, the angle), not in the first loop: ~3% of a batch."""
+    return _ZERO if cc <= F(1e-14) * (ms * ms) else _ONE
 
 
 @jit_inline
@@ -229,9 +236,10 @@ def _perpendicular(ax, ay, az):
 
 
 @jit_inline
-def _arc_angle(cx, cy, cz, xs, ms, ym):
+def _arc_angle(cx, cy, cz, cc, xs, ms, ym):
     """Step 2: ``(ux, uy, uz, z, b2, s2)``, the unit axis and the half angle of the arc as
-    ``theta / 2 = b2 + s2 * atan(z)`` with ``|z| <= tan(pi/8)``.
+    ``theta / 2 = b2 + s2 * atan(z)`` with ``|z| <= tan(pi/8)`` (``cc = |c|^2``; ``ym`` from
+    ``_nondegenerate``, 0 with the fallback axis).
 
     Half-angle formulas, free of cancellation at every angle: with ``y = |a x n|``,
     ``x = a . n``, ``m = |a| |n|`` (all times ``|a|^2``), ``tan(theta/2) = y / (m + x)`` for
@@ -240,7 +248,7 @@ def _arc_angle(cx, cy, cz, xs, ms, ym):
     atan((r - 1) / (r + 1))`` for ``r > tan(pi/8)``.  One sqrt and one division (shared by
     ``z`` and ``1 / |axis|``).
     """
-    L = math.sqrt(_dot3(cx, cy, cz, cx, cy, cz))  # |a x n| * |a|^2 (or the fallback's length)
+    L = math.sqrt(cc)                             # |a x n| * |a|^2 (or the fallback's length)
     y = L * ym                                    # 0 for parallel / opposite
     den = ms + abs(xs)                            # (m + |x|) * |a|^2
     big = y > _TAN_PI8 * den
@@ -323,13 +331,12 @@ def _fast_ok(wa, ym, xs, ms, cl):
 
 
 @jit_inline
-def _fast_arc(cx, cy, cz, xs, ms):
+def _fast_arc(cx, cy, cz, cc, xs, ms):
     """The shortest arc's quaternion ``(dx, dy, dz, dw)`` from ``_arc_axis``'s outputs (all
-    scaled by ``|a|^2``): with ``P = m + |x|``, ``(c, P)`` for ``x >= 0`` and
+    scaled by ``|a|^2``; ``cc = |c|^2``): with ``P = m + |x|``, ``(c, P)`` for ``x >= 0`` and
     ``(c P, |c|^2)`` for ``x < 0`` (``m + x = |c|^2 / (m - x)``: no cancellation near 180
     degrees), normalised.  One sqrt and one division."""
     P = ms + abs(xs)
-    cc = _dot3(cx, cy, cz, cx, cy, cz)
     E = fma(P, P, cc)
     pos = xs >= _ZERO
     N2 = E if pos else cc * E
@@ -407,12 +414,15 @@ def shortest_arc_delta(ax, ay, az, nx, ny, nz, weight, limit):
     ax = F(ax)
     ay = F(ay)
     az = F(az)
-    cx, cy, cz, xs, ms, ym, wa = _arc_axis(ax, ay, az, F(nx), F(ny), F(nz), w)
+    cx, cy, cz, xs, ms, wa = _arc_axis(ax, ay, az, F(nx), F(ny), F(nz), w)
+    cc = _dot3(cx, cy, cz, cx, cy, cz)
+    ym = _nondegenerate(cc, ms)
     if ym == _ZERO:
         cx, cy, cz = _perpendicular(ax, ay, az)
+        cc = _dot3(cx, cy, cz, cx, cy, cz)
     if _fast_ok(wa, ym, xs, ms, _limit_cos(F(limit))):
-        return _fast_arc(cx, cy, cz, xs, ms)
-    ux, uy, uz, z, b2, s2 = _arc_angle(cx, cy, cz, xs, ms, ym)
+        return _fast_arc(cx, cy, cz, cc, xs, ms)
+    ux, uy, uz, z, b2, s2 = _arc_angle(cx, cy, cz, cc, xs, ms, ym)
     sn, cs = _arc_sincos(z, b2, s2, wa, _half_limit(F(limit)))
     return ux * sn, uy * sn, uz * sn, cs
 
@@ -493,8 +503,8 @@ def _input_rotation_impl(parents, buf, i):
 
 BLOCK = 256
 # rows of the stage buffer (structure of arrays, BLOCK floats each)
-NBUF = 24           # the last 8 rows only with parents (untouched otherwise: no cache cost)
-(_QX, _QY, _QZ, _QW, _UX, _UY, _UZ, _Z, _B2, _S2, _WA, _FA, _DX, _DY, _DZ, _DW,
+NBUF = 25           # the last 8 rows only with parents (untouched otherwise: no cache cost)
+(_QX, _QY, _QZ, _QW, _UX, _UY, _UZ, _Z, _B2, _S2, _WA, _FA, _DX, _DY, _DZ, _DW, _DG,
  _LX, _LY, _LZ, _LW, _PX, _PY, _PZ, _PW) = (U(r * BLOCK) for r in range(NBUF))
 _SN = _Z           # loop 3 overwrites the rows it has read
 _CS = _B2
@@ -514,11 +524,11 @@ def align_range(rot, parents, axes, normals, weight, limit, out, buf):
     Per block of ``BLOCK`` bones, loops joined by ``buf`` (struct of arrays, in L1):
     (1) the world rotation (parent * local), the axis in world space and the cross / dot
     products (``_arc_axis``); (F) if any bone has full weight, the exact arcs and which
-    bones may use them (``_fast_ok``, ``_fast_arc``); then, unless every bone took the exact
-    arc, the angle path: a fix-up of the rare parallel / opposite bones, (2) the sqrt and
-    division (``_arc_angle``), (3) the polynomials (``_arc_sincos``) and the delta (kept
-    from (F) where a bone may use the exact arc); (4) the product of the delta with the
-    rotation, the parent frame, renormalisation and the interleaved store.
+    bones may use them (``_nondegenerate``, ``_fast_ok``, ``_fast_arc``); then, unless every
+    bone took the exact arc, the angle path: (2) the sqrt and division (``_arc_angle``), a
+    fix-up of the rare parallel / opposite bones, (3) the polynomials (``_arc_sincos``) and
+    the delta (kept from (F) where a bone may use the exact arc); (4) the product of the
+    delta with the rotation, the parent frame, renormalisation and the interleaved store.
     As one loop the per-bone chain is longer than the reorder window can overlap
     (latency-bound: 7 ns per bone); split, consecutive bones overlap (3.1 ns with 256-bit
     vectors; a fifth split, rotation apart from the products, gains at 256 bits and loses
@@ -541,7 +551,6 @@ def align_range(rot, parents, axes, normals, weight, limit, out, buf):
         ub = U(b)
         u4 = _U4 * ub
         u3 = _U3 * ub
-        anydeg = False
         anyfull = False
         for i in range(m):
             k = ub + i
@@ -555,27 +564,29 @@ def align_range(rot, parents, axes, normals, weight, limit, out, buf):
             buf[_QZ + i] = qz
             buf[_QW + i] = qw
             w = _clamp_w(pick(weight, k))
-            cx, cy, cz, xs, ms, ym, wa = _arc_axis(ax, ay, az,
-                                                   nf[j3], nf[j3 + _U1], nf[j3 + _U2], w)
+            cx, cy, cz, xs, ms, wa = _arc_axis(ax, ay, az, nf[j3], nf[j3 + _U1], nf[j3 + _U2], w)
             buf[_UX + i] = cx
             buf[_UY + i] = cy
             buf[_UZ + i] = cz
             buf[_Z + i] = xs
             buf[_S2 + i] = ms
-            buf[_B2 + i] = ym
             buf[_WA + i] = wa
-            anydeg |= ym == _ZERO     # (a bool reduction: an int64 one halves the SIMD width)
-            anyfull |= wa >= _ONE
+            anyfull |= wa >= _ONE     # (a bool reduction: an int64 one halves the SIMD width)
         # the exact-arc path for full-weight bones within their limit (see ``_fast_arc``)
         allfast = False
         anyfast = False
         if anyfull:
             allfast = True
             for i in range(m):
+                cx = buf[_UX + i]
+                cy = buf[_UY + i]
+                cz = buf[_UZ + i]
                 xs = buf[_Z + i]
                 ms = buf[_S2 + i]
-                ok = _fast_ok(buf[_WA + i], buf[_B2 + i], xs, ms, limit_cos(limit, cl, ub + i))
-                dx, dy, dz, dw = _fast_arc(buf[_UX + i], buf[_UY + i], buf[_UZ + i], xs, ms)
+                cc = _dot3(cx, cy, cz, cx, cy, cz)
+                ok = _fast_ok(buf[_WA + i], _nondegenerate(cc, ms), xs, ms,
+                              limit_cos(limit, cl, ub + i))
+                dx, dy, dz, dw = _fast_arc(cx, cy, cz, cc, xs, ms)
                 buf[_FA + i] = _ONE if ok else _ZERO
                 buf[_DX + i] = dx
                 buf[_DY + i] = dy
@@ -584,25 +595,43 @@ def align_range(rot, parents, axes, normals, weight, limit, out, buf):
                 allfast &= ok
                 anyfast |= ok
         if not allfast:          # the angle path, for the other bones
-            if anydeg:               # rare: (near) parallel / opposite bones get e x a
-                for i in range(m):    # (the world axis recomputed: cheaper than 3 stored rows)
-                    if buf[_B2 + i] == _ZERO:
-                        vx, vy, vz = pick3(axes, af, u3 + _U3 * i)
-                        ax, ay, az = _rotate(buf[_QX + i], buf[_QY + i], buf[_QZ + i], buf[_QW + i],
-                                             vx, vy, vz)
-                        px, py, pz = _perpendicular(ax, ay, az)
-                        buf[_UX + i] = px
-                        buf[_UY + i] = py
-                        buf[_UZ + i] = pz
+            anydeg = False
             for i in range(m):
-                ux, uy, uz, z, b2, s2 = _arc_angle(buf[_UX + i], buf[_UY + i], buf[_UZ + i],
-                                                   buf[_Z + i], buf[_S2 + i], buf[_B2 + i])
+                cx = buf[_UX + i]
+                cy = buf[_UY + i]
+                cz = buf[_UZ + i]
+                xs = buf[_Z + i]
+                ms = buf[_S2 + i]
+                cc = _dot3(cx, cy, cz, cx, cy, cz)
+                ym = _nondegenerate(cc, ms)
+                ux, uy, uz, z, b2, s2 = _arc_angle(cx, cy, cz, cc, xs, ms, ym)
                 buf[_UX + i] = ux
                 buf[_UY + i] = uy
                 buf[_UZ + i] = uz
                 buf[_Z + i] = z
                 buf[_B2 + i] = b2
                 buf[_S2 + i] = s2
+                buf[_DG + i] = ym
+                anydeg |= ym == _ZERO
+            if anydeg:               # rare: (near) parallel / opposite bones, again with e x a
+                for i in range(m):    # (the world axis recomputed: cheaper than 3 stored rows)
+                    if buf[_DG + i] == _ZERO:
+                        vx, vy, vz = pick3(axes, af, u3 + _U3 * i)
+                        ax, ay, az = _rotate(buf[_QX + i], buf[_QY + i], buf[_QZ + i], buf[_QW + i],
+                                             vx, vy, vz)
+                        w = _clamp_w(pick(weight, ub + i))
+                        _, _, _, xs, ms, _ = _arc_axis(ax, ay, az, nf[u3 + _U3 * i],
+                                                       nf[u3 + _U3 * i + _U1],
+                                                       nf[u3 + _U3 * i + _U2], w)
+                        px, py, pz = _perpendicular(ax, ay, az)
+                        ux, uy, uz, z, b2, s2 = _arc_angle(px, py, pz, _dot3(px, py, pz, px, py, pz),
+                                                           xs, ms, _ZERO)
+                        buf[_UX + i] = ux
+                        buf[_UY + i] = uy
+                        buf[_UZ + i] = uz
+                        buf[_Z + i] = z
+                        buf[_B2 + i] = b2
+                        buf[_S2 + i] = s2
             if anyfast:
                 for i in range(m):        # a mixed block: keep the exact arcs
                     sn, cs = _arc_sincos(buf[_Z + i], buf[_B2 + i], buf[_S2 + i], buf[_WA + i],

@@ -5,7 +5,8 @@ pure-Python reference (on a 2,000-bone subset, compared per bone), in one run.
 
 Issue targets: <= 2 ns per bone on one core, >= 300x the reference.  The headline line is a
 shared axis at full weight (every bone within its limit takes the exact-arc path); also: the
-same at weight 0.5 (the angle path), per-bone axes and weights, parent rotations, in place,
+same at weight 0.5 (the angle path), per-bone axes and weights (also at full weight, as
+the ECS passes them), parent rotations, in place,
 parallel, per-call overhead, and the whole terrain flow (two raycast passes + alignment) per
 bone.  Warm-up calls first: compilation / cache loading
 is never timed.
@@ -68,6 +69,22 @@ def test_njit_per_bone(benchmark, record, bones):
     out = np.empty_like(b["q"])
     _solve(benchmark, record, "1BSA 100k, per-bone axes/weights/limits [njit]",
            (b["q"], b["axes"], b["normals"], b["w"], None, b["lim"]), dict(out=out))
+
+
+@pytest.mark.parametrize("lim_value, label", [
+    (math.pi, "1BSA 100k, per-bone axes, weight 1, limit pi (all exact arcs) [njit]"),
+    (0.9 * math.pi, "1BSA 100k, per-bone axes, weight 1, limit 0.9 pi (mixed blocks) [njit]")])
+def test_njit_per_bone_full_weight(benchmark, record, bones, lim_value, label):
+    """Per-bone axes, weights and limits as the ECS passes them, at full weight (feet in
+    contact).  With limit pi every bone takes the exact arc; with Meep's default 0.9 pi the
+    ~2% of these random bones that start more than 0.9 pi away are clamped, so nearly every
+    block of 256 mixes both paths and runs both (the worst case for a full-weight batch)."""
+    b = bones
+    out = np.empty_like(b["q"])
+    w = np.ones(N, np.float32)
+    lim = np.full(N, lim_value, np.float32)
+    _solve(benchmark, record, label, (b["q"], b["axes"], b["normals"], w, None, lim),
+           dict(out=out))
 
 
 def test_njit_parents(benchmark, record, bones):

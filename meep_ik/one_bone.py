@@ -20,11 +20,16 @@ Exactly opposite axis and normal have no unique shortest arc: the half turn is a
 Full-weight bones whose correction is within the limit (a foot in contact at strength 1:
 the common case) take an exact-arc path with no angle polynomials; the rest take the angle
 path.  Both agree to float32 rounding, and a bone's path depends only on its own values.
+Bones go through the kernel 256 at a time: a group whose active bones all take the exact arc
+runs only that path, a group of partial weights only the angle path, and a group that mixes
+full-weight bones with partial-weight or clamped ones runs both (~25% more than the angle
+path alone; bones of weight 0 mix with either).
 
 Cost (one core of this project's shared 2-core Xeon, ``bench/bench_one_bone.py``, noisy by
 +-15%): 100,000 bones take ~2.0-2.2 ns per bone with a shared axis at full weight (exact
-arcs), ~2.6 ns with a shared axis at partial weight (the angle path), ~3.2 ns with per-bone
-axes / weights / limits, ~4 ns with parent rotations too; ~5 us per call (argument
+arcs), ~2.4-2.6 ns with a shared axis at partial weight (the angle path), ~2.9 ns with
+per-bone axes / limits at full weight, ~3.2 ns with per-bone partial weights, ~3.9 ns when
+every group mixes both paths, ~4 ns with parent rotations too; ~5 us per call (argument
 checks); ~2,700x the pure-Python reference.  The kernel is compute-bound (about the same per
 bone on a 4,096-bone batch that stays in cache; see ``meep_ik._kernels.one_bone``).
 """

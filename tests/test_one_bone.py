@@ -556,7 +556,7 @@ def _eligible(q, ax, nr, w, lim):
     got = []
     for i in range(len(q)):
         cx, cy, cz, xs, ms, wa = K._arc_axis(*a[i], *nr[i], F(w[i]))
-        ym = K._nondegenerate(F(F(cx) * F(cx) + F(cy) * F(cy) + F(cz) * F(cz)), F(ms))
+        ym = K._nondegenerate(F(F(cx) * F(cx) + F(cy) * F(cy) + F(cz) * F(cz)), F(ms), F(xs))
         got.append(K._fast_ok(F(wa), F(ym), F(xs), F(ms), F(K._limit_cos(F(lim[i])))))
     return np.array(got)
 
@@ -672,3 +672,17 @@ def test_limit_holds_for_slightly_non_unit_rotations(shared_axis):
         out = align_bones(q, ax, nr, w, None, lim, out=np.empty_like(q))
         corr = correction(q, out).magnitude()
         assert corr.max() <= w * lim + 1e-6, (w, lim, corr.max() - w * lim)
+
+
+def test_aligned_bones_need_no_fallback_and_stay_put():
+    """Bones already aligned (exactly or to float32 rounding: a second solve, a flat foot on
+    flat ground) take the regular paths, not the opposite-vector fallback: a second solve at
+    full weight is eligible for the exact arc everywhere and moves nothing measurably."""
+    rng, q, ax, nr = random_case(2000, 26)
+    once = align_bones(q.copy(), ax, nr)
+    one = np.ones(2000, F)
+    assert _eligible(once, ax, nr, one, np.full(2000, math.pi, F)).all()
+    twice = align_bones(once.copy(), ax, nr)
+    assert correction(once, twice).magnitude().max() < 1e-6
+    half = align_bones(once.copy(), ax, nr, strength=0.5)
+    assert np.isfinite(half).all() and correction(once, half).magnitude().max() < 1e-6

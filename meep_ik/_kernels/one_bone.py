@@ -8,8 +8,8 @@ Alignment, per bone (all float32, branch-free so the batch loops vectorise):
   degrees (no ``acos`` of a rounded dot product, no cancellation near 180): with
   ``y = |a x n|``, ``x = a . n``, ``m = |a| |n|``, ``theta / 2 = atan(y / (m + x))`` for
   ``x >= 0`` and ``pi/2 - atan(y / (m - x))`` for ``x < 0`` (see ``_arc_angle``).  Rotation
-  axis ``a x n`` made exactly perpendicular to ``a``, or, for (near) parallel and opposite
-  vectors, ``e x a`` with ``e`` the world axis least aligned with ``a`` (the rule of
+  axis ``a x n`` made exactly perpendicular to ``a``, or, for (near) opposite vectors,
+  ``e x a`` with ``e`` the world axis least aligned with ``a`` (the rule of
   ``quat.v_any_perpendicular``).  That is the shortest arc: no twist about the normal.
 * Clamp and blend: ``g = w * min(theta / 2, limit / 2)`` with ``w = strength * influence``
   in [0, 1]; ``delta = (u sin g, cos g)`` is exactly ``slerp(identity, clamped arc, w)`` (the
@@ -185,9 +185,8 @@ def _arc_axis(ax, ay, az, nx, ny, nz, w):
 
     Returns ``(cx, cy, cz, xs, ms, wa)``: the rotation axis ``a x n`` made exactly
     perpendicular to ``a`` and scaled by ``|a|^2``, ``xs = (a . n) |a|^2`` and
-    ``ms = |a| |n| |a|^2`` (the same scale; ``_nondegenerate`` then tells (near) parallel and
-    opposite vectors), and the
-    weight ``wa`` (0 for an inactive bone: w == 0, a zero vector, NaN / inf anywhere, or
+    ``ms = |a| |n| |a|^2`` (the same scale; ``_nondegenerate`` then tells (near) opposite
+    vectors), and the weight ``wa`` (0 for an inactive bone: w == 0, a zero vector, NaN / inf anywhere, or
     vectors so long that the products below would overflow float32: ``|a|^2 >= 1e9``, i.e.
     a rotation of norm ~178 or more, or ``|a|^2 |n|^2 >= 1e18``).
     """
@@ -211,12 +210,14 @@ def _arc_axis(ax, ay, az, nx, ny, nz, w):
 
 
 @jit_inline
-def _nondegenerate(cc, ms):
-    """1 for an ordinary arc, 0 for (near) parallel or opposite vectors (``|a x n|^2 <=
-    1e-14 |a|^2 |n|^2``, from ``cc = |c|^2`` and ``ms`` of ``_arc_axis``, both scaled by
-    ``|a|^4``): then the axis is ``_perpendicular(a)``.  Tested where ``|c|^2`` is needed
-    anyway (the exact arc, the angle), not in the first loop: ~3% of a batch."""
-    return _ZERO if cc <= F(1e-14) * (ms * ms) else _ONE
+def _nondegenerate(cc, ms, xs):
+    """1 for an ordinary arc, 0 for (near) opposite vectors (``|a x n|^2 <= 1e-14 |a|^2
+    |n|^2`` and ``a . n < 0``, from ``cc = |c|^2``, ``ms`` and ``xs`` of ``_arc_axis``, all
+    scaled by powers of ``|a|^2``): then the axis is ``_perpendicular(a)``.  (Near) parallel
+    vectors need no fallback: both paths turn them by ~0 about whatever ``c`` is, and
+    ``c = 0`` gives exactly no turn.  Tested where ``|c|^2`` is needed anyway (the exact
+    arc, the angle), not in the first loop: ~3% of a batch."""
+    return _ZERO if (cc <= F(1e-14) * (ms * ms)) & (xs < _ZERO) else _ONE
 
 
 @jit_inline
@@ -249,7 +250,7 @@ def _arc_angle(cx, cy, cz, cc, xs, ms, ym):
     ``z`` and ``1 / |axis|``).
     """
     L = math.sqrt(cc)                             # |a x n| * |a|^2 (or the fallback's length)
-    y = L * ym                                    # 0 for parallel / opposite
+    y = L * ym                                    # 0 for (near) opposite
     den = ms + abs(xs)                            # (m + |x|) * |a|^2
     big = y > _TAN_PI8 * den
     num = (y - den) if big else y
@@ -323,7 +324,7 @@ def _limit_cos(lim):
 
 @jit_inline
 def _fast_ok(wa, ym, xs, ms, cl):
-    """Whether a bone takes the exact-arc path: full weight, not (near) parallel / opposite,
+    """Whether a bone takes the exact-arc path: full weight, not (near) opposite,
     vectors in the range of ``_FAST_MS_*``, and an arc within the limit (``a . n >= |a| |n|
     cos(limit)``, cos with the margin)."""
     return ((wa >= _ONE) & (ym != _ZERO) & (ms >= _FAST_MS_MIN) & (ms <= _FAST_MS_MAX)
@@ -416,7 +417,7 @@ def shortest_arc_delta(ax, ay, az, nx, ny, nz, weight, limit):
     az = F(az)
     cx, cy, cz, xs, ms, wa = _arc_axis(ax, ay, az, F(nx), F(ny), F(nz), w)
     cc = _dot3(cx, cy, cz, cx, cy, cz)
-    ym = _nondegenerate(cc, ms)
+    ym = _nondegenerate(cc, ms, xs)
     if ym == _ZERO:
         cx, cy, cz = _perpendicular(ax, ay, az)
         cc = _dot3(cx, cy, cz, cx, cy, cz)
@@ -526,7 +527,7 @@ def align_range(rot, parents, axes, normals, weight, limit, out, buf):
     products (``_arc_axis``); (F) if any bone has full weight, the exact arcs and which
     bones may use them (``_nondegenerate``, ``_fast_ok``, ``_fast_arc``); then, unless every
     bone took the exact arc, the angle path: (2) the sqrt and division (``_arc_angle``), a
-    fix-up of the rare parallel / opposite bones, (3) the polynomials (``_arc_sincos``) and
+    fix-up of the rare (near) opposite bones, (3) the polynomials (``_arc_sincos``) and
     the delta (kept from (F) where a bone may use the exact arc); (4) the product of the
     delta with the rotation, the parent frame, renormalisation and the interleaved store.
     As one loop the per-bone chain is longer than the reorder window can overlap
@@ -584,15 +585,17 @@ def align_range(rot, parents, axes, normals, weight, limit, out, buf):
                 xs = buf[_Z + i]
                 ms = buf[_S2 + i]
                 cc = _dot3(cx, cy, cz, cx, cy, cz)
-                ok = _fast_ok(buf[_WA + i], _nondegenerate(cc, ms), xs, ms,
-                              limit_cos(limit, cl, ub + i))
+                wa = buf[_WA + i]
+                ok = _fast_ok(wa, _nondegenerate(cc, ms, xs), xs, ms, limit_cos(limit, cl, ub + i))
                 dx, dy, dz, dw = _fast_arc(cx, cy, cz, cc, xs, ms)
                 buf[_FA + i] = _ONE if ok else _ZERO
                 buf[_DX + i] = dx
                 buf[_DY + i] = dy
                 buf[_DZ + i] = dz
                 buf[_DW + i] = dw
-                allfast &= ok
+                # inactive bones (weight 0: feet in the air) keep their rotation whatever the
+                # delta, so they do not make a block "mixed"
+                allfast &= ok | (wa <= _ZERO)
                 anyfast |= ok
         if not allfast:          # the angle path, for the other bones
             anydeg = False
@@ -603,7 +606,7 @@ def align_range(rot, parents, axes, normals, weight, limit, out, buf):
                 xs = buf[_Z + i]
                 ms = buf[_S2 + i]
                 cc = _dot3(cx, cy, cz, cx, cy, cz)
-                ym = _nondegenerate(cc, ms)
+                ym = _nondegenerate(cc, ms, xs)
                 ux, uy, uz, z, b2, s2 = _arc_angle(cx, cy, cz, cc, xs, ms, ym)
                 buf[_UX + i] = ux
                 buf[_UY + i] = uy
@@ -613,7 +616,7 @@ def align_range(rot, parents, axes, normals, weight, limit, out, buf):
                 buf[_S2 + i] = s2
                 buf[_DG + i] = ym
                 anydeg |= ym == _ZERO
-            if anydeg:               # rare: (near) parallel / opposite bones, again with e x a
+            if anydeg:               # rare: (near) opposite bones, again with e x a
                 for i in range(m):    # (the world axis recomputed: cheaper than 3 stored rows)
                     if buf[_DG + i] == _ZERO:
                         vx, vy, vz = pick3(axes, af, u3 + _U3 * i)

@@ -28,7 +28,8 @@ Alignment, per bone (all float32, branch-free so the batch loops vectorise):
   ``(a x n, m + x)`` normalised (written without cancellation near 180 degrees, see
   ``_fast_arc``): one sqrt, one division, no polynomials.  It agrees with the angle path to
   float32 rounding, and which path a bone takes depends on that bone's values alone
-  (``_fast_ok``), so a batch still equals its single-bone calls bit for bit.
+  (``_fast_ok``), so a batch still equals its single-bone calls bit for bit.  A block that
+  mixes both kinds of active bone runs both paths and keeps each bone's own result.
 
 A weight <= 0 (or NaN), a zero normal or axis, any NaN / inf in the bone's rotation, axis,
 normal or parent, or vectors too long for float32 products (``_arc_axis``) leave the bone's
@@ -40,7 +41,8 @@ one dependency chain per bone longer than the CPU's reorder window (measured 7 n
 latency-bound); split, 3.1 ns with 256-bit and 2.5 ns with 512-bit vectors
 (``prefer_512_bit_vectors``), and ~2.0 ns with the exact-arc path, 100,000 full-weight bones
 on one core of this project's Xeon.  Measured and not kept (A/B in one process): fusing the
-exact arc into loop 1 or into the last loop (divider work next to FP work: +1..7%),
+exact arc into loop 1, into the last loop or one lag behind loop 1 (divider work next to
+FP work: +1..9%),
 transposing rotations in and out with explicit 8-shuffle intrinsics (the same in cache, 18%
 slower at 100k: the transposes no longer overlap the math's memory traffic), prefetching
 the next block or its output lines (+15..40%), a sqrt-free reciprocal square root (no gain),

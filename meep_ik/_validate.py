@@ -88,6 +88,20 @@ def no_alias(outputs, inputs):
 
     ``outputs`` and ``inputs`` are iterables of (name, array); ``None`` entries are skipped.
     """
+    # the per-frame common case first, in plain loops (~0.5 us): distinct arrays that all
+    # own their memory cannot overlap
+    owned = set()
+    for _, a in outputs:
+        if a is not None:
+            if a.base is not None or id(a) in owned:
+                break
+            owned.add(id(a))
+    else:
+        for _, a in inputs:
+            if a is not None and (a.base is not None or id(a) in owned):
+                break
+        else:
+            return
     outs = [(n, a) for n, a in outputs if a is not None]
     ins = [(n, a) for n, a in inputs if a is not None]
     for i, (no, ao) in enumerate(outs):

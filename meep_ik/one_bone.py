@@ -137,11 +137,7 @@ def _check_align(rotations, axes, normals, strength, influence, limit, parent_ro
             inputs.append((name, a))
     if not inplace:
         inputs.append(("rotations", rotations))
-    # distinct arrays that own their data cannot overlap: the per-frame common case skips the
-    # general check (~1.5 us)
-    if out.base is not None or any(a is not None and (a is out or a.base is not None)
-                                   for _, a in inputs):
-        V.no_alias([("out", out)], inputs)
+    V.no_alias([("out", out)], inputs)
     return st, inf, lim, out, inplace
 
 

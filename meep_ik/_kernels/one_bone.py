@@ -49,10 +49,13 @@ the next block or its output lines (+15..40%), a sqrt-free reciprocal square roo
 blocks of 64..512 bones (within noise), 256-bit vectors (+30%).  What keeps
 those loops SIMD (each measured to fall back to scalar code, 4-10x slower, otherwise): flat
 1-D indexing with unsigned indices (a signed ``b + i`` gets a negative-index fix-up that LLVM
-cannot see through), every helper inlined (``jit_inline``), selects computed into variables
-before an unconditional store (a ternary inside the store became masked scatters), no int64
-reduction in a float32 loop (halves the width), no loop that reads and writes the same
-caller array (in place works because the last loop reads the rotations from the buffer).
+cannot see through), every helper inlined (``jit_inline``) and given scalars, not arrays (an
+array argument leaves reference-count calls in the loop, which keep it scalar: why loops
+that read the same rows repeat their loads rather than share a helper), selects computed
+into variables before an unconditional store (a ternary inside the store became masked
+scatters), no int64 reduction in a float32 loop (halves the width), no loop that reads and
+writes the same caller array (in place works because the last loop reads the rotations
+from the buffer).
 """
 import math
 
@@ -621,13 +624,13 @@ def align_range(rot, parents, axes, normals, weight, limit, out, buf):
             if anydeg:               # rare: (near) opposite bones, again with e x a
                 for i in range(m):    # (the world axis recomputed: cheaper than 3 stored rows)
                     if buf[_DG + i] == _ZERO:
-                        vx, vy, vz = pick3(axes, af, u3 + _U3 * i)
+                        j3 = u3 + _U3 * i
+                        vx, vy, vz = pick3(axes, af, j3)
                         ax, ay, az = _rotate(buf[_QX + i], buf[_QY + i], buf[_QZ + i], buf[_QW + i],
                                              vx, vy, vz)
                         w = _clamp_w(pick(weight, ub + i))
-                        _, _, _, xs, ms, _ = _arc_axis(ax, ay, az, nf[u3 + _U3 * i],
-                                                       nf[u3 + _U3 * i + _U1],
-                                                       nf[u3 + _U3 * i + _U2], w)
+                        _, _, _, xs, ms, _ = _arc_axis(ax, ay, az, nf[j3], nf[j3 + _U1],
+                                                       nf[j3 + _U2], w)
                         px, py, pz = _perpendicular(ax, ay, az)
                         ux, uy, uz, z, b2, s2 = _arc_angle(px, py, pz, _dot3(px, py, pz, px, py, pz),
                                                            xs, ms, _ZERO)

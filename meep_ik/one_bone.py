@@ -23,7 +23,9 @@ path.  Both agree to float32 rounding, and a bone's path depends only on its own
 Bones go through the kernel 256 at a time: a group whose active bones all take the exact arc
 runs only that path, a group of partial weights only the angle path, and a group that mixes
 full-weight bones with partial-weight or clamped ones runs both (~25% more than the angle
-path alone; bones of weight 0 mix with either).
+path alone; bones of weight 0 mix with either).  A shared axis along a coordinate axis
+(``(0, 1, 0)``, ``(0, 0, -1)``, any sign or length) takes a shorter world-axis formula, its
+own compiled variant: ~2-4% faster, the same values as the general path.
 
 Cost (one core of this project's shared 2-core Xeon, ``bench/bench_one_bone.py``, noisy by
 +-15%): 100,000 bones take ~2.0-2.2 ns per bone with a shared axis at full weight (exact
@@ -85,7 +87,8 @@ def align_bones(rotations, axes, normals, strength=1.0, influence=None, limit=ma
     ``rotations``: (n, 4) float32 unit quaternions (x, y, z, w): world rotations, or local
     ones when ``parent_rotations`` (n, 4) world rotations of the parents are given (then the
     alignment happens in world space and the new local rotation is written).
-    ``axes``: bone-local unit axis, (3,) for all bones or (n, 3) (only its direction counts).
+    ``axes``: bone-local unit axis, (3,) for all bones or (n, 3) (only its direction counts;
+    a shared coordinate axis such as (0, 1, 0) takes a slightly faster formula).
     ``normals``: (n, 3) world contact normals (any non-zero length; see below for the range).
     ``strength`` in [0, 1], ``influence`` in [0, 1] (default 1), ``limit`` >= 0 radians: each
     a number or a float32 (n,) array.
@@ -104,7 +107,7 @@ def align_bones(rotations, axes, normals, strength=1.0, influence=None, limit=ma
     weight = _weight(st, inf)
     if rotations.shape[0] == 0:
         return out
-    kernel = _K.align_parallel if parallel else _K.align_serial
+    kernel, axes = _K.kernel_for(axes, parallel)
     kernel(rotations, parent_rotations, axes, normals, weight, lim, out, inplace)
     return out
 
@@ -182,25 +185,29 @@ def align_bones_to_terrain(terrain, rotations, axes, parent_positions, bone_posi
     normals = c.normal if c.normal.dtype == np.float32 else c.normal.astype(np.float32)
     infl = c.influence if c.influence.dtype == np.float32 else c.influence.astype(np.float32)
     if n > 0:
-        kernel = _K.align_parallel if parallel else _K.align_serial
+        kernel, axes = _K.kernel_for(axes, parallel)
         kernel(rotations, parent_rotations, axes, normals, _weight(st, infl), lim, out, inplace)
     return out, Contacts(*c)
 
 
 def warmup():
     """Compile (or load from numba's disk cache) the 1BSA kernels for the common argument
-    kinds -- shared (3,) or per-bone axes, scalar or per-bone weights and limits, with and
-    without parents, in place or not, serial and parallel -- and the contact kernels.
-    Other combinations compile on first use (then come from the disk cache)."""
+    kinds -- a shared axis along y or along no coordinate axis, per-bone axes, scalar or
+    per-bone weights and limits, with and without parents, in place or not, serial and
+    parallel -- and the contact kernels.  Other combinations (a shared x or z axis among
+    them: each coordinate axis is its own compiled variant) compile on first use, ~5 s each,
+    then come from the disk cache."""
     q = np.array([[0.0, 0.0, 0.0, 1.0]], np.float32)
     a1 = np.array([0.0, 1.0, 0.0], np.float32)
+    ag = np.array([0.6, 0.8, 0.0], np.float32)
     an = a1[None, :].copy()
     nrm = np.array([[0.0, 0.0, 1.0]], np.float32)
     w = np.ones(1, np.float32)
     for par in (False, True):
-        for axes, s, lim, parents in ((a1, 1.0, math.pi, None), (a1, w, math.pi, None),
-                                      (an, w, w, None), (a1, 1.0, math.pi, q), (a1, w, math.pi, q),
-                                      (an, w, w, q)):
+        for axes, s, lim, parents in ((a1, 1.0, math.pi, None), (ag, 1.0, math.pi, None),
+                                      (a1, w, math.pi, None), (ag, w, math.pi, None),
+                                      (an, w, w, None), (a1, 1.0, math.pi, q), (ag, 1.0, math.pi, q),
+                                      (a1, w, math.pi, q), (ag, w, math.pi, q), (an, w, w, q)):
             align_bones(q.copy(), axes, nrm, s, None, lim, parent_rotations=parents, parallel=par)
             align_bones(q, axes, nrm, s, None, lim, parent_rotations=parents,
                         out=np.empty_like(q), parallel=par)

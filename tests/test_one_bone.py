@@ -640,6 +640,73 @@ def test_shared_axis_equals_per_bone_copies_and_bad_values_leave_bones():
     assert angle(world_axis(res[good], ax), nr[good]).max() <= 1e-4
 
 
+def _with_exact_zeros(q, nr):
+    """Rotations and normals with exact zero components (identity, quarter and half turns
+    about the axes; axis-aligned and zero normals): where a formula that drops terms could
+    differ from the general one."""
+    h = math.sqrt(0.5)
+    special = np.array([(0, 0, 0, 1), (0, 0, 0, -1), (1, 0, 0, 0), (0, 1, 0, 0), (0, 0, 1, 0),
+                        (h, 0, 0, h), (0, h, 0, h), (0, 0, h, h), (-h, 0, 0, h), (0, 0, -h, h),
+                        (0.5, 0.5, 0.5, 0.5), (0.5, -0.5, 0.5, -0.5)], F)
+    dirs = np.array([(1, 0, 0), (0, 1, 0), (0, 0, 1), (-1, 0, 0), (0, -1, 0), (0, 0, -1),
+                     (0, 0, 0)], F)
+    k = 12 * 49
+    q[:k] = np.repeat(special, 49, axis=0)
+    nr[:k] = np.tile(np.repeat(dirs, 7, axis=0), (12, 1))  # every rotation with every normal
+    return q, nr
+
+
+@pytest.mark.parametrize("axis", [(1, 0, 0), (0, 1, 0), (0, 0, 1), (-1, 0, 0), (0, -1, 0),
+                                  (0, 0, -1), (0, 2.5, 0), (-0.0, 0, -0.3)])
+def test_coordinate_axes_equal_the_general_path(axis):
+    """A shared axis along a coordinate axis takes a shorter world-axis formula (a compile-
+    time variant): the same values as that axis tiled per bone (the general path) for every
+    kind of bone, parents, weights, limits and exact zeros included (np.array_equal: a
+    zero's sign may differ); parallel == serial and batch == singles bit for bit."""
+    from meep_ik._kernels import one_bone as K
+    ax = np.array(axis, F)
+    assert K.kernel_for(ax, False)[0] in K._COORDINATE_KERNELS[0]
+    q, _, nr, par, w, lim = _all_variants(3001, 27)
+    q, nr = _with_exact_zeros(q, nr)
+    tiled = np.tile(ax, (len(q), 1))
+    for p in (None, par):
+        for ww, ll in ((w, lim), (1.0, math.pi), (1.0, 0.9 * math.pi), (0.5, 2.0)):
+            a = align_bones(q, ax, nr, ww, None, ll, parent_rotations=p, out=np.empty_like(q))
+            b = align_bones(q, tiled, nr, ww, None, ll, parent_rotations=p, out=np.empty_like(q))
+            assert np.array_equal(a, b)
+            c = align_bones(q, ax, nr, ww, None, ll, parent_rotations=p, out=np.empty_like(q),
+                            parallel=True)
+            d = align_bones(q.copy(), ax, nr, ww, None, ll, parent_rotations=p)
+            for x in (c, d):
+                assert np.array_equal(a.view(np.uint32), x.view(np.uint32))
+    for i in range(0, len(q), 97):
+        one = align_bones(q[i:i + 1].copy(), ax, nr[i:i + 1], float(w[i]), None, float(lim[i]),
+                          parent_rotations=par[i:i + 1])
+        full = align_bones(q, ax, nr, w, None, lim, parent_rotations=par, out=np.empty_like(q))
+        assert np.array_equal(one[0].view(np.uint32), full[i].view(np.uint32)), i
+
+
+def test_only_exact_coordinate_axes_take_the_coordinate_kernels():
+    """Only two exact zeros and a finite third component make a coordinate axis; a nearly
+    axis-aligned, zero or non-finite axis takes the general path (non-finite and zero axes
+    then leave every bone unchanged)."""
+    from meep_ik._kernels import one_bone as K
+    assert K.kernel_for(np.array([0, 0, -2], F), False) == (K.align_serial_z, F(-2))
+    assert K.kernel_for(np.array([3, -0.0, 0], F), True) == (K.align_parallel_x, F(3))
+    assert K.kernel_for(np.array([0, 0.5, 0], F), False) == (K.align_serial_y, F(0.5))
+    for other in ([0, 1e-30, 1], [1, 1, 0], [0, 0, 0], [0, np.inf, 0], [np.nan, 0, 0],
+                  [1, 2, 3]):
+        a = np.array(other, F)
+        assert K.kernel_for(a, False) == (K.align_serial, a)
+        assert K.kernel_for(a, True) == (K.align_parallel, a)
+    per = np.zeros((4, 3), F)
+    assert K.kernel_for(per, False) == (K.align_serial, per)
+    rng, q, _, nr = random_case(40, 28)
+    for bad in ([0, np.inf, 0], [np.nan, 0, 0], [0, 0, 0]):
+        out = align_bones(q.copy(), np.array(bad, F), nr)
+        assert np.array_equal(out, q)
+
+
 @pytest.mark.parametrize("shared_axis", [False, True])
 def test_vectors_too_long_for_float32_products_leave_the_bone(shared_axis):
     """Finite in, finite out at any magnitude: a rotation of norm 1e4 or a normal of length

@@ -174,6 +174,71 @@ def _rotate(qx, qy, qz, qw, vx, vy, vz):
             fma(qx, ty, fma(-qy, tx, fma(qw, tz, vz))))
 
 
+# A shared axis along a coordinate axis, ``c e_k`` (the usual case: a bone's local up or
+# forward axis), reaches ``align_range`` as a tuple with ``c`` at index k and None elsewhere
+# (built inside the ``align_*_x/y/z`` entry points, see ``kernel_for``): a compile-time
+# variant whose world axis is the rotation matrix's column k times c, 8 operations instead
+# of 15 (~4% of a full-weight batch).  Each formula is ``_rotate``'s with v = c e_k and its
+# exact zero terms dropped: the same roundings in the same order, so the same values as the
+# general path (a zero's sign aside: ``x + 0`` is +0 where ``x`` alone may be -0).
+@jit_inline
+def _axis_x(c, qx, qy, qz, qw):
+    c2 = c + c
+    y = qy * c2
+    z = qz * c2
+    return fma(-qy, y, fma(-qz, z, c)), fma(qx, y, qw * z), fma(qx, z, -(qw * y))
+
+
+@jit_inline
+def _axis_y(c, qx, qy, qz, qw):
+    c2 = c + c
+    x = qx * c2
+    z = qz * c2
+    return fma(qy, x, -(qw * z)), fma(-qz, z, fma(-qx, x, c)), fma(qy, z, qw * x)
+
+
+@jit_inline
+def _axis_z(c, qx, qy, qz, qw):
+    c2 = c + c
+    x = qx * c2
+    y = qy * c2
+    return fma(qz, x, qw * y), fma(qz, y, -(qw * x)), fma(-qx, x, fma(-qy, y, c))
+
+
+def world_axis(axes, af, j, qx, qy, qz, qw):  # pragma: no cover
+    """The bone-local axis (row at flat index ``j`` of ``axes``, see ``pick3``, or a
+    coordinate-axis tuple, see ``_axis_x``) turned into world space by the unit quaternion q."""
+    raise NotImplementedError
+
+
+def _coordinate(axes):
+    """k for a coordinate-axis tuple (a float at index k, None elsewhere), else None."""
+    if not (isinstance(axes, types.BaseTuple) and len(axes) == 3):
+        return None
+    k = [i for i, t in enumerate(axes.types) if isinstance(t, types.Float)]
+    rest = [t for t in axes.types if not isinstance(t, types.Float)]
+    if len(k) != 1 or not all(isinstance(t, types.NoneType) for t in rest):
+        return None
+    return k[0]
+
+
+@overload(world_axis, jit_options=dict(cache=True), inline="always")
+def _world_axis_impl(axes, af, j, qx, qy, qz, qw):
+    if isinstance(axes, types.Array):
+        def impl(axes, af, j, qx, qy, qz, qw):
+            vx, vy, vz = pick3(axes, af, j)
+            return _rotate(qx, qy, qz, qw, vx, vy, vz)
+        return impl
+    k = _coordinate(axes)
+    if k == 0:
+        return lambda axes, af, j, qx, qy, qz, qw: _axis_x(axes[0], qx, qy, qz, qw)
+    if k == 1:
+        return lambda axes, af, j, qx, qy, qz, qw: _axis_y(axes[1], qx, qy, qz, qw)
+    if k == 2:
+        return lambda axes, af, j, qx, qy, qz, qw: _axis_z(axes[2], qx, qy, qz, qw)
+    return None
+
+
 @jit_inline
 def _clamp_w(w):
     return min(w if w > _ZERO else _ZERO, _ONE)       # NaN -> 0
@@ -395,7 +460,8 @@ def _rows_impl(x, a, b):
 
 
 def rows3(x, a, b):  # pragma: no cover
-    """Rows ``a:b`` of an (n, 3) array; a (3,) array (one row shared by all) unchanged."""
+    """Rows ``a:b`` of an (n, 3) array; a (3,) array or a coordinate-axis tuple (one axis
+    shared by all) unchanged."""
     raise NotImplementedError
 
 
@@ -403,7 +469,7 @@ def rows3(x, a, b):  # pragma: no cover
 def _rows3_impl(x, a, b):
     if isinstance(x, types.Array) and x.ndim == 2:
         return lambda x, a, b: x[a:b]
-    if isinstance(x, types.Array) and x.ndim == 1:
+    if (isinstance(x, types.Array) and x.ndim == 1) or _coordinate(x) is not None:
         return lambda x, a, b: x
     return None
 
@@ -435,7 +501,7 @@ def shortest_arc_delta(ax, ay, az, nx, ny, nz, weight, limit):
 
 # ------------------------------------------------ parent frames (compile-time: None or array)
 def flat(x):  # pragma: no cover
-    """``x.reshape(x.size)`` for an array, None for None."""
+    """``x.reshape(x.size)`` for an array, None for None or a coordinate-axis tuple."""
     raise NotImplementedError
 
 
@@ -443,7 +509,7 @@ def flat(x):  # pragma: no cover
 def _flat_impl(x):
     if isinstance(x, types.Array):
         return lambda x: x.reshape(x.size)
-    if isinstance(x, (types.NoneType, types.Omitted)):
+    if isinstance(x, (types.NoneType, types.Omitted)) or _coordinate(x) is not None:
         return lambda x: None
     return None
 
@@ -523,7 +589,8 @@ def align_range(rot, parents, axes, normals, weight, limit, out, buf):
 
     ``rot`` (m, 4): world rotations, or local ones under ``parents`` (m, 4) world rotations
     (None: no parents; with them the alignment works on world = parent * local and writes
-    conj(parent) * new).  ``axes`` (3,) (shared) or (m, 3) bone-local unit axes; ``weight``
+    conj(parent) * new).  ``axes`` (3,) (shared), a coordinate-axis tuple (shared, see
+    ``_axis_x``) or (m, 3): bone-local axes; ``weight``
     (strength x influence) and ``limit`` (radians): scalars or (m,) arrays; ``out`` (m, 4)
     may be ``rot`` itself; ``buf``: float32 scratch of ``NBUF * BLOCK``.
 
@@ -549,7 +616,7 @@ def align_range(rot, parents, axes, normals, weight, limit, out, buf):
     rf = rot.reshape(rot.size)
     pf = flat(parents)
     nf = normals.reshape(normals.size)
-    af = axes.reshape(axes.size)
+    af = flat(axes)
     of = out.reshape(out.size)
     n = rot.shape[0]
     for b in range(0, n, BLOCK):
@@ -563,8 +630,7 @@ def align_range(rot, parents, axes, normals, weight, limit, out, buf):
             j = u4 + _U4 * i
             qx, qy, qz, qw = world_rotation(parents, pf, rf, j, buf, i)
             j3 = u3 + _U3 * i
-            vx, vy, vz = pick3(axes, af, j3)
-            ax, ay, az = _rotate(qx, qy, qz, qw, vx, vy, vz)     # the axis in world space
+            ax, ay, az = world_axis(axes, af, j3, qx, qy, qz, qw)     # the axis in world space
             buf[_QX + i] = qx
             buf[_QY + i] = qy
             buf[_QZ + i] = qz
@@ -625,9 +691,8 @@ def align_range(rot, parents, axes, normals, weight, limit, out, buf):
                 for i in range(m):    # (the world axis recomputed: cheaper than 3 stored rows)
                     if buf[_DG + i] == _ZERO:
                         j3 = u3 + _U3 * i
-                        vx, vy, vz = pick3(axes, af, j3)
-                        ax, ay, az = _rotate(buf[_QX + i], buf[_QY + i], buf[_QZ + i], buf[_QW + i],
-                                             vx, vy, vz)
+                        ax, ay, az = world_axis(axes, af, j3, buf[_QX + i], buf[_QY + i],
+                                                buf[_QZ + i], buf[_QW + i])
                         w = _clamp_w(pick(weight, ub + i))
                         _, _, _, xs, ms, _ = _arc_axis(ax, ay, az, nf[j3], nf[j3 + _U1],
                                                        nf[j3 + _U2], w)
@@ -723,6 +788,68 @@ def align_parallel(rot, parents, axes, normals, weight, limit, out, inplace):
         s0 = c * CHUNK
         align_blocks(rot, parents, axes, normals, weight, limit, out, s0, min(n, s0 + CHUNK),
                      inplace)
+
+
+# Entry points for a shared coordinate axis ``c e_k``: ``c`` is passed as a float32 and the
+# tuple built here (numba's dispatcher types a tuple argument in Python: ~2 us a call).
+# Plain ``jit``: the threads are ``align_parallel``'s, compiled with its own options.
+@jit
+def align_serial_x(rot, parents, c, normals, weight, limit, out, inplace):
+    """``align_serial`` with the shared axis (c, 0, 0)."""
+    align_serial(rot, parents, (c, None, None), normals, weight, limit, out, inplace)
+
+
+@jit
+def align_serial_y(rot, parents, c, normals, weight, limit, out, inplace):
+    """``align_serial`` with the shared axis (0, c, 0)."""
+    align_serial(rot, parents, (None, c, None), normals, weight, limit, out, inplace)
+
+
+@jit
+def align_serial_z(rot, parents, c, normals, weight, limit, out, inplace):
+    """``align_serial`` with the shared axis (0, 0, c)."""
+    align_serial(rot, parents, (None, None, c), normals, weight, limit, out, inplace)
+
+
+@jit
+def align_parallel_x(rot, parents, c, normals, weight, limit, out, inplace):
+    """``align_parallel`` with the shared axis (c, 0, 0)."""
+    align_parallel(rot, parents, (c, None, None), normals, weight, limit, out, inplace)
+
+
+@jit
+def align_parallel_y(rot, parents, c, normals, weight, limit, out, inplace):
+    """``align_parallel`` with the shared axis (0, c, 0)."""
+    align_parallel(rot, parents, (None, c, None), normals, weight, limit, out, inplace)
+
+
+@jit
+def align_parallel_z(rot, parents, c, normals, weight, limit, out, inplace):
+    """``align_parallel`` with the shared axis (0, 0, c)."""
+    align_parallel(rot, parents, (None, None, c), normals, weight, limit, out, inplace)
+
+
+_COORDINATE_KERNELS = ((align_serial_x, align_serial_y, align_serial_z),
+                       (align_parallel_x, align_parallel_y, align_parallel_z))
+
+
+def kernel_for(axes, parallel):
+    """``(kernel, axes_argument)`` for ``align_*(rot, parents, axes_argument, ...)``.
+
+    A (3,) ``axes`` with exactly two zero components and a finite, non-zero third ``c`` at
+    index k takes ``align_serial_k`` / ``align_parallel_k`` with ``np.float32(c)`` (the
+    shorter world-axis formula, ``_axis_x``); any other ``axes`` (per-bone, or shared along
+    no coordinate axis, zero or non-finite) takes ``align_serial`` / ``align_parallel`` with
+    ``axes`` itself.
+    """
+    if axes.ndim == 1:
+        x, y, z = axes.tolist()
+        k = 0 if y == 0.0 and z == 0.0 else (1 if x == 0.0 and z == 0.0 else
+                                             (2 if x == 0.0 and y == 0.0 else -1))
+        c = (x, y, z)[k] if k >= 0 else 0.0
+        if c != 0.0 and c - c == 0.0:                    # non-zero and finite
+            return _COORDINATE_KERNELS[parallel][k], F(c)
+    return (align_parallel if parallel else align_serial), axes
 
 
 @jit

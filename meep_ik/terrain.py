@@ -34,7 +34,10 @@ then once more nudged to the other side; a nudged hit counts only where the orig
 itself meets that triangle (checked in float64 to one float32 ulp, its distance taken from
 the original ray), so the nudge never invents a hit near an edge.  Tests prove both (rays
 through every vertex and edge midpoint of rough ground, at several slants: no leaks).
-Both backends treat the far border of a grid as outside (Embree's edge tie-breaking there).
+Both backends treat the far border of a grid as outside (Embree's edge tie-breaking there),
+and an Embree hit on a grid counts only inside the grid's half-open extent: Embree's float32
+edge test also accepts rays that pass an outer edge by about an ulp (a quarter of rays
+grazing a border edge 1e-5 above it, on their way out, "hit" just past the border).
 
 Precision: vertices and ray origins are recentred on the terrain's bounding-box centre in
 float64 before the float32 cast Embree needs, so terrain far from the world origin keeps
@@ -169,6 +172,13 @@ class Terrain:
         self._local_lo = (lo - self.center - pad).astype(np.float32)
         self._local_hi = (hi - self.center + pad).astype(np.float32)
         self._nudge = 2e-6 * ext                         # retry offset (see embree_retry_prep)
+        # where an Embree hit may lie (see _K.embree_post): a grid's half-open x / z extent in
+        # the traced frame, at the float32 border coordinates Embree sees; anywhere for a mesh
+        if heights is not None:
+            f32 = (np.array([lo[0], hi[0], lo[2], hi[2]]) - self.center[[0, 0, 2, 2]]).astype(np.float32)
+            self._hit_box = f32.astype(np.float64)
+        else:
+            self._hit_box = np.array([-np.inf, np.inf, -np.inf, np.inf])
 
     # ----------------------------------------------------------------- constructors
     @classmethod
@@ -449,7 +459,8 @@ class Terrain:
                 # keep a retried hit only where the original ray meets that triangle
                 _K.embree_retry_accept(idx, r2["primID"], o32, d32, self._local_vertices,
                                        self.faces, prim, tf)
-        _K.embree_post(origins, o32, d32, valid, tf, prim, self.face_normals, self._plane_d, *out, perm)
+        _K.embree_post(origins, o32, d32, valid, tf, prim, self.face_normals, self._plane_d,
+                       self._hit_box, *out, perm)
         return out
 
 

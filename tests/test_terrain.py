@@ -566,3 +566,41 @@ def test_no_leaks_at_vertices_and_edges_of_rough_ground():
         for be in ("embree", "heightfield"):
             r = t.raycast(o, d, backend=be)
             assert r.hit[inner].all(), (be, dvec, np.count_nonzero(~r.hit & inner))
+
+
+
+def test_rays_grazing_the_outer_border_agree():
+    """Rays that pass an outer edge of a grid 1-2e-5 above it, on their way out of the grid,
+    meet no ground; Embree's float32 edge test accepted a quarter of them (hits just past
+    the border; one of the bench's 200,000 slanted rays), the heightfield kernel none.  Both
+    backends now count a hit only inside the grid's half-open extent.  Rays just below the
+    same edges cross the ground inside the grid: hits on both."""
+    rng = np.random.default_rng(12)
+    n = 129
+    h = (rng.random((n, n)) * 0.5).astype(F)
+    t = Terrain.from_heightfield(h, 0.5, (-32.0, 0.0, -32.0))
+    lo, hi = t.bounds
+    m = 5000
+    s = rng.uniform(0.02, 0.98, m) * (hi[0] - lo[0]) + lo[0]       # along each border edge
+    g = (s - lo[0]) / 0.5
+    i = np.minimum(g.astype(int), n - 2)
+    f = g - i
+    edges = {(2, 1): h[:, -1], (2, -1): h[:, 0], (0, 1): h[-1, :], (0, -1): h[0, :]}
+    for (axis, sign), row in edges.items():
+        other = 2 - axis
+        y = row[i] * (1 - f) + row[i + 1] * f        # the ground on the border edge
+        for above in (1e-5, 2e-5, -2e-5):
+            p = np.empty((m, 3))
+            p[:, other] = s
+            p[:, axis] = hi[axis] if sign > 0 else lo[axis]
+            p[:, 1] = y + above
+            az = rng.uniform(-1.2, 1.2, m)            # outward, 30 degrees off vertical
+            d = np.empty((m, 3))
+            d[:, axis] = sign * 0.5 * np.cos(az)
+            d[:, other] = 0.5 * np.sin(az)
+            d[:, 1] = -np.sqrt(0.75)
+            o = (p - 0.3 * d).astype(F)
+            a = t.raycast(o, d.astype(F), 1.0, backend="heightfield")
+            b = t.raycast(o, d.astype(F), 1.0, backend="embree")
+            assert np.array_equal(a.hit, b.hit), (axis, sign, above, np.count_nonzero(a.hit != b.hit))
+            assert a.hit.all() if above < 0 else not a.hit.any(), (axis, sign, above)

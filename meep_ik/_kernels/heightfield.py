@@ -379,14 +379,19 @@ def coherent_order(origins, cx, cz, lo, hi, g, counts, perm, slot):
 
 
 @jit
-def embree_post(origins, o32, d32, valid, tfar, prim, face_normals, plane_d, hit, point, normal,
-                dist, perm):
+def embree_post(origins, o32, d32, valid, tfar, prim, face_normals, plane_d, box, hit, point,
+                normal, dist, perm):
     """Turn Embree's primID into hit mask, world point, unit normal facing the ray, distance.
 
     Embree is asked for primID only (its full output allocates and fills five more arrays
     per call, ~10 ns per ray at 1M rays); the distance is the ray's crossing of the hit
     triangle's plane ``n . x = plane_d`` in float64 on the float32 data Embree traced
     (closer to exact than Embree's own float32 tfar), clamped to ``[0, tfar]``.
+    ``box`` (float64 (4,), the traced frame): ``x_lo, x_hi, z_lo, z_hi`` of a grid; a hit
+    whose crossing lies outside ``[x_lo, x_hi) x [z_lo, z_hi)`` is a miss, as in the
+    heightfield kernel (Embree's float32 edge test accepts rays that pass an outer edge by
+    about an ulp: one of the bench's 200,000 slanted rays hit 1e-5 past the far border);
+    infinite for a general mesh.
     Slot k of the Embree arrays is ray ``perm[k]`` (ray k when ``perm`` is empty): outputs go
     back to call order here."""
     n = origins.shape[0]
@@ -411,8 +416,13 @@ def embree_post(origins, o32, d32, valid, tfar, prim, face_normals, plane_d, hit
             # a ray in the triangle's plane (den 0: a grazing edge hit) is on it at its origin
             t = h / den if den != 0.0 else 0.0
             t = min(max(t, 0.0), np.float64(tfar[k]))
-            _write_hit(i, hit, point, normal, dist, origins[i, 0], origins[i, 1], origins[i, 2],
-                       dx, dy, dz, t, nx, ny, nz)
+            px = ox + t * dx
+            pz = oz + t * dz
+            if px >= box[0] and px < box[1] and pz >= box[2] and pz < box[3]:
+                _write_hit(i, hit, point, normal, dist, origins[i, 0], origins[i, 1],
+                           origins[i, 2], dx, dy, dz, t, nx, ny, nz)
+            else:
+                _write_miss(i, hit, point, normal, dist)
         else:
             _write_miss(i, hit, point, normal, dist)
 

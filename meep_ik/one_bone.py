@@ -192,11 +192,11 @@ def align_bones_to_terrain(terrain, rotations, axes, parent_positions, bone_posi
 
 def warmup():
     """Compile (or load from numba's disk cache) the 1BSA kernels for the common argument
-    kinds -- a shared axis along y or along no coordinate axis, per-bone axes, scalar or
-    per-bone weights and limits, with and without parents, in place or not, serial and
-    parallel -- and the contact kernels.  Other combinations (a shared x or z axis among
-    them: each coordinate axis is its own compiled variant) compile on first use, ~5 s each,
-    then come from the disk cache."""
+    kinds -- a shared y axis or per-bone axes, scalar or per-bone weights and limits, with
+    and without parents; a shared axis along no coordinate axis without parents; in place
+    or not, serial and parallel -- and the contact kernels.  Other combinations (a shared x
+    or z axis among them: each coordinate axis is its own compiled variant) compile on
+    first use, ~5 s each, then come from the disk cache."""
     q = np.array([[0.0, 0.0, 0.0, 1.0]], np.float32)
     a1 = np.array([0.0, 1.0, 0.0], np.float32)
     ag = np.array([0.6, 0.8, 0.0], np.float32)
@@ -206,8 +206,8 @@ def warmup():
     for par in (False, True):
         for axes, s, lim, parents in ((a1, 1.0, math.pi, None), (ag, 1.0, math.pi, None),
                                       (a1, w, math.pi, None), (ag, w, math.pi, None),
-                                      (an, w, w, None), (a1, 1.0, math.pi, q), (ag, 1.0, math.pi, q),
-                                      (a1, w, math.pi, q), (ag, w, math.pi, q), (an, w, w, q)):
+                                      (an, w, w, None), (a1, 1.0, math.pi, q), (a1, w, math.pi, q),
+                                      (an, w, w, q)):
             align_bones(q.copy(), axes, nrm, s, None, lim, parent_rotations=parents, parallel=par)
             align_bones(q, axes, nrm, s, None, lim, parent_rotations=parents,
                         out=np.empty_like(q), parallel=par)

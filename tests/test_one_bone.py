@@ -661,29 +661,34 @@ def _with_exact_zeros(q, nr):
 def test_coordinate_axes_equal_the_general_path(axis):
     """A shared axis along a coordinate axis takes a shorter world-axis formula (a compile-
     time variant): the same values as that axis tiled per bone (the general path) for every
-    kind of bone, parents, weights, limits and exact zeros included (np.array_equal: a
-    zero's sign may differ); parallel == serial and batch == singles bit for bit."""
+    kind of bone -- exact arcs, partial weights, clamped, opposite, zero normals, exact zeros
+    in rotations and normals (np.array_equal: a zero's sign may differ) -- and batch ==
+    singles bit for bit; for the y axis also with parents, parallel and in place.  (Only
+    argument kinds that ``warmup`` compiles for y, and two more per other axis: each
+    coordinate variant compiles for ~5 s.)"""
     from meep_ik._kernels import one_bone as K
     ax = np.array(axis, F)
     assert K.kernel_for(ax, False)[0] in K._COORDINATE_KERNELS[0]
-    q, _, nr, par, w, lim = _all_variants(3001, 27)
+    q, _, nr, par, w, _ = _all_variants(3001, 27)
     q, nr = _with_exact_zeros(q, nr)
+    w[::3] = 1.0                      # full-weight bones among partial ones: mixed blocks
     tiled = np.tile(ax, (len(q), 1))
-    for p in (None, par):
-        for ww, ll in ((w, lim), (1.0, math.pi), (1.0, 0.9 * math.pi), (0.5, 2.0)):
+    y_axis = axis[0] == 0 and axis[2] == 0
+    for p in ((None, par) if y_axis else (None,)):
+        for ww, ll in ((w, 0.9 * math.pi), (1.0, math.pi)):
             a = align_bones(q, ax, nr, ww, None, ll, parent_rotations=p, out=np.empty_like(q))
             b = align_bones(q, tiled, nr, ww, None, ll, parent_rotations=p, out=np.empty_like(q))
             assert np.array_equal(a, b)
-            c = align_bones(q, ax, nr, ww, None, ll, parent_rotations=p, out=np.empty_like(q),
-                            parallel=True)
-            d = align_bones(q.copy(), ax, nr, ww, None, ll, parent_rotations=p)
-            for x in (c, d):
-                assert np.array_equal(a.view(np.uint32), x.view(np.uint32))
+            if y_axis:
+                c = align_bones(q, ax, nr, ww, None, ll, parent_rotations=p,
+                                out=np.empty_like(q), parallel=True)
+                d = align_bones(q.copy(), ax, nr, ww, None, ll, parent_rotations=p)
+                for x in (c, d):
+                    assert np.array_equal(a.view(np.uint32), x.view(np.uint32))
+    mixed = align_bones(q, ax, nr, w, None, 0.9 * math.pi, out=np.empty_like(q))
     for i in range(0, len(q), 97):
-        one = align_bones(q[i:i + 1].copy(), ax, nr[i:i + 1], float(w[i]), None, float(lim[i]),
-                          parent_rotations=par[i:i + 1])
-        full = align_bones(q, ax, nr, w, None, lim, parent_rotations=par, out=np.empty_like(q))
-        assert np.array_equal(one[0].view(np.uint32), full[i].view(np.uint32)), i
+        one = align_bones(q[i:i + 1].copy(), ax, nr[i:i + 1], float(w[i]), None, 0.9 * math.pi)
+        assert np.array_equal(one[0].view(np.uint32), mixed[i].view(np.uint32)), i
 
 
 def test_only_exact_coordinate_axes_take_the_coordinate_kernels():

@@ -792,7 +792,9 @@ def align_parallel(rot, parents, axes, normals, weight, limit, out, inplace):
 
 # Entry points for a shared coordinate axis ``c e_k``: ``c`` is passed as a float32 and the
 # tuple built here (numba's dispatcher types a tuple argument in Python: ~2 us a call).
-# Plain ``jit``: the threads are ``align_parallel``'s, compiled with its own options.
+# Plain ``jit``: the threads are ``align_parallel``'s, compiled with its own options.  Six
+# written-out functions, not a factory: numba's disk cache tells functions apart by name
+# and source line, so closures made by one factory would share (and overwrite) one entry.
 @jit
 def align_serial_x(rot, parents, c, normals, weight, limit, out, inplace):
     """``align_serial`` with the shared axis (c, 0, 0)."""

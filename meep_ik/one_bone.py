@@ -28,8 +28,8 @@ path alone; bones of weight 0 mix with either).  A shared axis along a coordinat
 own compiled variant: ~2-4% faster, the same values as the general path.
 
 Cost (one core of this project's shared 2-core Xeon, ``bench/bench_one_bone.py``, noisy by
-+-15%): 100,000 bones take ~2.0-2.2 ns per bone with a shared axis at full weight (exact
-arcs), ~2.4-2.6 ns with a shared axis at partial weight (the angle path), ~2.9 ns with
++-15%): 100,000 bones take ~1.95-2.05 ns per bone with a shared (0, 1, 0) axis at full
+weight (exact arcs), ~2.3-2.4 ns at partial weight (the angle path), ~2.9 ns with
 per-bone axes / limits at full weight, ~3.2 ns with per-bone partial weights, ~3.9 ns when
 every group mixes both paths, ~4 ns with parent rotations too; ~5 us per call (argument
 checks); ~2,700x the pure-Python reference.  The kernel is compute-bound (about the same per

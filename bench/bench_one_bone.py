@@ -5,11 +5,10 @@ pure-Python reference (on a 2,000-bone subset, compared per bone), in one run.
 
 Issue targets: <= 2 ns per bone on one core, >= 300x the reference.  The headline line is a
 shared axis at full weight (every bone within its limit takes the exact-arc path); also: the
-same at weight 0.5 (the angle path), per-bone axes and weights (also at full weight, as
-the ECS passes them), parent rotations, in place,
-parallel, per-call overhead, and the whole terrain flow (two raycast passes + alignment) per
-bone.  Warm-up calls first: compilation / cache loading
-is never timed.
+same at weight 0.5 (the angle path), per-bone axes and weights (also at full weight, as the
+ECS passes them), parent rotations, in place, parallel, per-call overhead, and the whole
+terrain flow (two raycast passes + alignment) per bone.  Warm-up calls first: compilation /
+cache loading is never timed.
 """
 import math
 import os

@@ -844,14 +844,21 @@ def kernel_for(axes, parallel):
     no coordinate axis, zero or non-finite) takes ``align_serial`` / ``align_parallel`` with
     ``axes`` itself.
     """
-    if axes.ndim == 1:
-        x, y, z = axes.tolist()
-        k = 0 if y == 0.0 and z == 0.0 else (1 if x == 0.0 and z == 0.0 else
-                                             (2 if x == 0.0 and y == 0.0 else -1))
-        c = (x, y, z)[k] if k >= 0 else 0.0
-        if c != 0.0 and c - c == 0.0:                    # non-zero and finite
-            return _COORDINATE_KERNELS[parallel][k], F(c)
-    return (align_parallel if parallel else align_serial), axes
+    general = (align_parallel if parallel else align_serial), axes
+    if axes.ndim != 1:
+        return general
+    x, y, z = axes.tolist()          # plain floats: this runs on every call
+    if y == 0.0 and z == 0.0:
+        k, c = 0, x
+    elif x == 0.0 and z == 0.0:
+        k, c = 1, y
+    elif x == 0.0 and y == 0.0:
+        k, c = 2, z
+    else:
+        return general
+    if c != 0.0 and c - c == 0.0:    # non-zero and finite (NaN and inf fail c - c == 0)
+        return _COORDINATE_KERNELS[parallel][k], F(c)
+    return general
 
 
 @jit

@@ -556,9 +556,39 @@ def _eligible(q, ax, nr, w, lim):
     got = []
     for i in range(len(q)):
         cx, cy, cz, xs, ms, wa = K._arc_axis(*a[i], *nr[i], F(w[i]))
-        ym = K._nondegenerate(F(F(cx) * F(cx) + F(cy) * F(cy) + F(cz) * F(cz)), F(ms), F(xs))
-        got.append(K._fast_ok(F(wa), F(ym), F(xs), F(ms), F(K._limit_cos(F(lim[i])))))
+        got.append(K._fast_ok(F(wa), F(xs), F(ms), F(K._limit_cos(F(lim[i])))))
     return np.array(got)
+
+
+def test_exact_arc_path_never_takes_opposite_bones():
+    """``_fast_ok`` does not test ``_nondegenerate``: its limit margin must keep every (near)
+    opposite bone off the exact arc, even at the loosest limit (pi).  Swept from 170 degrees
+    to exactly opposite (and on to 180 - 1e-9 in float32 steps), over lengths across the
+    exact arc's range."""
+    from meep_ik._kernels import one_bone as K
+    rng = np.random.default_rng(31)
+    n = 20000
+    a = rng.normal(size=(n, 3))
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    p = np.cross(a, rng.normal(size=(n, 3)))
+    p /= np.linalg.norm(p, axis=1, keepdims=True)
+    off = np.concatenate([[0.0], np.geomspace(1e-9, 0.2, n - 1)])     # radians from 180
+    nrm = -np.cos(off)[:, None] * a + np.sin(off)[:, None] * p
+    la = 10.0 ** rng.uniform(-1.5, 2, n)
+    ln = 10.0 ** rng.uniform(-1.5, 2, n)
+    a32 = (a * la[:, None]).astype(F)
+    n32 = (nrm * ln[:, None]).astype(F)
+    cl = K._limit_cos(F(math.pi))
+    degenerate = fast = 0
+    for i in range(n):
+        cx, cy, cz, xs, ms, wa = K._arc_axis(*a32[i], *n32[i], F(1))
+        cc = K._dot3(cx, cy, cz, cx, cy, cz)
+        deg = K._nondegenerate(cc, ms, xs) == 0
+        ok = K._fast_ok(wa, xs, ms, cl)
+        assert not (deg and ok), (i, off[i])
+        degenerate += deg
+        fast += ok
+    assert degenerate > 1000 and fast > 1000          # both kinds are in the sweep
 
 
 def test_exact_arc_path_agrees_with_the_angle_path():

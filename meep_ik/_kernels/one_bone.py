@@ -285,8 +285,9 @@ def _nondegenerate(cc, ms, xs):
     |n|^2`` and ``a . n < 0``, from ``cc = |c|^2``, ``ms`` and ``xs`` of ``_arc_axis``, all
     scaled by powers of ``|a|^2``): then the axis is ``_perpendicular(a)``.  (Near) parallel
     vectors need no fallback: both paths turn them by ~0 about whatever ``c`` is, and
-    ``c = 0`` gives exactly no turn.  Tested where ``|c|^2`` is needed anyway (the exact
-    arc, the angle), not in the first loop: ~3% of a batch."""
+    ``c = 0`` gives exactly no turn.  Tested where ``|c|^2`` is needed anyway (the angle
+    path), not in the first loop: ~3% of a batch; the exact arc needs no test (see
+    ``_fast_ok``)."""
     return _ZERO if (cc <= F(1e-14) * (ms * ms)) & (xs < _ZERO) else _ONE
 
 
@@ -393,12 +394,17 @@ def _limit_cos(lim):
 
 
 @jit_inline
-def _fast_ok(wa, ym, xs, ms, cl):
-    """Whether a bone takes the exact-arc path: full weight, not (near) opposite,
-    vectors in the range of ``_FAST_MS_*``, and an arc within the limit (``a . n >= |a| |n|
-    cos(limit)``, cos with the margin)."""
-    return ((wa >= _ONE) & (ym != _ZERO) & (ms >= _FAST_MS_MIN) & (ms <= _FAST_MS_MAX)
-            & (xs >= ms * cl))
+def _fast_ok(wa, xs, ms, cl):
+    """Whether a bone takes the exact-arc path: full weight, vectors in the range of
+    ``_FAST_MS_*``, and an arc within the limit (``a . n >= |a| |n| cos(limit)``, cos with
+    the margin).
+
+    That excludes every (near) opposite bone (``_nondegenerate`` 0) without testing it:
+    ``cl >= -1 + 1.5e-6`` for any limit, so a bone that passes has ``cos(theta) >= -1 + 1e-6``
+    after float32 rounding, ``|a x n|^2 >= 2e-6 |a|^2 |n|^2``, far above the ``1e-14`` of
+    ``_nondegenerate`` (``test_exact_arc_path_never_takes_opposite_bones``).  Not testing it
+    saves ~4 of the exact-arc loop's ~26 vector operations per 16 bones."""
+    return (wa >= _ONE) & (ms >= _FAST_MS_MIN) & (ms <= _FAST_MS_MAX) & (xs >= ms * cl)
 
 
 @jit_inline
@@ -492,7 +498,7 @@ def shortest_arc_delta(ax, ay, az, nx, ny, nz, weight, limit):
     if ym == _ZERO:
         cx, cy, cz = _perpendicular(ax, ay, az)
         cc = _dot3(cx, cy, cz, cx, cy, cz)
-    if _fast_ok(wa, ym, xs, ms, _limit_cos(F(limit))):
+    if _fast_ok(wa, xs, ms, _limit_cos(F(limit))):
         return _fast_arc(cx, cy, cz, cc, xs, ms)
     ux, uy, uz, z, b2, s2 = _arc_angle(cx, cy, cz, cc, xs, ms, ym)
     sn, cs = _arc_sincos(z, b2, s2, wa, _half_limit(F(limit)))
@@ -597,7 +603,7 @@ def align_range(rot, parents, axes, normals, weight, limit, out, buf):
     Per block of ``BLOCK`` bones, loops joined by ``buf`` (struct of arrays, in L1):
     (1) the world rotation (parent * local), the axis in world space and the cross / dot
     products (``_arc_axis``); (F) if any bone has full weight, the exact arcs and which
-    bones may use them (``_nondegenerate``, ``_fast_ok``, ``_fast_arc``); then, unless every
+    bones may use them (``_fast_ok``, ``_fast_arc``); then, unless every
     bone took the exact arc, the angle path: (2) the sqrt and division (``_arc_angle``), a
     fix-up of the rare (near) opposite bones, (3) the polynomials (``_arc_sincos``) and
     the delta (kept from (F) where a bone may use the exact arc); (4) the product of the
@@ -657,7 +663,7 @@ def align_range(rot, parents, axes, normals, weight, limit, out, buf):
                 ms = buf[_S2 + i]
                 cc = _dot3(cx, cy, cz, cx, cy, cz)
                 wa = buf[_WA + i]
-                ok = _fast_ok(wa, _nondegenerate(cc, ms, xs), xs, ms, limit_cos(limit, cl, ub + i))
+                ok = _fast_ok(wa, xs, ms, limit_cos(limit, cl, ub + i))
                 dx, dy, dz, dw = _fast_arc(cx, cy, cz, cc, xs, ms)
                 buf[_FA + i] = _ONE if ok else _ZERO
                 buf[_DX + i] = dx

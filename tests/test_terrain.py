@@ -178,6 +178,35 @@ def test_vertical_rays_match_embree_and_heights():
         np.testing.assert_allclose(r.point[:, 1], t.heights[I.ravel(), K.ravel()], atol=2e-6)
 
 
+@pytest.mark.parametrize("tilt", [5e-324, 1e-300, 1e-251, 1e-249, 1e-200, 1e-30, 1e-12])
+def test_nearly_vertical_rays_agree_with_vertical_ones(tilt):
+    """Rays tilted by ``tilt`` take the walk, not the one-cell vertical path, and must land
+    where the vertical ray does: tilts on both sides of the walk's 1e-250 cutoff (below it a
+    direction component counts as parallel to its cell boundaries), denormal ones included,
+    in float64 rays (float32 has no such tilts); origins on grid lines among them."""
+    t = wavy()
+    lo, hi = t.bounds
+    rng = np.random.default_rng(5)
+    m = 4000
+    o = np.stack([rng.uniform(lo[0], hi[0], m), np.full(m, 10.0), rng.uniform(lo[2], hi[2], m)], 1)
+    o[::2, 0] = lo[0] + 0.5 * rng.integers(1, 64, m // 2)       # on inner grid lines x = const
+    o[::3, 2] = lo[2] + 0.5 * rng.integers(1, 64, len(o[::3]))  # and z = const
+    down = np.tile([0.0, -1.0, 0.0], (m, 1))
+    tilted = down.copy()
+    tilted[:, 0] = tilt * rng.choice([-1.0, 1.0], m)
+    tilted[:, 2] = tilt * rng.choice([-1.0, 0.0, 1.0], m)
+    a = t.raycast(o, down, backend="heightfield")
+    b = t.raycast(o, tilted, backend="heightfield")
+    assert a.hit.all()
+    np.testing.assert_array_equal(a.hit, b.hit)
+    np.testing.assert_allclose(b.distance, a.distance, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(b.point, a.point, rtol=0, atol=1e-9)
+    # on a grid line the ray runs along an edge: either side's triangle is the right normal
+    off = np.ones(m, bool)
+    off[::2] = off[::3] = False
+    np.testing.assert_allclose(b.normal[off], a.normal[off], rtol=0, atol=1e-9)
+
+
 def test_no_misses_on_shared_edges_and_vertices():
     """Rays exactly through grid vertices, edge midpoints and diagonals, vertical and slanted."""
     t = wavy(n=32, spacing=1.0)

@@ -23,9 +23,14 @@ import numpy as np
 from numba import types
 from numba.extending import overload
 
-from ._jit import jit
+from ._jit import jit, jit_inline
 
 _INF = np.inf
+# unsigned indices: numba adds no negative-index fix-up for them
+U = np.uint64
+_U1 = U(1)
+_U2 = U(2)
+_U3 = U(3)
 
 
 def pick(x, i):  # pragma: no cover - replaced by the overload in njit code
@@ -33,7 +38,7 @@ def pick(x, i):  # pragma: no cover - replaced by the overload in njit code
     raise NotImplementedError
 
 
-@overload(pick, jit_options=dict(cache=True))
+@overload(pick, jit_options=dict(cache=True), inline="always")
 def _pick_impl(x, i):
     if isinstance(x, types.Array):
         def impl(x, i):
@@ -306,34 +311,6 @@ def embree_retry_accept(sel, prim2, o32, d32, verts, faces, prim, tfar):
 
 
 @jit
-def _write_hit(i, hit, point, normal, dist, ox, oy, oz, dx, dy, dz, t, nx, ny, nz):
-    """Row i of the outputs for a hit at ``o + t d``; the normal is flipped to face the ray."""
-    if nx * dx + ny * dy + nz * dz > 0.0:
-        nx, ny, nz = -nx, -ny, -nz
-    hit[i] = True
-    point[i, 0] = ox + t * dx
-    point[i, 1] = oy + t * dy
-    point[i, 2] = oz + t * dz
-    normal[i, 0] = nx
-    normal[i, 1] = ny
-    normal[i, 2] = nz
-    dist[i] = t
-
-
-@jit
-def _write_miss(i, hit, point, normal, dist):
-    """Row i of the outputs for a miss: zeros, distance inf."""
-    hit[i] = False
-    point[i, 0] = 0.0
-    point[i, 1] = 0.0
-    point[i, 2] = 0.0
-    normal[i, 0] = 0.0
-    normal[i, 1] = 0.0
-    normal[i, 2] = 0.0
-    dist[i] = _INF
-
-
-@jit
 def coherent_order(origins, cx, cz, lo, hi, g, counts, perm, slot):
     """Ground order for a batch of rays: a counting sort by the (x, z) cell of each origin on a
     g x g grid over the local box [lo, hi] (origins recentred by (cx, cz) first).
@@ -397,9 +374,15 @@ def embree_post(origins, o32, d32, valid, tfar, prim, face_normals, plane_d, box
     n = origins.shape[0]
     sorted_ = perm.shape[0] > 0
     one_dir = d32.shape[0] == 1
+    pf = point.reshape(point.size)
+    nf = normal.reshape(normal.size)
+    # every store in this loop body (no output array handed to a helper: see hf_raycast)
     for k in range(n):
         i = perm[k] if sorted_ else k
         p = prim[k]
+        ok = False
+        t = _INF
+        px = py = pz = nx = ny = nz = 0.0
         if valid[k] and p >= 0:
             kd = 0 if one_dir else k
             ox = np.float64(o32[k, 0])
@@ -416,162 +399,96 @@ def embree_post(origins, o32, d32, valid, tfar, prim, face_normals, plane_d, box
             # a ray in the triangle's plane (den 0: a grazing edge hit) is on it at its origin
             t = h / den if den != 0.0 else 0.0
             t = min(max(t, 0.0), np.float64(tfar[k]))
-            px = ox + t * dx
-            pz = oz + t * dz
-            if px >= box[0] and px < box[1] and pz >= box[2] and pz < box[3]:
-                _write_hit(i, hit, point, normal, dist, origins[i, 0], origins[i, 1],
-                           origins[i, 2], dx, dy, dz, t, nx, ny, nz)
+            cx = ox + t * dx
+            cz = oz + t * dz
+            ok = cx >= box[0] and cx < box[1] and cz >= box[2] and cz < box[3]
+            if ok:
+                if den > 0.0:              # the normal faces the ray
+                    nx, ny, nz = -nx, -ny, -nz
+                px = np.float64(origins[i, 0]) + t * dx
+                py = np.float64(origins[i, 1]) + t * dy
+                pz = np.float64(origins[i, 2]) + t * dz
             else:
-                _write_miss(i, hit, point, normal, dist)
-        else:
-            _write_miss(i, hit, point, normal, dist)
+                t = _INF
+                nx = ny = nz = 0.0
+        i3 = 3 * i
+        hit[i] = ok
+        pf[i3] = px
+        pf[i3 + 1] = py
+        pf[i3 + 2] = pz
+        nf[i3] = nx
+        nf[i3 + 1] = ny
+        nf[i3 + 2] = nz
+        dist[i] = t
 
 
-@jit
-def _slab(o, d, lo, hi, t0, t1):
-    """Clip [t0, t1] to the slab lo <= o + t d <= hi."""
-    if d > 0.0:
-        ta = (lo - o) / d
-        tb = (hi - o) / d
-    elif d < 0.0:
-        ta = (hi - o) / d
-        tb = (lo - o) / d
-    else:
-        if o < lo or o > hi:
-            return 1.0, 0.0
-        return t0, t1
-    return max(t0, ta), min(t1, tb)
+@jit_inline
+def _slab(o, r, lo, hi, t0, t1):
+    """Clip [t0, t1] to the slab lo <= o + t d <= hi, given r = 1 / d (0 for a ray parallel
+    to the slab: then it is kept or rejected whole)."""
+    ta = (lo - o) * r
+    tb = (hi - o) * r
+    inside = (o >= lo) & (o <= hi)
+    a = max(t0, min(ta, tb)) if r != 0.0 else (t0 if inside else 1.0)
+    b = min(t1, max(ta, tb)) if r != 0.0 else (t1 if inside else 0.0)
+    return a, b
 
 
-@jit
-def _plane(heights, i, k, upper):
-    """Height at the cell corner and its slopes per cell unit (du, dw) of one triangle.
-
-    ``upper`` False: triangle with u >= w (corners 00, 10, 11); True: w > u (00, 01, 11).
-    """
-    h00 = np.float64(heights[i, k])
-    h11 = np.float64(heights[i + 1, k + 1])
-    if upper:
-        h01 = np.float64(heights[i, k + 1])
-        return h00, h11 - h01, h01 - h00
-    h10 = np.float64(heights[i + 1, k])
-    return h00, h10 - h00, h11 - h10
+@jit_inline
+def _recip(ln, v):
+    """``ln / v`` (= 1 / u for the unit direction's component u = v / ln), or 0 where
+    ``|u| <= 1e-250``: the ray then never crosses a cell boundary of that axis (and 1 / u
+    could overflow).  From the raw direction, so the division does not wait for the
+    normalisation's."""
+    return ln / v if abs(v) > 1e-250 * ln else 0.0
 
 
-@jit
-def _dda_axis(i, g, u):
-    """Grid walk along one axis: (step, t of the first cell boundary, t per cell) for a ray
-    at grid coordinate ``g`` in cell ``i`` moving ``u`` cells per unit t."""
-    if u > 0.0:
-        return 1, (i + 1 - g) / u, 1.0 / u
-    if u < 0.0:
-        return -1, (i - g) / u, -1.0 / u
-    return 0, _INF, _INF
+@jit_inline
+def _cell_of(s, n):
+    """The cell, along an axis of ``n`` cells, holding grid coordinate ``s``: floor(s) clamped
+    to [0, n - 1] (NaN: 0; clamped before the int conversion, undefined out of range)."""
+    c = min(max(s, 0.0), n - 1.0) if s == s else 0.0
+    return int(math.floor(c))
 
 
-@jit
-def _hf_ray(heights, dxs, dzs, hmin, hmax, ox, oy, oz, dx, dy, dz, tmax):
-    """One ray in heightfield-local metres (origin of the grid at 0).
-
-    Returns (t, gu, gw) with t < 0 for a miss; gu, gw are the slopes of the hit triangle in
-    height per metre along x and z.
-    """
-    nx = heights.shape[0] - 1          # cells along x
-    nz = heights.shape[1] - 1
-    # grid units
-    gx = ox / dxs
-    gz = oz / dzs
-    ux = dx / dxs
-    uz = dz / dzs
-    t0, t1 = 0.0, tmax
-    t0, t1 = _slab(gx, ux, 0.0, np.float64(nx), t0, t1)
-    t0, t1 = _slab(gz, uz, 0.0, np.float64(nz), t0, t1)
-    t0, t1 = _slab(oy, dy, hmin, hmax, t0, t1)
-    if not (t0 <= t1):
-        return -1.0, 0.0, 0.0
-    # starting cell
-    sx = gx + t0 * ux
-    sz = gz + t0 * uz
-    i = min(max(int(math.floor(sx)), 0), nx - 1)
-    k = min(max(int(math.floor(sz)), 0), nz - 1)
-    # t of the next x / z cell boundary, measured from the ray origin (no accumulated error)
-    stx, tx, ddx = _dda_axis(i, gx, ux)
-    stz, tz, ddz = _dda_axis(k, gz, uz)
-    ta = t0
-    # signed height above the surface at ta, evaluated in the first cell
-    u = sx - i
-    w = sz - k
-    up = w > u
-    h0, su, sw = _plane(heights, i, k, up)
-    fa = (oy + ta * dy) - (h0 + su * u + sw * w)
-    dsdt = ux - uz                     # d(u - w)/dt
-    while True:
-        tb = min(tx, tz, t1)
-        # pieces of [ta, tb] on each side of the diagonal u == w
-        s_a = (gx + ta * ux - i) - (gz + ta * uz - k)
-        tsplit = tb
-        if dsdt != 0.0:
-            td = ta - s_a / dsdt
-            if td > ta and td < tb:
-                tsplit = td
-        for piece in range(2):
-            pa = ta if piece == 0 else tsplit
-            pb = tsplit if piece == 0 else tb
-            if piece == 1 and tsplit >= tb:
-                break
-            tm = 0.5 * (pa + pb)
-            um = gx + tm * ux - i
-            wm = gz + tm * uz - k
-            up = wm > um
-            h0, su, sw = _plane(heights, i, k, up)
-            ub = gx + pb * ux - i
-            wb = gz + pb * uz - k
-            fb = (oy + pb * dy) - (h0 + su * ub + sw * wb)
-            if fa == 0.0 or (fa > 0.0) != (fb > 0.0) or fb == 0.0:
-                if fa == fb:
-                    t = pa
-                else:
-                    t = pa + (pb - pa) * (fa / (fa - fb))
-                if gx + t * ux >= nx or gz + t * uz >= nz:
-                    return -1.0, 0.0, 0.0   # on the far border: outside, as in Embree
-                return t, su / dxs, sw / dzs
-            fa = fb
-        if tb >= t1:
-            return -1.0, 0.0, 0.0
-        ta = tb
-        if tx <= tz:
-            i += stx
-            tx += ddx
-        else:
-            k += stz
-            tz += ddz
-        if i < 0 or i >= nx or k < 0 or k >= nz:
-            return -1.0, 0.0, 0.0
-
-
-@jit
-def _hf_vertical(heights, gx, gz, oy, up_ray, tmax):
-    """A vertical ray: one cell, no walk (the common foot / crowd case).  Branch-light."""
-    nx = heights.shape[0] - 1
-    nz = heights.shape[1] - 1
-    if not (gx >= 0.0 and gx < nx and gz >= 0.0 and gz < nz):     # half-open, as Embree
-        return -1.0, 0.0, 0.0
-    i = min(int(gx), nx - 1)
-    k = min(int(gz), nz - 1)
-    u = gx - i
-    w = gz - k
-    h00 = np.float64(heights[i, k])
-    h10 = np.float64(heights[i + 1, k])
-    h01 = np.float64(heights[i, k + 1])
-    h11 = np.float64(heights[i + 1, k + 1])
-    upper = w > u
+@jit_inline
+def _slopes(h00, h10, h01, h11, upper):
+    """Height slopes per cell unit (du, dw) of one triangle of a cell, from its corner
+    heights: ``upper`` False is the triangle with u >= w (corners 00, 10, 11), True the one
+    with w > u (00, 01, 11); h00 is the corner height of both."""
     su = (h11 - h01) if upper else (h10 - h00)
     sw = (h01 - h00) if upper else (h11 - h10)
-    dh = h00 + su * u + sw * w - oy
-    t = dh if up_ray else -dh
-    if t >= 0.0 and t <= tmax:
-        return t, su, sw
-    return -1.0, 0.0, 0.0
+    return su, sw
+
+
+@jit_inline
+def _walk_cell(h00, h10, h01, h11, i, k, gx, gz, ux, uz, oy, dy, ta, tb, fa, rs):
+    """The ray over [ta, tb] inside cell (i, k) with corner heights h00..h11:
+    ``(crossed, t, su, sw, fb)``.
+
+    ``fa`` is the signed height of the ray over the surface at ta, carried from the cell
+    before (so the walk is watertight).  The segment is split where it crosses the diagonal
+    u == w (``rs`` = 1 / d(u - w)/dt) into at most two pieces, each over one triangle, and
+    the ray's height evaluated at each piece's end.  ``crossed``: the ray meets the surface
+    at t in [ta, tb], on the triangle with slopes (su, sw) per cell; otherwise ``fb`` is the
+    height at tb, for the next cell.  (Both pieces computed and the crossing picked by
+    selects instead: measured 6-12% slower.)"""
+    s_a = (gx + ta * ux - i) - (gz + ta * uz - k)
+    td = ta - s_a * rs
+    tsplit = td if (td > ta) & (td < tb) else tb
+    for piece in range(2):
+        pa = ta if piece == 0 else tsplit
+        pb = tsplit if piece == 0 else tb
+        if piece == 1 and tsplit >= tb:
+            break
+        tm = 0.5 * (pa + pb)
+        su, sw = _slopes(h00, h10, h01, h11, (gz + tm * uz - k) > (gx + tm * ux - i))
+        fb = (oy + pb * dy) - (h00 + su * (gx + pb * ux - i) + sw * (gz + pb * uz - k))
+        if fa == 0.0 or (fa > 0.0) != (fb > 0.0) or fb == 0.0:
+            t = pa if fa == fb else pa + (pb - pa) * (fa / (fa - fb))
+            return True, t, su, sw, fb
+        fa = fb
+    return False, 0.0, 0.0, 0.0, fa
 
 
 @jit
@@ -579,46 +496,152 @@ def hf_raycast(heights, grid, origins, dirs, maxd, hit, point, normal, dist):
     """Batched rays against a regular height grid (see the module docstring).
 
     ``grid`` = (x0, y0, z0, dx, dz, hmin, hmax): grid origin, cell size, height band.
+
+    A vertical ray reads one cell.  Any other ray is clipped to the grid and the height band,
+    then walks the cells it crosses from where it enters.  Every array access is in this
+    loop body and the helpers take and return scalars: an array handed to a helper, even an
+    inlined one, costs an atomic reference-count increment and decrement per call, and those
+    were ~25% of a foot-contact ray (measured 76 -> 58 ns per ray; vertical 24 -> 19 ns).
+    Flat views with unsigned indices: no negative-index fix-ups.
     """
     x0 = grid[0]
     y0 = grid[1]
     z0 = grid[2]
-    dxs = grid[3]
-    dzs = grid[4]
     hmin = grid[5]
     hmax = grid[6]
     n = origins.shape[0]
-    idx = 1.0 / dxs
-    idz = 1.0 / dzs
-    for i in range(n):
-        ox = np.float64(origins[i, 0])
-        oy = np.float64(origins[i, 1])
-        oz = np.float64(origins[i, 2])
-        dx = np.float64(dirs[i, 0])
-        dy = np.float64(dirs[i, 1])
-        dz = np.float64(dirs[i, 2])
-        tmax = np.float64(pick(maxd, i))
+    idx = 1.0 / grid[3]
+    idz = 1.0 / grid[4]
+    nx = heights.shape[0] - 1          # cells along x
+    nz = heights.shape[1] - 1
+    fnx = np.float64(nx)
+    fnz = np.float64(nz)
+    one_max = maxd.shape[0] == 1
+    hf = heights.reshape(heights.size)
+    ns = U(heights.shape[1])
+    of = origins.reshape(origins.size)
+    df = dirs.reshape(dirs.size)
+    pf = point.reshape(point.size)
+    nf = normal.reshape(normal.size)
+    for r in range(U(n)):
+        r3 = _U3 * r
+        ox = np.float64(of[r3])
+        oy = np.float64(of[r3 + _U1])
+        oz = np.float64(of[r3 + _U2])
+        dx = np.float64(df[r3])
+        dy = np.float64(df[r3 + _U1])
+        dz = np.float64(df[r3 + _U2])
+        tmax = np.float64(maxd[U(0) if one_max else r])
         l2 = dx * dx + dy * dy + dz * dz
+        t = -1.0                           # a miss unless found below
+        su = 0.0
+        sw = 0.0
+        gx = (ox - x0) * idx               # grid units
+        gz = (oz - z0) * idz
+        ly = oy - y0
         if not (l2 > 1e-30):               # |d| <= 1e-15: a zero direction, as in ray_prep
-            t, gu, gw = -1.0, 0.0, 0.0
-        elif dx == 0.0 and dz == 0.0:
+            pass
+        elif dx == 0.0 and dz == 0.0:      # vertical: one cell (the common crowd case)
             dy = 1.0 if dy > 0.0 else -1.0
-            t, gu, gw = _hf_vertical(heights, (ox - x0) * idx, (oz - z0) * idz, oy - y0,
-                                     dy > 0.0, tmax)
-            gu *= idx
-            gw *= idz
+            if gx >= 0.0 and gx < fnx and gz >= 0.0 and gz < fnz:     # half-open, as Embree
+                i = min(int(gx), nx - 1)
+                k = min(int(gz), nz - 1)
+                u = gx - i
+                w = gz - k
+                q = U(i) * ns + U(k)
+                h00 = np.float64(hf[q])
+                su, sw = _slopes(h00, np.float64(hf[q + ns]), np.float64(hf[q + _U1]),
+                                 np.float64(hf[q + ns + _U1]), w > u)
+                dh = h00 + su * u + sw * w - ly
+                tv = dh if dy > 0.0 else -dh
+                if tv >= 0.0 and tv <= tmax:
+                    t = tv
         else:
-            inv = 1.0 / math.sqrt(l2)
+            ln = math.sqrt(l2)
+            rx = _recip(ln, dx * idx)      # 1 / (cells per unit t) along x, z; 1 / dy
+            rz = _recip(ln, dz * idz)
+            ry = _recip(ln, dy)
+            inv = 1.0 / ln
             dx *= inv
             dy *= inv
             dz *= inv
-            t, gu, gw = _hf_ray(heights, dxs, dzs, hmin, hmax, ox - x0, oy - y0, oz - z0,
-                                dx, dy, dz, tmax)
+            ux = dx * idx
+            uz = dz * idz
+            t0, t1 = _slab(gx, rx, 0.0, fnx, 0.0, tmax)
+            t0, t1 = _slab(gz, rz, 0.0, fnz, t0, t1)
+            t0, t1 = _slab(ly, ry, hmin, hmax, t0, t1)
+            if t0 <= t1:
+                sx = gx + t0 * ux
+                sz = gz + t0 * uz
+                i = _cell_of(sx, nx)
+                k = _cell_of(sz, nz)
+                # t of the next x / z cell boundary, measured from the ray origin (no
+                # accumulated error); selects, the signs are random from ray to ray
+                stx = 1 if rx > 0.0 else (-1 if rx < 0.0 else 0)
+                stz = 1 if rz > 0.0 else (-1 if rz < 0.0 else 0)
+                tx = ((i + (1 if rx > 0.0 else 0)) - gx) * rx if rx != 0.0 else _INF
+                tz = ((k + (1 if rz > 0.0 else 0)) - gz) * rz if rz != 0.0 else _INF
+                ddx = abs(rx) if rx != 0.0 else _INF
+                ddz = abs(rz) if rz != 0.0 else _INF
+                rs = _recip(1.0, ux - uz)  # 1 / (d(u - w)/dt)
+                q = U(i) * ns + U(k)
+                h00 = np.float64(hf[q])
+                h10 = np.float64(hf[q + ns])
+                h01 = np.float64(hf[q + _U1])
+                h11 = np.float64(hf[q + ns + _U1])
+                # signed height above the surface at t0, in the first cell
+                u = sx - i
+                w = sz - k
+                su, sw = _slopes(h00, h10, h01, h11, w > u)
+                fa = (ly + t0 * dy) - (h00 + su * u + sw * w)
+                ta = t0
+                while True:
+                    tb = min(tx, tz, t1)
+                    crossed, tc, su, sw, fa = _walk_cell(h00, h10, h01, h11, i, k, gx, gz, ux,
+                                                         uz, ly, dy, ta, tb, fa, rs)
+                    if crossed:
+                        if gx + tc * ux < fnx and gz + tc * uz < fnz:
+                            t = tc         # (on the far border: outside, as in Embree)
+                        break
+                    if tb >= t1:
+                        break
+                    ta = tb
+                    if tx <= tz:
+                        i += stx
+                        tx += ddx
+                    else:
+                        k += stz
+                        tz += ddz
+                    if i < 0 or i >= nx or k < 0 or k >= nz:
+                        break
+                    q = U(i) * ns + U(k)
+                    h00 = np.float64(hf[q])
+                    h10 = np.float64(hf[q + ns])
+                    h01 = np.float64(hf[q + _U1])
+                    h11 = np.float64(hf[q + ns + _U1])
         if t >= 0.0:
+            gu = su * idx                  # slopes per metre
+            gw = sw * idz
             il = 1.0 / math.sqrt(gu * gu + 1.0 + gw * gw)
-            nx = -gu * il
-            ny = il
-            nz = -gw * il
-            _write_hit(i, hit, point, normal, dist, ox, oy, oz, dx, dy, dz, t, nx, ny, nz)
+            fx = -gu * il
+            fy = il
+            fz = -gw * il
+            if fx * dx + fy * dy + fz * dz > 0.0:      # the normal faces the ray
+                fx, fy, fz = -fx, -fy, -fz
+            hit[r] = True
+            pf[r3] = ox + t * dx
+            pf[r3 + _U1] = oy + t * dy
+            pf[r3 + _U2] = oz + t * dz
+            nf[r3] = fx
+            nf[r3 + _U1] = fy
+            nf[r3 + _U2] = fz
+            dist[r] = t
         else:
-            _write_miss(i, hit, point, normal, dist)
+            hit[r] = False
+            pf[r3] = 0.0
+            pf[r3 + _U1] = 0.0
+            pf[r3 + _U2] = 0.0
+            nf[r3] = 0.0
+            nf[r3 + _U1] = 0.0
+            nf[r3 + _U2] = 0.0
+            dist[r] = _INF

@@ -881,13 +881,11 @@ def all_in_range(x, lo, hi):
 
 # --------------------------------------------------------------------- contact step
 @jit_inline
-def ground_contact(hit, normal_y):
-    """Whether a ray hit is a foot contact: a hit whose normal (turned by ``Terrain.raycast``
+def ground_contact(hit, normal, i):
+    """Whether ray hit i is a foot contact: a hit whose normal (turned by ``Terrain.raycast``
     to face the ray) has a +y component.  A ray meeting the ground from below (its start was
-    under the terrain) or an overhang's underside is none (see ``contact_finish``).  Scalars,
-    not the arrays: an array handed to a helper costs a reference-count increment and
-    decrement per call (about a third of the contact kernels' time)."""
-    return hit and normal_y > 0.0
+    under the terrain) or an overhang's underside is none (see ``contact_finish``)."""
+    return hit[i] and normal[i, 1] > 0.0
 
 
 @jit
@@ -935,7 +933,7 @@ def contact_ray2(bone_pos, limb, reach, hit1, point1, normal1, origins, dirs, ma
         cx = np.float64(bone_pos[i, 0])
         cy = np.float64(bone_pos[i, 1])
         cz = np.float64(bone_pos[i, 2])
-        if ground_contact(hit1[i], normal1[i, 1]):
+        if ground_contact(hit1, normal1, i):
             nx = np.float64(normal1[i, 0])
             ny = np.float64(normal1[i, 1])
             nz = np.float64(normal1[i, 2])
@@ -981,7 +979,7 @@ def contact_finish(bone_pos, limb, offset, dmin, dmax, hit1, point1, normal1,
         cx = np.float64(bone_pos[i, 0])
         cy = np.float64(bone_pos[i, 1])
         cz = np.float64(bone_pos[i, 2])
-        if not ground_contact(hit1[i], normal1[i, 1]):
+        if not ground_contact(hit1, normal1, i):
             hit[i] = False
             influence[i] = 0.0
             points[i, 0] = cx
@@ -991,7 +989,7 @@ def contact_finish(bone_pos, limb, offset, dmin, dmax, hit1, point1, normal1,
             normals[i, 1] = 1.0
             normals[i, 2] = 0.0
             continue
-        if ground_contact(hit2[i], normal2[i, 1]):
+        if ground_contact(hit2, normal2, i):
             sx = np.float64(point2[i, 0])
             sy = np.float64(point2[i, 1])
             sz = np.float64(point2[i, 2])

@@ -499,10 +499,11 @@ def hf_raycast(heights, grid, origins, dirs, maxd, hit, point, normal, dist):
 
     A vertical ray reads one cell.  Any other ray is clipped to the grid and the height band,
     then walks the cells it crosses from where it enters.  Every array access is in this
-    loop body and the helpers take and return scalars: an array handed to a helper, even an
-    inlined one, costs an atomic reference-count increment and decrement per call, and those
-    were ~25% of a foot-contact ray (measured 76 -> 58 ns per ray; vertical 24 -> 19 ns).
-    Flat views with unsigned indices: no negative-index fix-ups.
+    loop body and the helpers take and return scalars: with the walk and the vertical case
+    as helpers taking the height array (called or inlined), numba left reference-count calls
+    (atomic increments and decrements) in the per-ray path; written this way there are none,
+    and a foot-contact ray went 76 -> 60 ns (vertical 22 -> 20; A/B in one process).  Flat
+    views with unsigned indices: no negative-index fix-ups.
     """
     x0 = grid[0]
     y0 = grid[1]

@@ -471,8 +471,9 @@ def _walk_cell(h00, h10, h01, h11, i, k, gx, gz, ux, uz, oy, dy, ta, tb, fa, rs)
     u == w (``rs`` = 1 / d(u - w)/dt) into at most two pieces, each over one triangle, and
     the ray's height evaluated at each piece's end.  ``crossed``: the ray meets the surface
     at t in [ta, tb], on the triangle with slopes (su, sw) per cell; otherwise ``fb`` is the
-    height at tb, for the next cell.  (Both pieces computed and the crossing picked by
-    selects instead: measured 6-12% slower.)"""
+    height at tb, for the next cell.  (Both pieces always computed and the crossing picked
+    by selects instead, A/B: 6% faster on the contact step's first rays, 7-12% slower on
+    its second rays and on longer slanted rays.)"""
     s_a = (gx + ta * ux - i) - (gz + ta * uz - k)
     td = ta - s_a * rs
     tsplit = td if (td > ta) & (td < tb) else tb

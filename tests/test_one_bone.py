@@ -788,3 +788,23 @@ def test_aligned_bones_need_no_fallback_and_stay_put():
     assert correction(once, twice).magnitude().max() < 1e-6
     half = align_bones(once.copy(), ax, nr, strength=0.5)
     assert np.isfinite(half).all() and correction(once, half).magnitude().max() < 1e-6
+
+
+def test_kernel_overloads_used_in_loops_are_inlined():
+    """Every ``@overload`` helper of the kernels is ``inline="always"``, except the listed
+    per-call ones.  A helper left as a call inside a batch loop when numba's vectoriser runs
+    keeps that loop scalar in the process that compiles it, and only a later process that
+    loads the disk cache gets the vector code: ``pick3`` (per-bone axes) was not inlined and
+    the first process after every cache invalidation ran per-bone 1BSA at ~9.0 instead of
+    ~2.8 ns per bone."""
+    import pathlib
+    import re
+    per_call = {("one_bone.py", "rows"), ("one_bone.py", "rows3")}   # outside the loops
+    root = pathlib.Path(__file__).resolve().parents[1] / "meep_ik" / "_kernels"
+    found = []
+    for path in sorted(root.glob("*.py")):
+        for m in re.finditer(r"^@overload\((\w+)(.*)\)$", path.read_text(), re.M):
+            found.append(m.group(1))
+            if (path.name, m.group(1)) not in per_call:
+                assert 'inline="always"' in m.group(2), f"{path.name}: {m.group(0)}"
+    assert {"pick", "pick3", "world_axis"} <= set(found)

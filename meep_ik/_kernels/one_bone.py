@@ -133,7 +133,10 @@ def pick3(a, af, j):  # pragma: no cover
     raise NotImplementedError
 
 
-@overload(pick3, jit_options=dict(cache=True))
+# inlined like every helper the batch loops call: left as a call, it kept the per-bone loop
+# scalar in the process that compiled it (9.0 vs 2.8 ns per bone until a later process
+# loaded the disk cache; tests/test_one_bone.py::test_kernel_overloads_used_in_loops_are_inlined)
+@overload(pick3, jit_options=dict(cache=True), inline="always")
 def _pick3_impl(a, af, j):
     if isinstance(a, types.Array) and a.ndim == 1:
         return lambda a, af, j: (af[0], af[1], af[2])

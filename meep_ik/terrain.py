@@ -22,7 +22,8 @@ for coherent rays (grid order) to ~170 ns for incoherent ones (random order, tra
 order and returned in call order), measured on 1M downward rays; the heightfield
 path about 8 us per call plus ~20 ns per vertical ray -- a slanted ray costs its setup plus
 one step per grid cell it crosses inside the terrain's height band (~55-65 ns for the foot
-contact step's short rays, ~115 ns for 1.5 m rays at 30 degrees on 0.5 m cells).  Misses over the terrain get more Embree calls (see below), usually empty.
+contact step's short rays, ~115 ns for 1.5 m rays at 30 degrees on 0.5 m cells).  Misses
+over the terrain get more Embree calls (see below), usually empty.
 
 The main pass traces a plain Embree scene (a robust one costs ~25% more per ray).  A plain
 scene can let rays through where they meet shared triangle edges or vertices exactly, so a

@@ -597,7 +597,6 @@ def test_no_leaks_at_vertices_and_edges_of_rough_ground():
             assert r.hit[inner].all(), (be, dvec, np.count_nonzero(~r.hit & inner))
 
 
-
 def test_rays_grazing_the_outer_border_agree():
     """Rays that pass an outer edge of a grid 1-2e-5 above it, on their way out of the grid,
     meet no ground; Embree's float32 edge test accepted a quarter of them (hits just past

@@ -452,6 +452,15 @@ def _cell_of(s, n):
 
 
 @jit_inline
+def _corners(hf, ns, i, k):
+    """The corner heights h00, h10, h01, h11 of cell (i, k), as float64, from the flat height
+    array ``hf`` with ``ns`` (uint64) heights per row."""
+    q = U(i) * ns + U(k)
+    return (np.float64(hf[q]), np.float64(hf[q + ns]), np.float64(hf[q + _U1]),
+            np.float64(hf[q + ns + _U1]))
+
+
+@jit_inline
 def _slopes(h00, h10, h01, h11, upper):
     """Height slopes per cell unit (du, dw) of one triangle of a cell, from its corner
     heights: ``upper`` False is the triangle with u >= w (corners 00, 10, 11), True the one
@@ -499,12 +508,13 @@ def hf_raycast(heights, grid, origins, dirs, maxd, hit, point, normal, dist):
     ``grid`` = (x0, y0, z0, dx, dz, hmin, hmax): grid origin, cell size, height band.
 
     A vertical ray reads one cell.  Any other ray is clipped to the grid and the height band,
-    then walks the cells it crosses from where it enters.  Every array access is in this
-    loop body and the helpers take and return scalars: with the walk and the vertical case
-    as helpers taking the height array (called or inlined), numba left reference-count calls
-    (atomic increments and decrements) in the per-ray path; written this way there are none,
-    and a foot-contact ray went 76 -> 60 ns (vertical 22 -> 20; A/B in one process).  Flat
-    views with unsigned indices: no negative-index fix-ups.
+    then walks the cells it crosses from where it enters.  The walk and the vertical case
+    are written in this loop body, with only small inlined helpers (``_corners`` the one
+    that reads an array): as helpers taking the height array (called or inlined), numba
+    left reference-count calls (atomic increments and decrements) in the per-ray path;
+    written this way there are none (checked in the asm), and a foot-contact ray went
+    76 -> 60 ns (vertical 22 -> 20; A/B in one process).  Flat views with unsigned indices:
+    no negative-index fix-ups.
     """
     x0 = grid[0]
     y0 = grid[1]
@@ -550,10 +560,8 @@ def hf_raycast(heights, grid, origins, dirs, maxd, hit, point, normal, dist):
                 k = min(int(gz), nz - 1)
                 u = gx - i
                 w = gz - k
-                q = U(i) * ns + U(k)
-                h00 = np.float64(hf[q])
-                su, sw = _slopes(h00, np.float64(hf[q + ns]), np.float64(hf[q + _U1]),
-                                 np.float64(hf[q + ns + _U1]), w > u)
+                h00, h10, h01, h11 = _corners(hf, ns, i, k)
+                su, sw = _slopes(h00, h10, h01, h11, w > u)
                 dh = h00 + su * u + sw * w - ly
                 tv = dh if dy > 0.0 else -dh
                 if tv >= 0.0 and tv <= tmax:
@@ -586,11 +594,7 @@ def hf_raycast(heights, grid, origins, dirs, maxd, hit, point, normal, dist):
                 ddx = abs(rx) if rx != 0.0 else _INF
                 ddz = abs(rz) if rz != 0.0 else _INF
                 rs = _recip(1.0, ux - uz)  # 1 / (d(u - w)/dt)
-                q = U(i) * ns + U(k)
-                h00 = np.float64(hf[q])
-                h10 = np.float64(hf[q + ns])
-                h01 = np.float64(hf[q + _U1])
-                h11 = np.float64(hf[q + ns + _U1])
+                h00, h10, h01, h11 = _corners(hf, ns, i, k)
                 # signed height above the surface at t0, in the first cell
                 u = sx - i
                 w = sz - k
@@ -616,11 +620,7 @@ def hf_raycast(heights, grid, origins, dirs, maxd, hit, point, normal, dist):
                         tz += ddz
                     if i < 0 or i >= nx or k < 0 or k >= nz:
                         break
-                    q = U(i) * ns + U(k)
-                    h00 = np.float64(hf[q])
-                    h10 = np.float64(hf[q + ns])
-                    h01 = np.float64(hf[q + _U1])
-                    h11 = np.float64(hf[q + ns + _U1])
+                    h00, h10, h01, h11 = _corners(hf, ns, i, k)
         if t >= 0.0:
             gu = su * idx                  # slopes per metre
             gw = sw * idz

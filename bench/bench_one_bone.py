@@ -9,6 +9,12 @@ same at weight 0.5 (the angle path), per-bone axes and weights (also at full wei
 ECS passes them), parent rotations, in place, parallel, per-call overhead, and the whole
 terrain flow (two raycast passes + alignment) per bone.  Warm-up calls first: compilation /
 cache loading is never timed.
+
+Also a data-movement floor, to read the headline against on a shared machine: a kernel that
+only reads the 100k rotations and normals and writes the output rotations (one multiply per
+value), printed as "headline / floor".  The floor is the part of the headline no change to
+the arithmetic can remove: the batch's 4.4 MB live in L3 here, not in a core's 2 MB L2, and
+another tenant's memory traffic slows it.
 """
 import math
 import os
@@ -16,12 +22,14 @@ import sys
 
 import numpy as np
 import pytest
+from numba import njit
 
 sys.path.insert(0, os.path.dirname(__file__))
 from conftest import limit, ratio  # noqa: E402
 
 from meep_ik.one_bone import align_bones, align_bones_to_terrain, warmup  # noqa: E402
 from meep_ik.reference import one_bone as ref  # noqa: E402
+from meep_ik._kernels._llvm import prefer_512_bit_vectors  # noqa: E402
 from meep_ik.terrain import Terrain  # noqa: E402
 
 F = np.float32
@@ -52,6 +60,33 @@ def test_njit_shared_axis(benchmark, record, bones):
     out = np.empty_like(b["q"])
     _solve(benchmark, record, "1BSA 100k, shared axis, scalar weight [njit]",
            (b["q"], UP, b["normals"]), dict(strength=1.0, limit=math.pi, out=out))
+
+
+@njit(cache=True)
+def _data_movement_floor(rot, normals, out):
+    """out = rot * (sum of the normal): the headline's reads and writes, one op per value,
+    written like the kernel's loops (flat views, unsigned indices, 512-bit vectors)."""
+    prefer_512_bit_vectors()
+    rf = rot.reshape(rot.size)
+    nf = normals.reshape(normals.size)
+    of = out.reshape(out.size)
+    for i in range(np.uint64(rot.shape[0])):
+        j = np.uint64(4) * i
+        j3 = np.uint64(3) * i
+        s = nf[j3] + nf[j3 + np.uint64(1)] + nf[j3 + np.uint64(2)]
+        of[j] = rf[j] * s
+        of[j + np.uint64(1)] = rf[j + np.uint64(1)] * s
+        of[j + np.uint64(2)] = rf[j + np.uint64(2)] * s
+        of[j + np.uint64(3)] = rf[j + np.uint64(3)] * s
+
+
+def test_data_movement_floor(benchmark, record, bones):
+    b = bones
+    out = np.empty_like(b["q"])
+    _data_movement_floor(b["q"], b["normals"], out)                # compile / load: not timed
+    benchmark.pedantic(_data_movement_floor, args=(b["q"], b["normals"], out), rounds=40,
+                       warmup_rounds=2)
+    record("1BSA 100k data-movement floor (reads + writes only) [njit]", benchmark, N)
 
 
 def test_njit_shared_axis_partial_weight(benchmark, record, bones):
@@ -150,5 +185,8 @@ def test_terrain_flow(benchmark, record, bones):
 
 limit("1BSA 100k njit, one core, shared axis", "1BSA 100k, shared axis, scalar weight [njit]", 2.0)
 limit("1BSA 100k njit, one core, per-bone", "1BSA 100k, per-bone axes/weights/limits [njit]", 2.0)
+ratio("1BSA 100k shared axis / data-movement floor (report only)",
+      "1BSA 100k, shared axis, scalar weight [njit]",
+      "1BSA 100k data-movement floor (reads + writes only) [njit]")
 ratio("1BSA reference / njit (per bone)", "1BSA per-bone [pure-Python reference, 2k subset]",
       "1BSA 100k, per-bone axes/weights/limits [njit]", 300)

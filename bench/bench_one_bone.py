@@ -10,11 +10,12 @@ ECS passes them), parent rotations, in place, parallel, per-call overhead, and t
 terrain flow (two raycast passes + alignment) per bone.  Warm-up calls first: compilation /
 cache loading is never timed.
 
-Also a data-movement floor, to read the headline against on a shared machine: a kernel that
-only reads the 100k rotations and normals and writes the output rotations (one multiply per
-value), printed as "headline / floor".  The floor is the part of the headline no change to
-the arithmetic can remove: the batch's 4.4 MB live in L3 here, not in a core's 2 MB L2, and
-another tenant's memory traffic slows it.
+Also data-movement floors, to read the limits against on a shared machine: kernels that only
+read a 100k batch's inputs (rotations and normals; with per-bone axes, weights and limits
+too) and write the output rotations, one multiply per value, printed as "solve / floor".  A
+floor is the part of a line that no change to the arithmetic can remove: the batch (4.4 MB,
+6.4 MB per-bone) lives in L3 here, not in a core's 2 MB L2, and another tenant's memory
+traffic slows it.
 """
 import math
 import os
@@ -78,6 +79,34 @@ def _data_movement_floor(rot, normals, out):
         of[j + np.uint64(1)] = rf[j + np.uint64(1)] * s
         of[j + np.uint64(2)] = rf[j + np.uint64(2)] * s
         of[j + np.uint64(3)] = rf[j + np.uint64(3)] * s
+
+
+@njit(cache=True)
+def _data_movement_floor_per_bone(rot, normals, axes, weight, limit, out):
+    """The same with the per-bone line's inputs: axes (n, 3), weights and limits (n,)."""
+    prefer_512_bit_vectors()
+    rf = rot.reshape(rot.size)
+    nf = normals.reshape(normals.size)
+    af = axes.reshape(axes.size)
+    of = out.reshape(out.size)
+    for i in range(np.uint64(rot.shape[0])):
+        j = np.uint64(4) * i
+        j3 = np.uint64(3) * i
+        s = (nf[j3] + nf[j3 + np.uint64(1)] + nf[j3 + np.uint64(2)] + af[j3]
+             + af[j3 + np.uint64(1)] + af[j3 + np.uint64(2)] + weight[i] + limit[i])
+        of[j] = rf[j] * s
+        of[j + np.uint64(1)] = rf[j + np.uint64(1)] * s
+        of[j + np.uint64(2)] = rf[j + np.uint64(2)] * s
+        of[j + np.uint64(3)] = rf[j + np.uint64(3)] * s
+
+
+def test_data_movement_floor_per_bone(benchmark, record, bones):
+    b = bones
+    out = np.empty_like(b["q"])
+    args = (b["q"], b["normals"], b["axes"], b["w"], b["lim"], out)
+    _data_movement_floor_per_bone(*args)                          # compile / load: not timed
+    benchmark.pedantic(_data_movement_floor_per_bone, args=args, rounds=40, warmup_rounds=2)
+    record("1BSA 100k data-movement floor, per-bone inputs [njit]", benchmark, N)
 
 
 def test_data_movement_floor(benchmark, record, bones):
@@ -188,5 +217,8 @@ limit("1BSA 100k njit, one core, per-bone", "1BSA 100k, per-bone axes/weights/li
 ratio("1BSA 100k shared axis / data-movement floor (report only)",
       "1BSA 100k, shared axis, scalar weight [njit]",
       "1BSA 100k data-movement floor (reads + writes only) [njit]")
+ratio("1BSA 100k per-bone / data-movement floor (report only)",
+      "1BSA 100k, per-bone axes/weights/limits [njit]",
+      "1BSA 100k data-movement floor, per-bone inputs [njit]")
 ratio("1BSA reference / njit (per bone)", "1BSA per-bone [pure-Python reference, 2k subset]",
       "1BSA 100k, per-bone axes/weights/limits [njit]", 300)

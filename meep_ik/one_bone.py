@@ -24,8 +24,12 @@ Bones go through the kernel 256 at a time: a group whose active bones all take t
 runs only that path, a group of partial weights only the angle path, and a group that mixes
 full-weight bones with partial-weight or clamped ones runs both (~25% more than the angle
 path alone; bones of weight 0 mix with either).  A shared axis along a coordinate axis
-(``(0, 1, 0)``, ``(0, 0, -1)``, any sign or length) takes a shorter world-axis formula, its
-own compiled variant: ~2-4% faster, the same values as the general path.
+(``(0, 1, 0)``, ``(0, 0, -1)``, any sign or length) is solved in each bone's own frame, its
+own compiled variant: the normal is turned into the bone's frame instead of the axis into
+the world's, so the arc's rotation axis is exactly perpendicular to the bone axis with no
+fix-up and the delta has an exact zero, ~4-10% faster (see ``meep_ik._kernels.one_bone``).
+It agrees with the general path to float32 rounding (the same shortest arc, rounded
+differently: ~1e-7, more near 180 degrees, where the arc's axis is ill-conditioned).
 
 Cost (one core of this project's shared 2-core Xeon, ``bench/bench_one_bone.py``, noisy by
 +-15%): 100,000 bones take ~1.95-2.05 ns per bone with a shared (0, 1, 0) axis at full
@@ -88,14 +92,15 @@ def align_bones(rotations, axes, normals, strength=1.0, influence=None, limit=ma
     ones when ``parent_rotations`` (n, 4) world rotations of the parents are given (then the
     alignment happens in world space and the new local rotation is written).
     ``axes``: bone-local unit axis, (3,) for all bones or (n, 3) (only its direction counts;
-    a shared coordinate axis such as (0, 1, 0) takes a slightly faster formula).
+    a shared coordinate axis such as (0, 1, 0) takes a faster variant, see above).
     ``normals``: (n, 3) world contact normals (any non-zero length; see below for the range).
     ``strength`` in [0, 1], ``influence`` in [0, 1] (default 1), ``limit`` >= 0 radians: each
     a number or a float32 (n,) array.
     A bone with weight 0, a zero axis or normal, NaN / inf in its rotation, axis, normal or
     parent rotation, or vectors so long that float32 products would overflow (a world axis
-    of squared length >= 1e9, e.g. a rotation of norm ~178, or |axis|^2 |normal|^2 >= 1e18)
-    is left bit-for-bit unchanged (checked per bone inside the kernel, at no extra pass over
+    of squared length >= 1e9, e.g. a rotation of norm ~178, or |axis|^2 |normal|^2 >= 1e18;
+    for a shared coordinate axis: a rotation of norm >= ~178, or the normal turned into the
+    bone's frame of squared length >= 1e18) is left bit-for-bit unchanged (checked per bone inside the kernel, at no extra pass over
     memory; a NaN / inf strength, influence or limit is a ValueError).
     ``out``: (n, 4) float32, ``rotations`` itself (in place, the default) or a buffer that
     shares no memory with any input.  ``parallel``: threads over chunks of 2,048 bones;

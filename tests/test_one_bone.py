@@ -688,14 +688,15 @@ def _with_exact_zeros(q, nr):
 
 @pytest.mark.parametrize("axis", [(1, 0, 0), (0, 1, 0), (0, 0, 1), (-1, 0, 0), (0, -1, 0),
                                   (0, 0, -1), (0, 2.5, 0), (-0.0, 0, -0.3)])
-def test_coordinate_axes_equal_the_general_path(axis):
-    """A shared axis along a coordinate axis takes a shorter world-axis formula (a compile-
-    time variant): the same values as that axis tiled per bone (the general path) for every
-    kind of bone -- exact arcs, partial weights, clamped, opposite, zero normals, exact zeros
-    in rotations and normals (np.array_equal: a zero's sign may differ) -- and batch ==
-    singles bit for bit; for the y axis also with parents, parallel and in place.  (Only
-    argument kinds that ``warmup`` compiles for y, and two more per other axis: each
-    coordinate variant compiles for ~5 s.)"""
+def test_coordinate_axes_agree_with_the_general_path(axis):
+    """A shared axis along a coordinate axis is solved in the bone's own frame (a compile-
+    time variant, see ``_kernels.one_bone._local_arc_x``).  Against that axis tiled per bone
+    (the general, world-space path), for every kind of bone -- exact arcs, partial weights,
+    clamped, opposite, zero normals, exact zeros in rotations and normals: the inactive bones
+    are left bit for bit, the others agree to float32 rounding (scaled by 1 / sin(theta),
+    the conditioning of an arc near 180 degrees), and batch == singles bit for bit; for the
+    y axis also with parents, parallel and in place.  (Only argument kinds that ``warmup``
+    compiles for y, and two more per other axis: each coordinate variant compiles for ~5 s.)"""
     from meep_ik._kernels import one_bone as K
     ax = np.array(axis, F)
     assert K.kernel_for(ax, False)[0] in K._COORDINATE_KERNELS[0]
@@ -705,10 +706,16 @@ def test_coordinate_axes_equal_the_general_path(axis):
     tiled = np.tile(ax, (len(q), 1))
     y_axis = axis[0] == 0 and axis[2] == 0
     for p in ((None, par) if y_axis else (None,)):
+        theta = angle(world_axis(q, ax, p), nr)
         for ww, ll in ((w, 0.9 * math.pi), (1.0, math.pi)):
             a = align_bones(q, ax, nr, ww, None, ll, parent_rotations=p, out=np.empty_like(q))
             b = align_bones(q, tiled, nr, ww, None, ll, parent_rotations=p, out=np.empty_like(q))
-            assert np.array_equal(a, b)
+            idle = (np.broadcast_to(ww, len(q)) == 0) | (nr == 0).all(1)
+            assert np.array_equal(a[idle], q[idle]) and np.array_equal(b[idle], q[idle])
+            err = np.minimum(np.abs(a - b).max(1), np.abs(a + b).max(1))[~idle]
+            tol = 1e-6 + 1e-7 / np.maximum(np.sin(theta[~idle]), 1e-7)
+            assert (err <= tol).all(), (err / tol).max()
+            assert np.sort(err)[-len(err) // 100] <= 1e-6          # 99% within 1e-6
             if y_axis:
                 c = align_bones(q, ax, nr, ww, None, ll, parent_rotations=p,
                                 out=np.empty_like(q), parallel=True)
@@ -719,6 +726,33 @@ def test_coordinate_axes_equal_the_general_path(axis):
     for i in range(0, len(q), 97):
         one = align_bones(q[i:i + 1].copy(), ax, nr[i:i + 1], float(w[i]), None, 0.9 * math.pi)
         assert np.array_equal(one[0].view(np.uint32), mixed[i].view(np.uint32)), i
+
+
+@pytest.mark.parametrize("axis", [(0, 1, 0), (0, 0, -1), (0.6, 0, 0.8)])
+@pytest.mark.parametrize("per_bone", [False, True])
+def test_opposite_up_to_rounding_turns_about_the_rule_axis(axis, per_bone):
+    """Normals opposite the world axis up to float32 rounding (computed in float64, then
+    rounded) are opposite for the kernel: every one turns by a half turn about ``e x a``
+    (``e`` the world axis least aligned with the world axis ``a``), on the local-frame path
+    of a coordinate axis as on the general path.  With the degeneracy threshold at
+    ``|a x n|^2 <= 1e-14 |a|^2 |n|^2`` instead of 1e-13, 6.5% of these bones (local frame)
+    and up to 0.3% (general path) turned about an axis made of rounding noise (tried)."""
+    n = 20000
+    q = unit(np.random.default_rng(31).normal(size=(n, 4))).astype(F)
+    ax = np.array(axis, F)
+    a = world_axis(q, ax)
+    nr = (-a).astype(F)
+    out = align_bones(q, np.tile(ax, (n, 1)) if per_bone else ax, nr, out=np.empty_like(q))
+    rot = correction(q, out).as_rotvec()
+    b = np.abs(a)
+    use_x = (b[:, 0] <= b[:, 1]) & (b[:, 0] <= b[:, 2])
+    use_y = b[:, 1] <= b[:, 2]
+    e = np.where(use_x[:, None], [1, 0, 0], np.where(use_y[:, None], [0, 1, 0], [0, 0, 1]))
+    rule = unit(np.cross(e, a))
+    turn = np.linalg.norm(rot, axis=1)
+    assert np.abs(turn - math.pi).max() < 1e-5
+    assert np.abs(np.einsum("ij,ij->i", rot / turn[:, None], rule)).min() > 1 - 1e-6
+    assert angle(world_axis(out, ax), nr).max() <= 1e-6
 
 
 def test_only_exact_coordinate_axes_take_the_coordinate_kernels():
@@ -742,13 +776,16 @@ def test_only_exact_coordinate_axes_take_the_coordinate_kernels():
         assert np.array_equal(out, q)
 
 
-@pytest.mark.parametrize("shared_axis", [False, True])
+@pytest.mark.parametrize("shared_axis", [False, True, "coordinate"])
 def test_vectors_too_long_for_float32_products_leave_the_bone(shared_axis):
     """Finite in, finite out at any magnitude: a rotation of norm 1e4 or a normal of length
     1e12 would overflow the float32 products (|c'|^2 grows as |a|^6 |n|^2), so such a bone is
-    left exactly as it was; moderately long ones are still solved."""
+    left exactly as it was; moderately long ones are still solved.  The same for a shared
+    coordinate axis (solved in the bone's frame, with its own bounds)."""
     rng, q, ax, nr = random_case(64, 24)
-    if shared_axis:
+    if shared_axis == "coordinate":
+        ax = np.array([0, 0, -1], F)
+    elif shared_axis:
         ax = ax[0].copy()
     q[:8] *= F(1e4)
     nr[8:16] *= F(1e12)

@@ -30,6 +30,9 @@ Alignment, per bone (all float32, branch-free so the batch loops vectorise):
   float32 rounding, and which path a bone takes depends on that bone's values alone
   (``_fast_ok``), so a batch still equals its single-bone calls bit for bit.  A block that
   mixes both kinds of active bone runs both paths and keeps each bone's own result.
+* A shared coordinate axis ``c e_k`` (a compile-time variant) is solved in the bone's own
+  frame instead: ``n`` turned into it, the arc from ``sign(c) e_k`` to it, applied on the
+  right of the rotation (``_local_arc_x``): the same shortest arc, fewer operations.
 
 A weight <= 0 (or NaN), a zero normal or axis, any NaN / inf in the bone's rotation, axis,
 normal or parent, or vectors too long for float32 products (``_arc_axis``) leave the bone's
@@ -180,10 +183,9 @@ def _rotate(qx, qy, qz, qw, vx, vy, vz):
 # A shared axis along a coordinate axis, ``c e_k`` (the usual case: a bone's local up or
 # forward axis), reaches ``align_range`` as a tuple with ``c`` at index k and None elsewhere
 # (built inside the ``align_*_x/y/z`` entry points, see ``kernel_for``): a compile-time
-# variant whose world axis is the rotation matrix's column k times c, 8 operations instead
-# of 15 (~4% of a full-weight batch).  Each formula is ``_rotate``'s with v = c e_k and its
-# exact zero terms dropped: the same roundings in the same order, so the same values as the
-# general path (a zero's sign aside: ``x + 0`` is +0 where ``x`` alone may be -0).
+# variant solved in the bone's own frame (see ``_local_arc_x`` below).  Its world axis, only
+# needed for the rare opposite-vector fallback, is the rotation matrix's column k times c:
+# ``_rotate``'s formula with v = c e_k and its exact zero terms dropped.
 @jit_inline
 def _axis_x(c, qx, qy, qz, qw):
     c2 = c + c
@@ -242,6 +244,234 @@ def _world_axis_impl(axes, af, j, qx, qy, qz, qw):
     return None
 
 
+# ------------------------------------------ the local frame of a shared coordinate axis
+# With a shared axis ``c e_k`` (the tuples above) the arc is found in the bone's own frame:
+# the normal turned into it, ``nl = conj(q) n q``, and the arc from ``sign(c) e_k`` to
+# ``nl``, applied on the right: ``q * d_local`` is ``d_world * q`` for the same shortest arc
+# (conjugation by q maps one onto the other).  ``e_k x nl`` has an exact zero at k, so the
+# rotation axis is exactly perpendicular to the bone axis without the fix-up of
+# ``_arc_axis``, the world axis, cross product and fix-up (~29 operations per bone) become
+# one rotation of the normal (18), and the delta's zero at k makes its product with q 12
+# operations instead of 16.  Measured (A/B, one process): -7..-10% per bone on batches that
+# stay in L2, -3..-6% at 100,000 bones (there the L3 traffic sets most of the time).  Only
+# the direction of ``c`` counts here, so its sign is all the kernels use.
+_LQ_MAX = F(31622.777)  # |q|^2 of an active bone: the general path's |a|^2 < 1e9 for a unit axis
+
+
+@jit_inline
+def _local_normal(c, qx, qy, qz, qw, nx, ny, nz, w):
+    """``(lx, ly, lz, ms, wa)``: ``sign(c) nl`` (see above), ``ms = |nl|`` and the weight
+    ``wa`` (0 for an inactive bone: w == 0, a (near) zero normal, NaN / inf, ``|nl|^2 >=
+    1e18`` or ``|q|^2 >= 31622.777``, i.e. a rotation of norm ~178 as on the general path)."""
+    lx, ly, lz = _rotate(-qx, -qy, -qz, qw, nx, ny, nz)
+    ln = _dot3(lx, ly, lz, lx, ly, lz)
+    lq = fma(qx, qx, fma(qy, qy, fma(qz, qz, qw * qw)))
+    active = (w > _ZERO) & (ln > F(1e-12)) & (ln < _LAL_MAX) & (lq < _LQ_MAX)
+    s = _ONE if c > _ZERO else -_ONE     # the arc from -e_k to nl is the arc from e_k to -nl
+    return s * lx, s * ly, s * lz, math.sqrt(ln), (w if active else _ZERO)
+
+
+# ``_arc_axis``'s outputs in the local frame, ``(cx, cy, cz, xs, ms, wa)`` with
+# ``c = e_k x nl`` (its zero at k a literal, dropped by ``store3``), ``xs = e_k . nl``
+@jit_inline
+def _local_arc_x(c, qx, qy, qz, qw, nx, ny, nz, w):
+    lx, ly, lz, ms, wa = _local_normal(c, qx, qy, qz, qw, nx, ny, nz, w)
+    return _ZERO, -lz, ly, lx, ms, wa
+
+
+@jit_inline
+def _local_arc_y(c, qx, qy, qz, qw, nx, ny, nz, w):
+    lx, ly, lz, ms, wa = _local_normal(c, qx, qy, qz, qw, nx, ny, nz, w)
+    return lz, _ZERO, -lx, ly, ms, wa
+
+
+@jit_inline
+def _local_arc_z(c, qx, qy, qz, qw, nx, ny, nz, w):
+    lx, ly, lz, ms, wa = _local_normal(c, qx, qy, qz, qw, nx, ny, nz, w)
+    return -ly, lx, _ZERO, lz, ms, wa
+
+
+# ``q * d`` for a delta whose component x, y or z is zero (``_qmul(q, d)`` with those terms
+# dropped)
+@jit_inline
+def _qmul_d0x(qx, qy, qz, qw, dx, dy, dz, dw):
+    return (fma(qx, dw, fma(qy, dz, -(qz * dy))),
+            fma(qw, dy, fma(-qx, dz, qy * dw)),
+            fma(qw, dz, fma(qx, dy, qz * dw)),
+            fma(qw, dw, fma(-qy, dy, -(qz * dz))))
+
+
+@jit_inline
+def _qmul_d0y(qx, qy, qz, qw, dx, dy, dz, dw):
+    return (fma(qw, dx, fma(qx, dw, qy * dz)),
+            fma(-qx, dz, fma(qy, dw, qz * dx)),
+            fma(qw, dz, fma(-qy, dx, qz * dw)),
+            fma(qw, dw, fma(-qx, dx, -(qz * dz))))
+
+
+@jit_inline
+def _qmul_d0z(qx, qy, qz, qw, dx, dy, dz, dw):
+    return (fma(qw, dx, fma(qx, dw, -(qz * dy))),
+            fma(qw, dy, fma(qy, dw, qz * dx)),
+            fma(qx, dy, fma(-qy, dx, qz * dw)),
+            fma(qw, dw, fma(-qx, dx, -(qy * dy))))
+
+
+def arc_start(axes, af, j3, qx, qy, qz, qw, nx, ny, nz, w):  # pragma: no cover
+    """``_arc_axis``'s outputs for the bone at flat index ``j3``: in world space for axis
+    arrays, in the bone's frame for a coordinate-axis tuple (see above)."""
+    raise NotImplementedError
+
+
+@overload(arc_start, jit_options=dict(cache=True), inline="always")
+def _arc_start_impl(axes, af, j3, qx, qy, qz, qw, nx, ny, nz, w):
+    if isinstance(axes, types.Array):
+        def impl(axes, af, j3, qx, qy, qz, qw, nx, ny, nz, w):
+            ax, ay, az = world_axis(axes, af, j3, qx, qy, qz, qw)
+            return _arc_axis(ax, ay, az, nx, ny, nz, w)
+        return impl
+    k = _coordinate(axes)
+    if k == 0:
+        return lambda axes, af, j3, qx, qy, qz, qw, nx, ny, nz, w: _local_arc_x(
+            axes[0], qx, qy, qz, qw, nx, ny, nz, w)
+    if k == 1:
+        return lambda axes, af, j3, qx, qy, qz, qw, nx, ny, nz, w: _local_arc_y(
+            axes[1], qx, qy, qz, qw, nx, ny, nz, w)
+    if k == 2:
+        return lambda axes, af, j3, qx, qy, qz, qw, nx, ny, nz, w: _local_arc_z(
+            axes[2], qx, qy, qz, qw, nx, ny, nz, w)
+    return None
+
+
+def fallback_arc(axes, af, j3, qx, qy, qz, qw, nx, ny, nz, w):  # pragma: no cover
+    """``(px, py, pz, xs, ms)`` for a (near) opposite bone: the half turn's axis
+    ``_perpendicular(world axis)`` (in the bone's frame for a coordinate-axis tuple, its
+    zero at k exact) and ``xs``, ``ms`` of ``arc_start``."""
+    raise NotImplementedError
+
+
+@overload(fallback_arc, jit_options=dict(cache=True), inline="always")
+def _fallback_arc_impl(axes, af, j3, qx, qy, qz, qw, nx, ny, nz, w):
+    if isinstance(axes, types.Array):
+        def impl(axes, af, j3, qx, qy, qz, qw, nx, ny, nz, w):
+            ax, ay, az = world_axis(axes, af, j3, qx, qy, qz, qw)
+            _, _, _, xs, ms, _ = _arc_axis(ax, ay, az, nx, ny, nz, w)
+            px, py, pz = _perpendicular(ax, ay, az)
+            return px, py, pz, xs, ms
+        return impl
+    k = _coordinate(axes)
+    if k is None:
+        return None
+    # the half turn's axis p in world space, then in the bone's frame, where its component k
+    # is zero up to rounding (p is perpendicular to the axis): dropped, so exactly zero
+    if k == 0:
+        def impl(axes, af, j3, qx, qy, qz, qw, nx, ny, nz, w):
+            c = axes[0]
+            ax, ay, az = _axis_x(_ONE if c > _ZERO else -_ONE, qx, qy, qz, qw)
+            px, py, pz = _perpendicular(ax, ay, az)
+            _, ly, lz = _rotate(-qx, -qy, -qz, qw, px, py, pz)
+            _, _, _, xs, ms, _ = _local_arc_x(c, qx, qy, qz, qw, nx, ny, nz, w)
+            return _ZERO, ly, lz, xs, ms
+    elif k == 1:
+        def impl(axes, af, j3, qx, qy, qz, qw, nx, ny, nz, w):
+            c = axes[1]
+            ax, ay, az = _axis_y(_ONE if c > _ZERO else -_ONE, qx, qy, qz, qw)
+            px, py, pz = _perpendicular(ax, ay, az)
+            lx, _, lz = _rotate(-qx, -qy, -qz, qw, px, py, pz)
+            _, _, _, xs, ms, _ = _local_arc_y(c, qx, qy, qz, qw, nx, ny, nz, w)
+            return lx, _ZERO, lz, xs, ms
+    else:
+        def impl(axes, af, j3, qx, qy, qz, qw, nx, ny, nz, w):
+            c = axes[2]
+            ax, ay, az = _axis_z(_ONE if c > _ZERO else -_ONE, qx, qy, qz, qw)
+            px, py, pz = _perpendicular(ax, ay, az)
+            lx, ly, _ = _rotate(-qx, -qy, -qz, qw, px, py, pz)
+            _, _, _, xs, ms, _ = _local_arc_z(c, qx, qy, qz, qw, nx, ny, nz, w)
+            return lx, ly, _ZERO, xs, ms
+    return impl
+
+
+def store3(axes, buf, r0, r1, r2, i, x, y, z):  # pragma: no cover
+    """``buf[r0 + i], buf[r1 + i], buf[r2 + i] = x, y, z``, skipping component k (always
+    zero) for a coordinate-axis tuple."""
+    raise NotImplementedError
+
+
+@overload(store3, jit_options=dict(cache=True), inline="always")
+def _store3_impl(axes, buf, r0, r1, r2, i, x, y, z):
+    k = None if isinstance(axes, types.Array) else _coordinate(axes)
+    if k == 0:
+        def impl(axes, buf, r0, r1, r2, i, x, y, z):
+            buf[r1 + i] = y
+            buf[r2 + i] = z
+    elif k == 1:
+        def impl(axes, buf, r0, r1, r2, i, x, y, z):
+            buf[r0 + i] = x
+            buf[r2 + i] = z
+    elif k == 2:
+        def impl(axes, buf, r0, r1, r2, i, x, y, z):
+            buf[r0 + i] = x
+            buf[r1 + i] = y
+    else:
+        def impl(axes, buf, r0, r1, r2, i, x, y, z):
+            buf[r0 + i] = x
+            buf[r1 + i] = y
+            buf[r2 + i] = z
+    return impl
+
+
+def load3(axes, buf, r0, r1, r2, i):  # pragma: no cover
+    """``(buf[r0 + i], buf[r1 + i], buf[r2 + i])``, a literal zero at k for a coordinate-axis
+    tuple (see ``store3``)."""
+    raise NotImplementedError
+
+
+@overload(load3, jit_options=dict(cache=True), inline="always")
+def _load3_impl(axes, buf, r0, r1, r2, i):
+    k = None if isinstance(axes, types.Array) else _coordinate(axes)
+    if k == 0:
+        return lambda axes, buf, r0, r1, r2, i: (_ZERO, buf[r1 + i], buf[r2 + i])
+    if k == 1:
+        return lambda axes, buf, r0, r1, r2, i: (buf[r0 + i], _ZERO, buf[r2 + i])
+    if k == 2:
+        return lambda axes, buf, r0, r1, r2, i: (buf[r0 + i], buf[r1 + i], _ZERO)
+    return lambda axes, buf, r0, r1, r2, i: (buf[r0 + i], buf[r1 + i], buf[r2 + i])
+
+
+def sq3(axes, x, y, z):  # pragma: no cover
+    """``x^2 + y^2 + z^2`` (``_dot3``), without the zero component of a coordinate-axis tuple
+    (``fma(0, 0, v)`` is not folded: it would turn a -0 into +0)."""
+    raise NotImplementedError
+
+
+@overload(sq3, jit_options=dict(cache=True), inline="always")
+def _sq3_impl(axes, x, y, z):
+    k = None if isinstance(axes, types.Array) else _coordinate(axes)
+    if k == 0:
+        return lambda axes, x, y, z: fma(y, y, z * z)
+    if k == 1:
+        return lambda axes, x, y, z: fma(x, x, z * z)
+    if k == 2:
+        return lambda axes, x, y, z: fma(x, x, y * y)
+    return lambda axes, x, y, z: _dot3(x, y, z, x, y, z)
+
+
+def apply_delta(axes, dx, dy, dz, dw, qx, qy, qz, qw):  # pragma: no cover
+    """The rotation turned by the delta: ``d * q`` (a world-space delta), or ``q * d`` (a
+    delta in the bone's frame, its component k zero) for a coordinate-axis tuple."""
+    raise NotImplementedError
+
+
+@overload(apply_delta, jit_options=dict(cache=True), inline="always")
+def _apply_delta_impl(axes, dx, dy, dz, dw, qx, qy, qz, qw):
+    k = None if isinstance(axes, types.Array) else _coordinate(axes)
+    if k is None:
+        return lambda axes, dx, dy, dz, dw, qx, qy, qz, qw: _qmul(dx, dy, dz, dw,
+                                                                  qx, qy, qz, qw)
+    f = (_qmul_d0x, _qmul_d0y, _qmul_d0z)[k]
+    return lambda axes, dx, dy, dz, dw, qx, qy, qz, qw: f(qx, qy, qz, qw, dx, dy, dz, dw)
+
+
 @jit_inline
 def _clamp_w(w):
     return min(w if w > _ZERO else _ZERO, _ONE)       # NaN -> 0
@@ -284,14 +514,19 @@ def _arc_axis(ax, ay, az, nx, ny, nz, w):
 
 @jit_inline
 def _nondegenerate(cc, ms, xs):
-    """1 for an ordinary arc, 0 for (near) opposite vectors (``|a x n|^2 <= 1e-14 |a|^2
+    """1 for an ordinary arc, 0 for (near) opposite vectors (``|a x n|^2 <= 1e-13 |a|^2
     |n|^2`` and ``a . n < 0``, from ``cc = |c|^2``, ``ms`` and ``xs`` of ``_arc_axis``, all
-    scaled by powers of ``|a|^2``): then the axis is ``_perpendicular(a)``.  (Near) parallel
+    scaled by powers of ``|a|^2``, or of the local frame's ``arc_start``): then the axis is
+    ``_perpendicular(a)``.  That is within ~3e-7 rad of opposite: float32 unit vectors carry
+    ~1e-7 of direction error, more once turned by a quaternion, so vectors opposite up to
+    rounding get the documented half turn, not an axis made of rounding noise (with 1e-14,
+    0.01-0.3% of 20,000 such bones missed it on the general path, 6.5% on the local frame's;
+    ``test_opposite_up_to_rounding_turns_about_the_rule_axis``).  (Near) parallel
     vectors need no fallback: both paths turn them by ~0 about whatever ``c`` is, and
     ``c = 0`` gives exactly no turn.  Tested where ``|c|^2`` is needed anyway (the angle
     path), not in the first loop: ~3% of a batch; the exact arc needs no test (see
     ``_fast_ok``)."""
-    return _ZERO if (cc <= F(1e-14) * (ms * ms)) & (xs < _ZERO) else _ONE
+    return _ZERO if (cc <= F(1e-13) * (ms * ms)) & (xs < _ZERO) else _ONE
 
 
 @jit_inline
@@ -404,7 +639,7 @@ def _fast_ok(wa, xs, ms, cl):
 
     That excludes every (near) opposite bone (``_nondegenerate`` 0) without testing it:
     ``cl >= -1 + 1.5e-6`` for any limit, so a bone that passes has ``cos(theta) >= -1 + 1e-6``
-    after float32 rounding, ``|a x n|^2 >= 2e-6 |a|^2 |n|^2``, far above the ``1e-14`` of
+    after float32 rounding, ``|a x n|^2 >= 2e-6 |a|^2 |n|^2``, far above the ``1e-13`` of
     ``_nondegenerate`` (``test_exact_arc_path_never_takes_opposite_bones``).  Not testing it
     saves ~4 of the exact-arc loop's ~26 vector operations per 16 bones."""
     return (wa >= _ONE) & (ms >= _FAST_MS_MIN) & (ms <= _FAST_MS_MAX) & (xs >= ms * cl)
@@ -639,16 +874,14 @@ def align_range(rot, parents, axes, normals, weight, limit, out, buf):
             j = u4 + _U4 * i
             qx, qy, qz, qw = world_rotation(parents, pf, rf, j, buf, i)
             j3 = u3 + _U3 * i
-            ax, ay, az = world_axis(axes, af, j3, qx, qy, qz, qw)     # the axis in world space
             buf[_QX + i] = qx
             buf[_QY + i] = qy
             buf[_QZ + i] = qz
             buf[_QW + i] = qw
             w = _clamp_w(pick(weight, k))
-            cx, cy, cz, xs, ms, wa = _arc_axis(ax, ay, az, nf[j3], nf[j3 + _U1], nf[j3 + _U2], w)
-            buf[_UX + i] = cx
-            buf[_UY + i] = cy
-            buf[_UZ + i] = cz
+            cx, cy, cz, xs, ms, wa = arc_start(axes, af, j3, qx, qy, qz, qw, nf[j3],
+                                               nf[j3 + _U1], nf[j3 + _U2], w)
+            store3(axes, buf, _UX, _UY, _UZ, i, cx, cy, cz)
             buf[_Z + i] = xs
             buf[_S2 + i] = ms
             buf[_WA + i] = wa
@@ -659,19 +892,15 @@ def align_range(rot, parents, axes, normals, weight, limit, out, buf):
         if anyfull:
             allfast = True
             for i in range(m):
-                cx = buf[_UX + i]
-                cy = buf[_UY + i]
-                cz = buf[_UZ + i]
+                cx, cy, cz = load3(axes, buf, _UX, _UY, _UZ, i)
                 xs = buf[_Z + i]
                 ms = buf[_S2 + i]
-                cc = _dot3(cx, cy, cz, cx, cy, cz)
+                cc = sq3(axes, cx, cy, cz)
                 wa = buf[_WA + i]
                 ok = _fast_ok(wa, xs, ms, limit_cos(limit, cl, ub + i))
                 dx, dy, dz, dw = _fast_arc(cx, cy, cz, cc, xs, ms)
                 buf[_FA + i] = _ONE if ok else _ZERO
-                buf[_DX + i] = dx
-                buf[_DY + i] = dy
-                buf[_DZ + i] = dz
+                store3(axes, buf, _DX, _DY, _DZ, i, dx, dy, dz)
                 buf[_DW + i] = dw
                 # inactive bones (weight 0: feet in the air) keep their rotation whatever the
                 # delta, so they do not make a block "mixed"
@@ -680,17 +909,13 @@ def align_range(rot, parents, axes, normals, weight, limit, out, buf):
         if not allfast:          # the angle path, for the other bones
             anydeg = False
             for i in range(m):
-                cx = buf[_UX + i]
-                cy = buf[_UY + i]
-                cz = buf[_UZ + i]
+                cx, cy, cz = load3(axes, buf, _UX, _UY, _UZ, i)
                 xs = buf[_Z + i]
                 ms = buf[_S2 + i]
-                cc = _dot3(cx, cy, cz, cx, cy, cz)
+                cc = sq3(axes, cx, cy, cz)
                 ym = _nondegenerate(cc, ms, xs)
                 ux, uy, uz, z, b2, s2 = _arc_angle(cx, cy, cz, cc, xs, ms, ym)
-                buf[_UX + i] = ux
-                buf[_UY + i] = uy
-                buf[_UZ + i] = uz
+                store3(axes, buf, _UX, _UY, _UZ, i, ux, uy, uz)
                 buf[_Z + i] = z
                 buf[_B2 + i] = b2
                 buf[_S2 + i] = s2
@@ -700,17 +925,13 @@ def align_range(rot, parents, axes, normals, weight, limit, out, buf):
                 for i in range(m):    # (the world axis recomputed: cheaper than 3 stored rows)
                     if buf[_DG + i] == _ZERO:
                         j3 = u3 + _U3 * i
-                        ax, ay, az = world_axis(axes, af, j3, buf[_QX + i], buf[_QY + i],
-                                                buf[_QZ + i], buf[_QW + i])
                         w = _clamp_w(pick(weight, ub + i))
-                        _, _, _, xs, ms, _ = _arc_axis(ax, ay, az, nf[j3], nf[j3 + _U1],
-                                                       nf[j3 + _U2], w)
-                        px, py, pz = _perpendicular(ax, ay, az)
-                        ux, uy, uz, z, b2, s2 = _arc_angle(px, py, pz, _dot3(px, py, pz, px, py, pz),
+                        px, py, pz, xs, ms = fallback_arc(
+                            axes, af, j3, buf[_QX + i], buf[_QY + i], buf[_QZ + i],
+                            buf[_QW + i], nf[j3], nf[j3 + _U1], nf[j3 + _U2], w)
+                        ux, uy, uz, z, b2, s2 = _arc_angle(px, py, pz, sq3(axes, px, py, pz),
                                                            xs, ms, _ZERO)
-                        buf[_UX + i] = ux
-                        buf[_UY + i] = uy
-                        buf[_UZ + i] = uz
+                        store3(axes, buf, _UX, _UY, _UZ, i, ux, uy, uz)
                         buf[_Z + i] = z
                         buf[_B2 + i] = b2
                         buf[_S2 + i] = s2
@@ -719,29 +940,28 @@ def align_range(rot, parents, axes, normals, weight, limit, out, buf):
                     sn, cs = _arc_sincos(buf[_Z + i], buf[_B2 + i], buf[_S2 + i], buf[_WA + i],
                                          _half_limit(pick(limit, ub + i)))
                     f = buf[_FA + i] != _ZERO
-                    dx = buf[_DX + i] if f else buf[_UX + i] * sn
-                    dy = buf[_DY + i] if f else buf[_UY + i] * sn
-                    dz = buf[_DZ + i] if f else buf[_UZ + i] * sn
+                    fx, fy, fz = load3(axes, buf, _DX, _DY, _DZ, i)
+                    ux, uy, uz = load3(axes, buf, _UX, _UY, _UZ, i)
+                    dx = fx if f else ux * sn
+                    dy = fy if f else uy * sn
+                    dz = fz if f else uz * sn
                     dw = buf[_DW + i] if f else cs
-                    buf[_DX + i] = dx
-                    buf[_DY + i] = dy
-                    buf[_DZ + i] = dz
+                    store3(axes, buf, _DX, _DY, _DZ, i, dx, dy, dz)
                     buf[_DW + i] = dw
             else:                # (no exact arcs: no FA row to read, ~6% faster)
                 for i in range(m):
                     sn, cs = _arc_sincos(buf[_Z + i], buf[_B2 + i], buf[_S2 + i], buf[_WA + i],
                                          _half_limit(pick(limit, ub + i)))
-                    buf[_DX + i] = buf[_UX + i] * sn
-                    buf[_DY + i] = buf[_UY + i] * sn
-                    buf[_DZ + i] = buf[_UZ + i] * sn
+                    ux, uy, uz = load3(axes, buf, _UX, _UY, _UZ, i)
+                    store3(axes, buf, _DX, _DY, _DZ, i, ux * sn, uy * sn, uz * sn)
                     buf[_DW + i] = cs
         for i in range(m):
             qx = buf[_QX + i]
             qy = buf[_QY + i]
             qz = buf[_QZ + i]
             qw = buf[_QW + i]
-            ox, oy, oz, ow = _qmul(buf[_DX + i], buf[_DY + i], buf[_DZ + i], buf[_DW + i],
-                                   qx, qy, qz, qw)
+            dx, dy, dz = load3(axes, buf, _DX, _DY, _DZ, i)
+            ox, oy, oz, ow = apply_delta(axes, dx, dy, dz, buf[_DW + i], qx, qy, qz, qw)
             ox, oy, oz, ow = in_frame(parents, buf, i, ox, oy, oz, ow)
             # renormalise to first order, il = 1 / sqrt(l2) ~ (3 - l2) / 2: removes the
             # float32 drift of a unit input and of the polynomials (|l2 - 1| ~ 1e-7 ->
@@ -848,8 +1068,8 @@ def kernel_for(axes, parallel):
     """``(kernel, axes_argument)`` for ``align_*(rot, parents, axes_argument, ...)``.
 
     A (3,) ``axes`` with exactly two zero components and a finite, non-zero third ``c`` at
-    index k takes ``align_serial_k`` / ``align_parallel_k`` with ``np.float32(c)`` (the
-    shorter world-axis formula, ``_axis_x``); any other ``axes`` (per-bone, or shared along
+    index k takes ``align_serial_k`` / ``align_parallel_k`` with ``np.float32(c)`` (solved
+    in the bone's frame, ``_local_arc_x``); any other ``axes`` (per-bone, or shared along
     no coordinate axis, zero or non-finite) takes ``align_serial`` / ``align_parallel`` with
     ``axes`` itself.
     """

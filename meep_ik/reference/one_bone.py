@@ -67,7 +67,9 @@ def align_bone(rotation, axis, normal, weight=1.0, limit=math.pi, parent=None):
         return rotation
     c = _cross(a, n)
     cc = _dot(c, c)
-    if cc <= 1e-14 * la * ln:                      # parallel or opposite
+    # parallel or opposite, up to the float32 rounding of the inputs (sin <= ~3e-7: the
+    # kernel's threshold)
+    if cc <= 1e-13 * la * ln:
         theta = 0.0 if _dot(a, n) > 0 else math.pi
         c = _perpendicular(a)
         cc = _dot(c, c)

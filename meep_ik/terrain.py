@@ -8,13 +8,25 @@ Two backends answer the same question, where does each ray first meet the ground
   It sees exactly the triangles of the mesh that :meth:`Terrain.from_heightfield` gives Embree
   (two per cell, split along the diagonal from ``(i, k)`` to ``(i + 1, k + 1)``), so both agree:
   same hits; normals equal to float32 rounding (away from triangle edges, where either side's
-  normal is a valid answer).
+  normal is a valid answer).  Two known exceptions, both at exact ties: a ray lying exactly in
+  a planar part of the surface (flat ground and a horizontal ray at its height, a limb lying
+  on the floor) is a hit on the heightfield backend (where its walk first finds it on the
+  surface: distance 0 from an origin on it) and a miss on Embree (its ray-triangle test has
+  no crossing for a ray in the plane); and see ``max_distance`` below.
 
 Results (:class:`RayHits`), per ray: ``hit`` (bool), ``point`` (world), ``normal`` (unit,
 the geometric normal of the hit triangle turned to face the ray, ``dot(normal, dir) <= 0``),
 ``distance`` (metres along the normalised direction).  A miss -- nothing within
 ``max_distance``, or a zero-length direction (``|d| <= 1e-15``) -- gives ``hit = False``, point and normal
-``(0, 0, 0)`` and ``distance = inf``.  Directions need not be unit length.
+``(0, 0, 0)`` and ``distance = inf``.  Directions need not be unit length (any finite length
+above 1e-15, float64 ones beyond 1e154 included).
+
+``max_distance`` on the heightfield backend: a ray hits exactly when its first crossing with
+no limit, as reported (in the rays' dtype), is ``<= max_distance``, so a hit's own distance
+passed back as ``max_distance`` still hits.  Embree decides ``max_distance`` on its own
+float32 distance, which differs from the reported (float64) one by up to a few float32 ulps
+of ``|origin - terrain centre| + distance``, more for grazing rays: a hit at distance D can be
+a miss with ``max_distance = D`` (measured: ~10% of random hits) -- leave a margin there.
 
 Cost (one core of this project's shared 2-core Xeon, ``bench/bench_terrain.py``): the Embree
 path about 13 us per call (checks, recentring, the Embree call, normals) plus ~125 ns per ray
@@ -43,7 +55,10 @@ grazing a border edge 1e-5 above it, on their way out, "hit" just past the borde
 Precision: vertices and ray origins are recentred on the terrain's bounding-box centre in
 float64 before the float32 cast Embree needs, so terrain far from the world origin keeps
 its precision (origins may be float64 for that reason); grid heights are stored in float32
-relative to their rounded mid-height (elevations of 1e5 m keep sub-micrometre steps).
+relative to their rounded mid-height (elevations of 1e5 m keep sub-micrometre steps).  What
+float32 cannot hold after recentring is a ``ValueError``, not a silent inf: heights, a grid
+or a mesh spanning more than ~6.8e38, and (Embree backend) origins farther than ~3.4e38 from
+the terrain's centre along an axis.
 """
 from __future__ import annotations
 
@@ -68,6 +83,7 @@ _SORT_CELLS = 64
 _NO_IDX = np.empty(0, np.int64)
 _NO_SLOT = np.empty(0, np.int32)
 _NO_ROWS = np.empty((0, 3), np.float32)
+_F32_MAX = float(np.finfo(np.float32).max)
 
 
 class RayHits(NamedTuple):
@@ -154,7 +170,7 @@ class Terrain:
                            origin[2] + (nz - 1) * spacing[1]])
             # the kernel clips rays to this height band: padded, so a flat terrain (zero
             # thickness) still gives the walk a sign change to find
-            pad = 1e-5 * max(1.0, float(heights.max() - heights.min()),
+            pad = 1e-5 * max(1.0, float(heights.max()) - float(heights.min()),
                              (nx - 1) * spacing[0], (nz - 1) * spacing[1])
             self._hmin = float(heights.min()) - pad
             self._hmax = float(heights.max()) + pad
@@ -190,6 +206,8 @@ class Terrain:
         ``x = origin[0] + i * spacing_x``, ``z = origin[2] + k * spacing_z``; at least 2 x 2
         samples, all finite.  ``spacing`` is one number or ``(spacing_x, spacing_z)``, > 0.
         ``backend="auto"`` uses the njit heightfield path; ``"embree"`` traces its mesh.
+        Heights spanning more than float32 holds around their mid-height (~6.8e38), or a grid
+        that wide, are a ``ValueError``.
         """
         h = _float_array("heights", heights, "(nx, nz)", 2)
         if h.shape[0] < 2 or h.shape[1] < 2:
@@ -207,10 +225,18 @@ class Terrain:
         # (1e3 .. 1e5 m) would otherwise be rounded to 6e-5 .. 8e-3 m; the (integer, exact)
         # offset moves into the origin
         shift = float(np.round(0.5 * (h.min() + h.max())))
+        with np.errstate(over="ignore", invalid="ignore"):
+            h32 = np.ascontiguousarray(h - shift, dtype=np.float32)
+        if not np.isfinite(h32).all():
+            raise ValueError(f"heights: span {float(h.max()) - float(h.min()):.3g} (max - min), more than the "
+                             f"float32 they are stored in holds around their mid-height (~6.8e38); "
+                             f"rescale them (e.g. to another unit)")
+        if 0.5 * max(h.shape[0] - 1, h.shape[1] - 1) * float(sp.max()) > _F32_MAX:
+            raise ValueError(f"spacing: the grid spans more than float32 (which Embree traces in) holds "
+                             f"around its centre (~6.8e38); use a smaller spacing, got {sp.tolist()}")
         o = o.copy()
         o[1] += shift
-        t = cls(heights=np.ascontiguousarray(h - shift, dtype=np.float32), spacing=sp, origin=o,
-                backend=backend)
+        t = cls(heights=h32, spacing=sp, origin=o, backend=backend)
         t._height_shift = shift
         return t
 
@@ -238,6 +264,9 @@ class Terrain:
             raise ValueError("faces: the mesh is empty (0 triangles); a terrain needs at least one")
         if f.min() < 0 or f.max() >= v.shape[0]:
             raise ValueError(f"faces: indices must lie in [0, {v.shape[0] - 1}], got [{f.min()}, {f.max()}]")
+        if float((0.5 * v.max(axis=0) - 0.5 * v.min(axis=0)).max()) > _F32_MAX:
+            raise ValueError("vertices: the mesh spans more than float32 (which Embree traces in) holds "
+                             "around its centre (~6.8e38); rescale it (e.g. to another unit)")
         f = f.astype(np.int32)
         cr = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
         area2 = np.linalg.norm(cr, axis=1)
@@ -298,13 +327,16 @@ class Terrain:
 
     @property
     def heights(self):
-        """(nx, nz) heights as given, relative to the ``origin[1]`` passed in: the stored
-        float32 array itself, or, for heights far from 0 (stored relative to their rounded
-        mid-height for precision), a new float64 array."""
+        """(nx, nz) heights as given, relative to the ``origin[1]`` passed in, read-only (the
+        terrain caches its bounds and height band: build a new Terrain for new heights): a
+        view of the stored float32 array, or, for heights far from 0 (stored relative to
+        their rounded mid-height for precision), a new float64 array."""
+        if self._heights is None:
+            return None
         shift = getattr(self, "_height_shift", 0.0)
-        if self._heights is None or shift == 0.0:
-            return self._heights
-        return self._heights.astype(np.float64) + shift
+        h = self._heights.view() if shift == 0.0 else self._heights.astype(np.float64) + shift
+        h.flags.writeable = False
+        return h
 
     def _embree(self):
         """The Embree scene for the main pass, built on first use (also after unpickling).
@@ -371,11 +403,14 @@ class Terrain:
         ``origins``, ``directions``: C-contiguous ``(n, 3)``, both float32 (default) or both
         float64 (far from the world origin); directions need not be unit, a zero one
         (``|d| <= 1e-15``) is a miss on both backends.
-        ``max_distance``: one number >= 0 (inf allowed) or an ``(n,)`` array of the rays' dtype.
+        ``max_distance``: one number >= 0 (inf allowed) or an ``(n,)`` array of the rays' dtype
+        (heightfield: a hit is one whose reported distance is ``<= max_distance``; Embree: to
+        a few float32 ulps, see the module docstring).
         ``out``: optional ``(hit, point, normal, distance)`` buffers -- bool ``(n,)``, ``(n, 3)``,
         ``(n, 3)``, ``(n,)`` in the rays' dtype -- written in place and returned; otherwise new
         arrays are returned.  ``backend``: override the terrain's default for this call.
-        Non-finite origins, directions or max distances raise ``ValueError`` before any write.
+        Non-finite origins, directions or max distances raise ``ValueError`` before any write,
+        as do (Embree) origins beyond float32 range of the terrain's centre.
         """
         dt, n = V.point_pair("origins", origins, "directions", directions)
         if isinstance(max_distance, np.ndarray):
@@ -434,7 +469,10 @@ class Terrain:
                                      np.empty(_SORT_CELLS * _SORT_CELLS + 1, np.int64), perm, slot):
                 perm = slot = _NO_SLOT
         if _K.ray_prep(origins, directions, maxd, c[0], c[1], c[2], o32, d32, tfar, valid, slot):
-            raise ValueError("origins/directions: contain NaN or inf; pass finite rays")
+            if _nonfinite(origins, directions):
+                raise ValueError("origins/directions: contain NaN or inf; pass finite rays")
+            raise ValueError("origins: some lie farther from the terrain than float32 (which Embree "
+                             "traces in) holds (~3.4e38 per axis); use backend='heightfield' or nearer origins")
         # primID only: Embree leaves ``tfar`` (the max distance) as it was, and embree_post
         # computes each hit's distance itself
         prim = scene.run(o32, d32, dists=tfar)

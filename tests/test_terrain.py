@@ -632,3 +632,154 @@ def test_rays_grazing_the_outer_border_agree():
             b = t.raycast(o, d.astype(F), 1.0, backend="embree")
             assert np.array_equal(a.hit, b.hit), (axis, sign, above, np.count_nonzero(a.hit != b.hit))
             assert a.hit.all() if above < 0 else not a.hit.any(), (axis, sign, above)
+
+
+# ------------------------------------------------------------------ edge cases (review)
+@pytest.mark.parametrize("origin, want", [
+    ((2.0, 0.0, 0.5), 1.5 * np.sqrt(5.0)),    # starts on the far border, on the ground there
+    ((3.0, -2.0, 0.5), 2.5 * np.sqrt(5.0)),   # enters over the far border at ground level
+])
+def test_touch_on_the_far_border_does_not_end_the_walk(origin, want):
+    """A ray that touches the ground exactly on the far (excluded) border, then rises over the
+    slope and hits the hill inside the grid: the border touch is outside (a miss there, as in
+    Embree), and the walk goes on to the hill; it used to stop at the touch (a miss)."""
+    h = np.array([[5.0, 5.0], [1.0, 1.0], [0.0, 0.0]])      # x = 0, 1, 2 (far border at x = 2)
+    t = Terrain.from_heightfield(h, 1.0)
+    o, d = np.array([origin]), np.array([[-1.0, 2.0, 0.0]])
+    for be in ("heightfield", "embree"):
+        r = t.raycast(o, d, backend=be)
+        assert r.hit[0] and abs(r.distance[0] - want) < 1e-5, be
+
+
+def test_rays_from_the_far_border_find_their_later_hits():
+    """Rays starting exactly on the ground on a far border (exact: heights and positions in
+    eighths), going into rough ground: every first hit the brute force finds past the touch,
+    the heightfield finds too, at the same distance (it missed nearly all before)."""
+    rng = np.random.default_rng(3)
+    n = 9
+    h = rng.integers(-8, 9, (n, n)) / 8.0
+    t = Terrain.from_heightfield(h, 1.0)
+    m = 2000
+    for axis, row in ((0, h[-1, :]), (2, h[:, -1])):
+        s = rng.integers(1, 4 * (n - 1), m) / 4.0
+        i = np.minimum(s.astype(int), n - 2)
+        f = s - i
+        o = np.empty((m, 3))
+        o[:, axis] = n - 1
+        o[:, 2 - axis] = s
+        o[:, 1] = row[i] * (1 - f) + row[i + 1] * f            # exact: on the border's ground
+        d = np.empty((m, 3))
+        d[:, axis] = -rng.uniform(0.2, 1, m)
+        d[:, 2 - axis] = rng.normal(0, 0.5, m)
+        d[:, 1] = rng.normal(0.3, 1, m)
+        with np.errstate(invalid="ignore"):
+            want, _ = _brute_first_hit(t, o, d, np.full(m, np.inf))
+        later = np.isfinite(want) & (want > 1e-3)
+        assert later.sum() > 80
+        r = t.raycast(o, d, backend="heightfield")
+        assert r.hit[later].all(), (axis, np.count_nonzero(~r.hit[later]))
+        np.testing.assert_allclose(r.distance[later], want[later], rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("dt", [np.float32, np.float64])
+def test_ray_lying_in_flat_ground_is_a_documented_backend_difference(dt):
+    """A ray exactly in a planar part of the surface (a limb lying on flat ground): the
+    heightfield reports a hit where its walk first finds it on the surface (distance 0 from
+    an origin on it, the grid's entry for one outside), Embree a miss -- as documented."""
+    t = Terrain.from_heightfield(np.zeros((5, 5)), 1.0)
+    o = np.array([[0.5, 0.0, 0.5], [2.5, 0.0, 2.5], [-1.0, 0.0, 0.5]], dt)
+    d = np.array([[1.0, 0.0, 0.3], [0.0, 0.0, 1.0], [1.0, 0.0, 0.3]], dt)
+    a = t.raycast(o, d, backend="heightfield")
+    assert a.hit.all()
+    np.testing.assert_allclose(a.distance, [0.0, 0.0, np.hypot(1.0, 0.3)], rtol=1e-6)
+    np.testing.assert_allclose(a.normal, np.tile([0.0, 1.0, 0.0], (3, 1)))
+    b = t.raycast(o, d, backend="embree")
+    assert not b.hit.any()
+
+
+@pytest.mark.parametrize("dt", [np.float32, np.float64])
+def test_max_distance_equal_to_the_reported_distance_still_hits(dt):
+    """Heightfield: a hit at reported distance D is a hit with max_distance = D (the walk used
+    to end its last piece at max_distance and test the surface there: ~40% of random hits
+    missed), and with any max_distance the result is the unlimited one cut at it."""
+    h = np.array([[0.0, 0.3, 0.1], [0.2, -0.4, 0.5], [0.1, 0.0, -0.2]])
+    t = Terrain.from_heightfield(h, 1.0)
+    o = np.array([[0.3, 2.0, 0.4], [0.7, 2.0, 1.1], [1.2, 3.0, 0.2], [0.4, 1.0, 1.6],
+                  [1.5, 2.5, 1.5]], dt)
+    d = np.array([[0.3, -1.0, 0.2], [0.5, -1.0, 0.1], [-0.1, -1.0, 0.4], [0.2, -0.5, -0.3],
+                  [-0.2, -1.0, -0.2]], dt)
+    r = t.raycast(o, d, backend="heightfield")
+    assert r.hit.all()
+    assert t.raycast(o, d, r.distance.copy(), backend="heightfield").hit.all()
+    tw = wavy(32, seed=4)
+    o, d = random_rays(tw, 20000, seed=5, dt=dt, down_bias=1.0)
+    d[::4, 0] = d[::4, 2] = 0.0                                  # vertical rays too
+    full = tw.raycast(o, d, backend="heightfield")
+    assert full.hit.sum() > 5000
+    for maxd in (np.where(full.hit, full.distance, 1.0).astype(dt),
+                 np.random.default_rng(6).uniform(0, 6, len(o)).astype(dt)):
+        cut = tw.raycast(o, d, maxd, backend="heightfield")
+        np.testing.assert_array_equal(cut.hit, full.hit & (full.distance <= maxd))
+        np.testing.assert_array_equal(cut.distance[cut.hit], full.distance[cut.hit])
+
+
+@pytest.mark.parametrize("backend", ["heightfield", "embree"])
+def test_huge_finite_directions_are_not_a_miss(backend):
+    """Float64 directions longer than ~1.3e154 overflowed |d|^2 to inf: every such ray
+    missed.  They are scaled down first now (slanted and vertical rays)."""
+    t = wavy(16, seed=2)
+    o = np.array([[1.3, 5.0, 1.7], [2.2, 5.0, 3.1], [4.0, 5.0, 4.0]])
+    d = np.array([[0.1, -1.0, 0.2], [-0.3, -1.0, 0.05], [0.0, -1.0, 0.0]])
+    ref = t.raycast(o, d, backend=backend)
+    assert ref.hit.all()
+    unit_max = d / np.abs(d).max(1, keepdims=True)
+    for big in (d * 1e160, d * 1e300, unit_max * 1.7e308):   # the last: near the float64 max
+        r = t.raycast(o, big, backend=backend)
+        assert r.hit.all()
+        np.testing.assert_allclose(r.distance, ref.distance, rtol=1e-6 if backend == "embree" else 1e-12)
+        np.testing.assert_allclose(r.normal, ref.normal, atol=1e-6)
+
+
+@pytest.mark.parametrize("base", [0.0, 1e5])
+def test_heights_property_is_read_only(base):
+    """Terrain.heights was the stored array itself, writable: an edit in place left the
+    cached bounds and height band stale (rays then missed a raised ridge), and with heights
+    stored shifted the edit went to a copy and was silently lost.  Now read-only."""
+    h = np.zeros((5, 5)) + base
+    h[1, 3] = base + 0.5
+    t = Terrain.from_heightfield(h, 1.0)
+    got = t.heights
+    np.testing.assert_array_equal(got, h)
+    with pytest.raises(ValueError):
+        got[2, :] = base + 3.0
+    np.testing.assert_array_equal(t.heights, h)
+    r = t.raycast(np.array([[-1.0, base + 0.25, 2.0]]), np.array([[1.0, 0.0, 0.0]]), backend="heightfield")
+    assert not r.hit[0]
+
+
+def test_values_beyond_float32_are_a_clear_error():
+    """Heights, grids, meshes and (Embree) origins that float32 cannot hold after recentring
+    became inf (overflow warnings, every ray a miss): now a ValueError naming the argument,
+    raised before any output is written.  Large values float32 does hold still work."""
+    with pytest.raises(ValueError, match="heights"):
+        Terrain.from_heightfield(np.array([[0.0, 1e39], [0.0, 0.0]]), 1.0)
+    with pytest.raises(ValueError, match="heights"):
+        Terrain.from_heightfield(np.array([[0.0, 1e308], [-1e308, 0.0]]), 1.0)
+    with pytest.raises(ValueError, match="spacing"):
+        Terrain.from_heightfield(np.zeros((3, 3)), 4e38)
+    with pytest.raises(ValueError, match="vertices"):
+        Terrain.from_mesh(np.array([[0.0, 0, 0], [1e39, 0, 0], [0, 0, 1e39]]), np.array([[0, 1, 2]]))
+    with np.errstate(all="raise"):                          # no overflow on the way
+        t = Terrain.from_heightfield(np.array([[1e39, 1e39 + 1e33], [1e39, 1e39]]), 1.0)
+        assert np.isfinite(t.bounds).all()
+    t = Terrain.from_heightfield(np.zeros((5, 5)), 1.0)
+    o = np.array([[1.5, 1e39, 1.5], [1.5, 1.0, 1.5]])
+    d = np.array([[0.0, -1.0, 0.0], [0.0, -1.0, 0.0]])
+    bufs = _buffers(2, np.float64)
+    snap = [b.copy() for b in bufs]
+    with pytest.raises(ValueError, match="origins"):
+        t.raycast(o, d, out=bufs, backend="embree")
+    for b, s in zip(bufs, snap):
+        np.testing.assert_array_equal(b, s)
+    r = t.raycast(o, d, backend="heightfield")              # float64 throughout: fine
+    assert r.hit.all() and r.distance[0] == 1e39

@@ -10,7 +10,8 @@ Every ray kernel expects unit directions (``ray_prep`` makes them) and writes, p
 ``dist``.  A miss writes ``hit = False``, point and normal zero, ``dist = inf``.
 
 The grid covers the half-open box ``[x0, x_max) x [z0, z_max)``: a ray exactly on the far
-border misses, which is what Embree's edge tie-breaking does there too.
+border misses, which is what Embree's edge tie-breaking does there too; a ray that only
+touches the ground on the far border (entering there) walks on to what it meets inside.
 
 The heightfield ray walk is watertight by construction: the signed height of the ray above
 the surface is evaluated once at every cell / diagonal boundary the ray crosses and carried
@@ -43,6 +44,43 @@ def _pick_impl(x, i):
     if isinstance(x, types.Array):
         def impl(x, i):
             return x[i if x.shape[0] > 1 else 0]
+        return impl
+    return None
+
+
+def as_dist(dist, x):  # pragma: no cover - replaced by the overload in njit code
+    """``x`` rounded to the dtype of the distance output ``dist``: the distance the caller sees."""
+    raise NotImplementedError
+
+
+@overload(as_dist, jit_options=dict(cache=True), inline="always")
+def _as_dist_impl(dist, x):
+    if isinstance(dist, types.Array):
+        if dist.dtype == types.float32:
+            def impl(dist, x):
+                return np.float64(np.float32(x))
+        else:
+            def impl(dist, x):
+                return x
+        return impl
+    return None
+
+
+def dist_limit(dist, m):  # pragma: no cover - replaced by the overload in njit code
+    """A bound strictly above every distance that, rounded to the dtype of ``dist``, is within
+    the max distance ``m`` (a value of that dtype); inf for inf."""
+    raise NotImplementedError
+
+
+@overload(dist_limit, jit_options=dict(cache=True), inline="always")
+def _dist_limit_impl(dist, m):
+    if isinstance(dist, types.Array):
+        if dist.dtype == types.float32:
+            def impl(dist, m):
+                return m * (1.0 + 2.0 ** -23) + 1e-45     # over half a float32 ulp above m
+        else:
+            def impl(dist, m):
+                return m * (1.0 + 2.0 ** -52) + 5e-324    # the next float64 above m, or more
         return impl
     return None
 
@@ -95,7 +133,8 @@ def ray_prep(origins, dirs, maxd, cx, cy, cz, o32, d32, tfar, valid, slot):
 
     Zero-length directions become an inactive ray (valid = False, tfar = 0) that Embree can
     trace safely; the caller turns them into documented misses.  Returns the number of
-    non-finite values found (the caller raises before writing any user buffer).
+    non-finite values found plus the number of origins whose recentred float32 cast overflows
+    (the caller raises before writing any user buffer).
     """
     bad = 0
     n = origins.shape[0]
@@ -120,9 +159,20 @@ def ray_prep(origins, dirs, maxd, cx, cy, cz, o32, d32, tfar, valid, slot):
             bad += 1
             m = 0.0
         l2 = dx * dx + dy * dy + dz * dz
-        o32[k, 0] = np.float32(ox - cx)
-        o32[k, 1] = np.float32(oy - cy)
-        o32[k, 2] = np.float32(oz - cz)
+        if l2 == _INF:                     # |d| > ~1.3e154 (float64): scale it down first
+            sc = 1.0 / max(abs(dx), abs(dy), abs(dz))
+            dx *= sc
+            dy *= sc
+            dz *= sc
+            l2 = dx * dx + dy * dy + dz * dz
+        lx = np.float32(ox - cx)
+        ly = np.float32(oy - cy)
+        lz = np.float32(oz - cz)
+        if not (math.isfinite(lx) and math.isfinite(ly) and math.isfinite(lz)):
+            bad += 1                       # finite, but beyond float32 once recentred
+        o32[k, 0] = lx
+        o32[k, 1] = ly
+        o32[k, 2] = lz
         if l2 > 1e-30:
             inv = 1.0 / math.sqrt(l2)
             d32[kd, 0] = np.float32(dx * inv)
@@ -471,16 +521,17 @@ def _slopes(h00, h10, h01, h11, upper):
 
 
 @jit_inline
-def _walk_cell(h00, h10, h01, h11, i, k, gx, gz, ux, uz, oy, dy, ta, tb, fa, rs):
+def _walk_cell(h00, h10, h01, h11, i, k, gx, gz, ux, uz, oy, dy, ta, tb, fa, rs, tlim):
     """The ray over [ta, tb] inside cell (i, k) with corner heights h00..h11:
-    ``(crossed, t, su, sw, fb)``.
+    ``(crossed, t, su, sw, fb, pb)``.
 
     ``fa`` is the signed height of the ray over the surface at ta, carried from the cell
     before (so the walk is watertight).  The segment is split where it crosses the diagonal
     u == w (``rs`` = 1 / d(u - w)/dt) into at most two pieces, each over one triangle, and
     the ray's height evaluated at each piece's end.  ``crossed``: the ray meets the surface
-    at t in [ta, tb], on the triangle with slopes (su, sw) per cell; otherwise ``fb`` is the
-    height at tb, for the next cell.  (Both pieces always computed and the crossing picked
+    at t in [ta, tb], on the triangle with slopes (su, sw) per cell, and ``fb`` is the height
+    at the end ``pb`` of that piece; otherwise ``fb`` is the height at ``pb = tb``, for the
+    next cell.  (Both pieces always computed and the crossing picked
     by selects instead, A/B: 6% faster on the contact step's first rays, 7-12% slower on
     its second rays and on longer slanted rays.)"""
     s_a = (gx + ta * ux - i) - (gz + ta * uz - k)
@@ -489,16 +540,16 @@ def _walk_cell(h00, h10, h01, h11, i, k, gx, gz, ux, uz, oy, dy, ta, tb, fa, rs)
     for piece in range(2):
         pa = ta if piece == 0 else tsplit
         pb = tsplit if piece == 0 else tb
-        if piece == 1 and tsplit >= tb:
+        if piece == 1 and (tsplit >= tb or tsplit > tlim):
             break
         tm = 0.5 * (pa + pb)
         su, sw = _slopes(h00, h10, h01, h11, (gz + tm * uz - k) > (gx + tm * ux - i))
         fb = (oy + pb * dy) - (h00 + su * (gx + pb * ux - i) + sw * (gz + pb * uz - k))
         if fa == 0.0 or (fa > 0.0) != (fb > 0.0) or fb == 0.0:
             t = pa if fa == fb else pa + (pb - pa) * (fa / (fa - fb))
-            return True, t, su, sw, fb
+            return True, t, su, sw, fb, pb
         fa = fb
-    return False, 0.0, 0.0, 0.0, fa
+    return False, 0.0, 0.0, 0.0, fa, tb
 
 
 @jit
@@ -506,6 +557,8 @@ def hf_raycast(heights, grid, origins, dirs, maxd, hit, point, normal, dist):
     """Batched rays against a regular height grid (see the module docstring).
 
     ``grid`` = (x0, y0, z0, dx, dz, hmin, hmax): grid origin, cell size, height band.
+    A ray hits where it first crosses the surface with no limit, if that distance, rounded
+    to the dtype of ``dist``, is ``<= maxd`` (so a hit's own distance as ``maxd`` still hits).
 
     A vertical ray reads one cell.  Any other ray is clipped to the grid and the height band,
     then walks the cells it crosses from where it enters.  The walk and the vertical case
@@ -564,9 +617,15 @@ def hf_raycast(heights, grid, origins, dirs, maxd, hit, point, normal, dist):
                 su, sw = _slopes(h00, h10, h01, h11, w > u)
                 dh = h00 + su * u + sw * w - ly
                 tv = dh if dy > 0.0 else -dh
-                if tv >= 0.0 and tv <= tmax:
+                if tv >= 0.0 and as_dist(dist, tv) <= tmax:
                     t = tv
         else:
+            if l2 == _INF:                 # |d| > ~1.3e154 (float64): scale it down first
+                sc = 1.0 / max(abs(dx), abs(dy), abs(dz))
+                dx *= sc
+                dy *= sc
+                dz *= sc
+                l2 = dx * dx + dy * dy + dz * dz
             ln = math.sqrt(l2)
             rx = _recip(ln, dx * idx)      # 1 / (cells per unit t) along x, z; 1 / dy
             rz = _recip(ln, dz * idz)
@@ -577,10 +636,14 @@ def hf_raycast(heights, grid, origins, dirs, maxd, hit, point, normal, dist):
             dz *= inv
             ux = dx * idx
             uz = dz * idz
-            t0, t1 = _slab(gx, rx, 0.0, fnx, 0.0, tmax)
+            # not clipped to tmax: the walk's pieces end at cell and diagonal boundaries only,
+            # so a crossing is computed as with no max distance and then compared with it (a
+            # piece ending at tmax put the surface test there, which rounding could put on
+            # the wrong side: a hit at distance D missed with max_distance D)
+            t0, t1 = _slab(gx, rx, 0.0, fnx, 0.0, _INF)
             t0, t1 = _slab(gz, rz, 0.0, fnz, t0, t1)
             t0, t1 = _slab(ly, ry, hmin, hmax, t0, t1)
-            if t0 <= t1:
+            if t0 <= t1 and t0 <= tmax:
                 sx = gx + t0 * ux
                 sz = gz + t0 * uz
                 i = _cell_of(sx, nx)
@@ -601,17 +664,33 @@ def hf_raycast(heights, grid, origins, dirs, maxd, hit, point, normal, dist):
                 su, sw = _slopes(h00, h10, h01, h11, w > u)
                 fa = (ly + t0 * dy) - (h00 + su * u + sw * w)
                 ta = t0
+                # past tlim no crossing can count: the walk ends at the first boundary there
+                tlim = dist_limit(dist, tmax)
+                tstop = min(t1, tlim)
+                resume = True
                 while True:
                     tb = min(tx, tz, t1)
-                    crossed, tc, su, sw, fa = _walk_cell(h00, h10, h01, h11, i, k, gx, gz, ux,
-                                                         uz, ly, dy, ta, tb, fa, rs)
+                    crossed, tc, su, sw, fa, tp = _walk_cell(h00, h10, h01, h11, i, k, gx, gz,
+                                                             ux, uz, ly, dy, ta, tb, fa, rs,
+                                                             tlim)
                     if crossed:
+                        if as_dist(dist, tc) > tmax:
+                            break          # the first crossing lies beyond max_distance
                         if gx + tc * ux < fnx and gz + tc * uz < fnz:
-                            t = tc         # (on the far border: outside, as in Embree)
-                        break
-                    if tb >= t1:
+                            t = tc
+                            break
+                        # on the far border (outside, as in Embree): a touch where the ray
+                        # enters there.  The height is linear along a piece, so the piece
+                        # holds no other crossing: the walk goes on after it (fa: the height
+                        # at its end tp), once per cell, so a ray along that border cannot loop
+                        if resume and tp < tb:
+                            resume = False
+                            ta = tp
+                            continue
+                    if tb >= tstop:
                         break
                     ta = tb
+                    resume = True
                     if tx <= tz:
                         i += stx
                         tx += ddx

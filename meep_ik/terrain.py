@@ -122,6 +122,13 @@ _EXP_MASK = {np.dtype(np.float32): (np.uint32, np.uint32(0x7F800000)),
              np.dtype(np.float64): (np.uint64, np.uint64(0x7FF0000000000000))}
 
 
+def _read_only(a):
+    """A read-only view of one of the terrain's arrays (the terrain keeps the writable one)."""
+    v = a.view()
+    v.flags.writeable = False
+    return v
+
+
 def _nonfinite(a, b):
     """Any NaN/inf in two float arrays of one dtype (a vectorised pass over their bits, no copy)."""
     ut, mask = _EXP_MASK[a.dtype]
@@ -302,24 +309,27 @@ class Terrain:
 
     @property
     def vertices(self):
-        """(v, 3) float64 world vertices (built on demand for a heightfield)."""
+        """(v, 3) float64 world vertices (built on demand for a heightfield), read-only: the
+        Embree scene, the bounds and the normals are built from them (build a new Terrain for
+        new geometry)."""
         if self._vertices is None:
             self._build_mesh()
-        return self._vertices
+        return _read_only(self._vertices)
 
     @property
     def faces(self):
-        """(f, 3) int32 triangles (non-degenerate ones only)."""
+        """(f, 3) int32 triangles (non-degenerate ones only), read-only."""
         if self._faces is None:
             self._build_mesh()
-        return self._faces
+        return _read_only(self._faces)
 
     @property
     def face_normals(self):
-        """(f, 3) float32 unit normals by the right-hand rule of each triangle's vertex order."""
+        """(f, 3) float32 unit normals by the right-hand rule of each triangle's vertex order,
+        read-only."""
         if self._face_normals is None:
             self._build_mesh()
-        return self._face_normals
+        return _read_only(self._face_normals)
 
     @property
     def is_heightfield(self):
@@ -334,9 +344,7 @@ class Terrain:
         if self._heights is None:
             return None
         shift = getattr(self, "_height_shift", 0.0)
-        h = self._heights.view() if shift == 0.0 else self._heights.astype(np.float64) + shift
-        h.flags.writeable = False
-        return h
+        return _read_only(self._heights if shift == 0.0 else self._heights.astype(np.float64) + shift)
 
     def _embree(self):
         """The Embree scene for the main pass, built on first use (also after unpickling).

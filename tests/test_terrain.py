@@ -757,6 +757,17 @@ def test_heights_property_is_read_only(base):
     assert not r.hit[0]
 
 
+def test_mesh_arrays_are_read_only():
+    """vertices, faces and face_normals are the arrays the Embree scene, bounds and normals
+    are built from: read-only views, so an edit cannot leave the terrain inconsistent."""
+    for t in (Terrain.from_heightfield(np.zeros((3, 3)), 1.0),
+              Terrain.from_mesh(np.array([[0, 0, 0], [1, 0, 0], [0, 0, 1.0]]), np.array([[0, 2, 1]]))):
+        for a in (t.vertices, t.faces, t.face_normals):
+            with pytest.raises(ValueError):
+                a[0, 0] = 7
+        assert t.vertices[0, 0] != 7 and t.faces[0, 0] != 7
+
+
 def test_values_beyond_float32_are_a_clear_error():
     """Heights, grids, meshes and (Embree) origins that float32 cannot hold after recentring
     became inf (overflow warnings, every ray a miss): now a ValueError naming the argument,

@@ -32,12 +32,15 @@ It agrees with the general path to float32 rounding (the same shortest arc, roun
 differently: ~1e-7, more near 180 degrees, where the arc's axis is ill-conditioned).
 
 Cost (one core of this project's shared 2-core Xeon, ``bench/bench_one_bone.py``, noisy by
-+-15%): 100,000 bones take ~1.95-2.05 ns per bone with a shared (0, 1, 0) axis at full
-weight (exact arcs), ~2.3-2.4 ns at partial weight (the angle path), ~2.9 ns with
-per-bone axes / limits at full weight, ~3.2 ns with per-bone partial weights, ~3.9 ns when
-every group mixes both paths, ~4 ns with parent rotations too; ~5 us per call (argument
-checks); ~2,700x the pure-Python reference.  The kernel is compute-bound (about the same per
-bone on a 4,096-bone batch that stays in cache; see ``meep_ik._kernels.one_bone``).
++-15%): 100,000 bones take ~1.8-2.0 ns per bone with a shared (0, 1, 0) axis at full weight
+(exact arcs; up to ~2.2 while another tenant loads the machine), ~2.3-2.4 ns at partial
+weight (the angle path), ~3.0 ns with per-bone axes / limits at full weight, ~3.3 ns with
+per-bone partial weights, ~3.9 ns when every group mixes both paths, ~4 ns with parent
+rotations too; ~5 us per call (argument checks); ~2,600x the pure-Python reference.  A 100k
+batch (4.4 MB; 6.4 MB with per-bone inputs) lives in L3 here: only reading its inputs and
+writing the output costs ~1.4-1.5 ns per bone (~2.2 with per-bone inputs), the floor the
+bench prints next to these; a batch that stays in L2 (16k bones) costs ~1.7 ns per bone
+with the shared axis, the arithmetic alone.
 """
 from __future__ import annotations
 

@@ -42,10 +42,15 @@ The batch kernel (``align_range``) runs short loops per block of ``BLOCK`` bones
 struct-of-arrays scratch buffer that stays in L1 (see there): one loop with all the math is
 one dependency chain per bone longer than the CPU's reorder window (measured 7 ns per bone,
 latency-bound); split, 3.1 ns with 256-bit and 2.5 ns with 512-bit vectors
-(``prefer_512_bit_vectors``), and ~2.0 ns with the exact-arc path, 100,000 full-weight bones
-on one core of this project's Xeon.  Measured and not kept (A/B in one process): fusing the
+(``prefer_512_bit_vectors``), ~2.0 ns with the exact-arc path and ~1.8-1.9 with the local
+frame of a coordinate axis, 100,000 full-weight bones on one core of this project's Xeon
+(a kernel that only reads those inputs and writes the output takes ~1.4-1.5 ns there: the
+batch lives in L3).  Measured and not kept (A/B in one process): fusing the
 exact arc into loop 1, into the last loop or one lag behind loop 1 (divider work next to
-FP work: +1..9%),
+FP work: +1..9%; again with the local frame, the exact arc and product fused into one loop
+for blocks that are all exact arcs: +2..12%), a reciprocal square root estimate
+(``afn`` flags: ``vrsqrt14ps`` and a Newton step) for the exact arc's ``1 / sqrt`` (-2.5%,
+and the scalar remainder loop would round differently from the vector one),
 transposing rotations in and out with explicit 8-shuffle intrinsics (the same in cache, 18%
 slower at 100k: the transposes no longer overlap the math's memory traffic), prefetching
 the next block or its output lines (+15..40%), a sqrt-free reciprocal square root (no gain),

@@ -93,18 +93,24 @@ def align_bones(rotations, axes, normals, strength=1.0, influence=None, limit=ma
 
     ``rotations``: (n, 4) float32 unit quaternions (x, y, z, w): world rotations, or local
     ones when ``parent_rotations`` (n, 4) world rotations of the parents are given (then the
-    alignment happens in world space and the new local rotation is written).
+    alignment happens in world space and the new local rotation is written).  They are used
+    as unit (the unit-quaternion rotation formula; the output renormalised to first order):
+    a norm off by d leaves up to ~2d rad of misalignment, and far-from-unit rotations give
+    meaningless, finite results.
     ``axes``: bone-local unit axis, (3,) for all bones or (n, 3) (only its direction counts;
     a shared coordinate axis such as (0, 1, 0) takes a faster variant, see above).
-    ``normals``: (n, 3) world contact normals (any non-zero length; see below for the range).
+    ``normals``: (n, 3) world contact normals (any length; see below for what counts as zero
+    or too long).
     ``strength`` in [0, 1], ``influence`` in [0, 1] (default 1), ``limit`` >= 0 radians: each
     a number or a float32 (n,) array.
-    A bone with weight 0, a zero axis or normal, NaN / inf in its rotation, axis, normal or
-    parent rotation, or vectors so long that float32 products would overflow (a world axis
-    of squared length >= 1e9, e.g. a rotation of norm ~178, or |axis|^2 |normal|^2 >= 1e18;
-    for a shared coordinate axis: a rotation of norm >= ~178, or the normal turned into the
-    bone's frame of squared length >= 1e18) is left bit-for-bit unchanged (checked per bone inside the kernel, at no extra pass over
-    memory; a NaN / inf strength, influence or limit is a ValueError).
+    A bone with weight 0, a zero axis or normal (squared length <= 1e-12, or, but for a
+    shared coordinate axis, ``|axis|^3 |normal| <= 1e-12``), NaN / inf in its rotation,
+    axis, normal or parent rotation, or vectors so long that float32 products would
+    overflow (a world axis of squared length >= 1e9, e.g. a rotation of norm ~178, or
+    |axis|^2 |normal|^2 >= 1e18; for a shared coordinate axis: a rotation of norm >= ~178,
+    or the normal turned into the bone's frame of squared length >= 1e18) is left
+    bit-for-bit unchanged (checked per bone inside the kernel, at no extra pass over memory;
+    a NaN / inf strength, influence or limit is a ValueError).
     ``out``: (n, 4) float32, ``rotations`` itself (in place, the default) or a buffer that
     shares no memory with any input.  ``parallel``: threads over chunks of 2,048 bones;
     bit-identical to serial; worth it only for large batches on otherwise idle cores.

@@ -756,15 +756,15 @@ def test_opposite_up_to_rounding_turns_about_the_rule_axis(axis, per_bone):
 
 
 def test_only_exact_coordinate_axes_take_the_coordinate_kernels():
-    """Only two exact zeros and a finite third component make a coordinate axis; a nearly
-    axis-aligned, zero or non-finite axis takes the general path (non-finite and zero axes
-    then leave every bone unchanged)."""
+    """Only two exact zeros and a third component of magnitude in [1e-3, 1e3] make a
+    coordinate axis; a nearly axis-aligned, zero, non-finite, tiny or huge axis takes the
+    general path (non-finite and zero axes then leave every bone unchanged)."""
     from meep_ik._kernels import one_bone as K
     assert K.kernel_for(np.array([0, 0, -2], F), False) == (K.align_serial_z, F(-2))
     assert K.kernel_for(np.array([3, -0.0, 0], F), True) == (K.align_parallel_x, F(3))
     assert K.kernel_for(np.array([0, 0.5, 0], F), False) == (K.align_serial_y, F(0.5))
     for other in ([0, 1e-30, 1], [1, 1, 0], [0, 0, 0], [0, np.inf, 0], [np.nan, 0, 0],
-                  [1, 2, 3]):
+                  [1, 2, 3], [0, 9e-4, 0], [-1.1e3, 0, 0], [0, 0, 1e30]):
         a = np.array(other, F)
         assert K.kernel_for(a, False) == (K.align_serial, a)
         assert K.kernel_for(a, True) == (K.align_parallel, a)
@@ -774,6 +774,55 @@ def test_only_exact_coordinate_axes_take_the_coordinate_kernels():
     for bad in ([0, np.inf, 0], [np.nan, 0, 0], [0, 0, 0]):
         out = align_bones(q.copy(), np.array(bad, F), nr)
         assert np.array_equal(out, q)
+
+
+def test_tiny_and_huge_coordinate_axes_agree_with_the_per_bone_path():
+    """A shared coordinate axis of length 1e-7 or 1e30 (where the general path's bounds on
+    the axis length leave bones unchanged) takes the general path, so it does what the same
+    axis passed per bone does; the bone-frame variant, which uses only the axis's sign,
+    solved them (found by a review)."""
+    rng, q, _, nr = random_case(64, 41)
+    for c in (1e-7, -1e-7, 1e30):
+        ax = np.array([0, c, 0], F)
+        a = align_bones(q, ax, nr, out=np.empty_like(q))
+        b = align_bones(q, np.tile(ax, (64, 1)), nr, out=np.empty_like(q))
+        assert np.array_equal(a, b) and np.array_equal(a, q), c
+
+
+@pytest.mark.parametrize("axes, normal, w, lim", [
+    (np.array([0, 1, 0], F), [0, 2e8, 0], 0.5, math.pi),        # bone frame, partial weight
+    (np.array([0, 1, 0], F), [0, 2e8, 0], 1.0, 0.0),            # bone frame, limit 0
+    (np.array([[0, 1, 0]], F), [0, 2e8, 0], 0.5, math.pi),      # general path
+    (np.array([[0, 2000, 0]], F), [0, 1, 0], 1.0, math.pi),     # long axis: the angle path
+    (np.array([[0, 1000, 0]], F), [0, 1, 0], 0.5, math.pi),
+    (np.array([[0, 1e-5, 0]], F), [0, 1e-5, 0], 0.5, math.pi),  # short vectors
+])
+def test_exactly_aligned_long_vectors_stay_finite_and_unturned(axes, normal, w, lim):
+    """An exactly aligned bone on the angle path: the arc's axis is zero, and 1 / |axis|
+    overflowed to inf once |a|^3 |n| passed ~3.4e8, so 0 * inf made the delta NaN (found by
+    a review).  Finite in, finite out, and no turn at all."""
+    q = np.array([[0, 0, 0, 1]], F)
+    out = align_bones(q, axes, np.array([normal], F), w, None, lim, out=np.empty_like(q))
+    assert np.array_equal(out, q), out
+
+
+@pytest.mark.parametrize("scale", [1e-5, 3e-4, 1e-3, 1e-2])
+def test_short_vectors_are_solved_exactly_or_left(scale):
+    """Per-bone axes and normals scaled down: each bone is either solved like the unit-length
+    one (to float32 rounding) or, once ``|a|^3 |n| <= 1e-12`` (the float32 products would
+    leave the normal range), left bit-for-bit unchanged -- never solved wrongly.  Vectors
+    of length 1e-5 (squared 1e-10, above the 1e-12 taken for zero) used to be solved with a
+    distorted angle (found by a review: 0.48 off)."""
+    rng, q, ax, nr = random_case(2000, 42)
+    for w, lim in ((0.5, 2.0), (1.0, math.pi)):
+        want = align_bones(q, ax, nr, w, None, lim, out=np.empty_like(q))
+        got = align_bones(q, (ax * F(scale)).astype(F), (nr * F(scale)).astype(F), w, None, lim,
+                          out=np.empty_like(q))
+        left = (got == q).all(1)
+        err = np.minimum(np.abs(got - want).max(1), np.abs(got + want).max(1))[~left]
+        assert err.size == 0 or err.max() < 1e-5, (scale, err.max())
+        if scale != 1e-3:                 # (1e-3: |a|^3 |n| ~ 0.5e-12 .. 2e-12, either)
+            assert left.all() if scale < 1e-3 else not left.any(), scale
 
 
 @pytest.mark.parametrize("shared_axis", [False, True, "coordinate"])

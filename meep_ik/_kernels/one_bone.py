@@ -81,8 +81,10 @@ _HALF = F(0.5)
 _ZERO = F(0.0)
 _TINY = F(1e-30)
 _BIG = F(1e30)
+_F32_MIN = F(np.finfo(np.float32).tiny)   # smallest normal float32, ~1.18e-38
 _LA_MAX = F(1e9)    # |a|^2 and |a|^2 |n|^2 bounds of an active bone (see ``_arc_axis``)
 _LAL_MAX = F(1e18)
+_MS_MIN = F(1e-12)  # |a|^3 |n| of an active bone (see ``_arc_axis``)
 _INF = F(np.inf)
 _TAN_PI8 = F(0.41421356237309503)
 _PI4 = F(math.pi / 4)
@@ -494,7 +496,8 @@ def _arc_axis(ax, ay, az, nx, ny, nz, w):
     Returns ``(cx, cy, cz, xs, ms, wa)``: the rotation axis ``a x n`` made exactly
     perpendicular to ``a`` and scaled by ``|a|^2``, ``xs = (a . n) |a|^2`` and
     ``ms = |a| |n| |a|^2`` (the same scale; ``_nondegenerate`` then tells (near) opposite
-    vectors), and the weight ``wa`` (0 for an inactive bone: w == 0, a zero vector, NaN / inf anywhere, or
+    vectors), and the weight ``wa`` (0 for an inactive bone: w == 0, a zero vector (squared
+    length <= 1e-12, or ``|a|^3 |n| <= 1e-12``), NaN / inf anywhere, or
     vectors so long that the products below would overflow float32: ``|a|^2 >= 1e9``, i.e.
     a rotation of norm ~178 or more, or ``|a|^2 |n|^2 >= 1e18``).
     """
@@ -503,9 +506,12 @@ def _arc_axis(ax, ay, az, nx, ny, nz, w):
     cx, cy, cz = _cross(ax, ay, az, nx, ny, nz)
     d = _dot3(ax, ay, az, nx, ny, nz)
     lal = la * ln
-    # |c'|^2 (below) reaches |a|^6 |n|^2 = la^2 lal: bounded by 1e36 (NaN fails every test)
+    ms = la * math.sqrt(lal)
+    # |c'|^2 (below) reaches |a|^6 |n|^2 = la^2 lal: bounded by 1e36 (NaN fails every test);
+    # and it falls to ms^2 sin^2: ms > 1e-12 keeps the products the angle needs normal
+    # float32 numbers (below, vectors of length 1e-5 had their angles distorted)
     active = ((w > _ZERO) & (la > F(1e-12)) & (ln > F(1e-12))
-              & (la < _LA_MAX) & (lal < _LAL_MAX))
+              & (la < _LA_MAX) & (lal < _LAL_MAX) & (ms > _MS_MIN))
     # make the axis exactly perpendicular to a: near 180 degrees a x n is tiny and its
     # rounding tilts it toward a, and a half turn about a tilted axis misses by twice the
     # tilt (measured 0.1 rad at 180 - 1e-5 degrees without this)
@@ -514,7 +520,7 @@ def _arc_axis(ax, ay, az, nx, ny, nz, w):
     cy = fma(cy, la, -(ca * ay))
     cz = fma(cz, la, -(ca * az))
     wa = w if active else _ZERO
-    return cx, cy, cz, d * la, la * math.sqrt(lal), wa
+    return cx, cy, cz, d * la, ms, wa
 
 
 @jit_inline
@@ -569,9 +575,13 @@ def _arc_angle(cx, cy, cz, cc, xs, ms, ym):
     big = y > _TAN_PI8 * den
     num = (y - den) if big else y
     dd = (y + den) if big else den
-    inv = _ONE / max(dd * L, _TINY)               # the one division
+    # the one division, guarded at float32's smallest normal number (not 1e-30: down to it
+    # the quotient is exact, and an active bone's dd L stays above it unless the arc is ~0)
+    inv = _ONE / max(dd * L, _F32_MIN)
     z = num * L * inv                             # atan argument, |z| <= tan(pi/8)
-    inv_l = dd * inv                              # 1 / |axis|
+    # 1 / |axis|, capped: with L = 0 (a zero axis: exactly aligned vectors) it would be
+    # dd / 1.2e-38, inf for dd > ~4, and 0 * inf = NaN components (the cap keeps them 0)
+    inv_l = min(dd * inv, _BIG)
     at0 = _PI4 if big else _ZERO
     neg = xs < _ZERO
     b2 = (_PI2 - at0) if neg else at0
@@ -1072,11 +1082,13 @@ _COORDINATE_KERNELS = ((align_serial_x, align_serial_y, align_serial_z),
 def kernel_for(axes, parallel):
     """``(kernel, axes_argument)`` for ``align_*(rot, parents, axes_argument, ...)``.
 
-    A (3,) ``axes`` with exactly two zero components and a finite, non-zero third ``c`` at
-    index k takes ``align_serial_k`` / ``align_parallel_k`` with ``np.float32(c)`` (solved
-    in the bone's frame, ``_local_arc_x``); any other ``axes`` (per-bone, or shared along
-    no coordinate axis, zero or non-finite) takes ``align_serial`` / ``align_parallel`` with
-    ``axes`` itself.
+    A (3,) ``axes`` with exactly two zero components and a third ``c`` at index k with
+    ``1e-3 <= |c| <= 1e3`` takes ``align_serial_k`` / ``align_parallel_k`` with
+    ``np.float32(c)`` (solved in the bone's frame, ``_local_arc_x``, where only the sign of
+    ``c`` counts); any other ``axes`` (per-bone, shared along no coordinate axis, or a
+    coordinate axis so short or long that the general path's bounds on ``|axis|`` could
+    decide differently: zero, NaN and inf among them) takes ``align_serial`` /
+    ``align_parallel`` with ``axes`` itself.
     """
     general = (align_parallel if parallel else align_serial), axes
     if axes.ndim != 1:
@@ -1090,7 +1102,7 @@ def kernel_for(axes, parallel):
         k, c = 2, z
     else:
         return general
-    if c != 0.0 and c - c == 0.0:    # non-zero and finite (NaN and inf fail c - c == 0)
+    if 1e-3 <= abs(c) <= 1e3:        # (NaN fails both comparisons)
         return _COORDINATE_KERNELS[parallel][k], F(c)
     return general
 

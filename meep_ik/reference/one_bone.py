@@ -63,7 +63,8 @@ def align_bone(rotation, axis, normal, weight=1.0, limit=math.pi, parent=None):
     a = q_rotate(world, tuple(float(c) for c in axis))
     n = tuple(float(c) for c in normal)
     la, ln = _dot(a, a), _dot(n, n)
-    if w <= 0.0 or la <= 1e-12 or ln <= 1e-12:
+    # zero vectors, as the kernel counts them (its float32 products need |a|^3 |n| > 1e-12)
+    if w <= 0.0 or la <= 1e-12 or ln <= 1e-12 or la * la * la * ln <= 1e-24:
         return rotation
     c = _cross(a, n)
     cc = _dot(c, c)

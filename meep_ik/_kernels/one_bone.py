@@ -855,7 +855,8 @@ def align_range(rot, parents, axes, normals, weight, limit, out, buf):
 
     Per block of ``BLOCK`` bones, loops joined by ``buf`` (struct of arrays, in L1):
     (1) the world rotation (parent * local), the axis in world space and the cross / dot
-    products (``_arc_axis``); (F) if any bone has full weight, the exact arcs and which
+    products (``_arc_axis``; for a coordinate axis the normal in the bone's frame instead,
+    ``arc_start``); (F) if any bone has full weight, the exact arcs and which
     bones may use them (``_fast_ok``, ``_fast_arc``); then, unless every
     bone took the exact arc, the angle path: (2) the sqrt and division (``_arc_angle``), a
     fix-up of the rare (near) opposite bones, (3) the polynomials (``_arc_sincos``) and

@@ -361,40 +361,24 @@ def fallback_arc(axes, af, j3, qx, qy, qz, qw, nx, ny, nz, w):  # pragma: no cov
 def _fallback_arc_impl(axes, af, j3, qx, qy, qz, qw, nx, ny, nz, w):
     if isinstance(axes, types.Array):
         def impl(axes, af, j3, qx, qy, qz, qw, nx, ny, nz, w):
+            _, _, _, xs, ms, _ = arc_start(axes, af, j3, qx, qy, qz, qw, nx, ny, nz, w)
             ax, ay, az = world_axis(axes, af, j3, qx, qy, qz, qw)
-            _, _, _, xs, ms, _ = _arc_axis(ax, ay, az, nx, ny, nz, w)
             px, py, pz = _perpendicular(ax, ay, az)
             return px, py, pz, xs, ms
         return impl
     k = _coordinate(axes)
     if k is None:
         return None
-    # the half turn's axis p in world space, then in the bone's frame, where its component k
-    # is zero up to rounding (p is perpendicular to the axis): dropped, so exactly zero
-    if k == 0:
-        def impl(axes, af, j3, qx, qy, qz, qw, nx, ny, nz, w):
-            c = axes[0]
-            ax, ay, az = _axis_x(_ONE if c > _ZERO else -_ONE, qx, qy, qz, qw)
-            px, py, pz = _perpendicular(ax, ay, az)
-            _, ly, lz = _rotate(-qx, -qy, -qz, qw, px, py, pz)
-            _, _, _, xs, ms, _ = _local_arc_x(c, qx, qy, qz, qw, nx, ny, nz, w)
-            return _ZERO, ly, lz, xs, ms
-    elif k == 1:
-        def impl(axes, af, j3, qx, qy, qz, qw, nx, ny, nz, w):
-            c = axes[1]
-            ax, ay, az = _axis_y(_ONE if c > _ZERO else -_ONE, qx, qy, qz, qw)
-            px, py, pz = _perpendicular(ax, ay, az)
-            lx, _, lz = _rotate(-qx, -qy, -qz, qw, px, py, pz)
-            _, _, _, xs, ms, _ = _local_arc_y(c, qx, qy, qz, qw, nx, ny, nz, w)
-            return lx, _ZERO, lz, xs, ms
-    else:
-        def impl(axes, af, j3, qx, qy, qz, qw, nx, ny, nz, w):
-            c = axes[2]
-            ax, ay, az = _axis_z(_ONE if c > _ZERO else -_ONE, qx, qy, qz, qw)
-            px, py, pz = _perpendicular(ax, ay, az)
-            lx, ly, _ = _rotate(-qx, -qy, -qz, qw, px, py, pz)
-            _, _, _, xs, ms, _ = _local_arc_z(c, qx, qy, qz, qw, nx, ny, nz, w)
-            return lx, ly, _ZERO, xs, ms
+
+    def impl(axes, af, j3, qx, qy, qz, qw, nx, ny, nz, w):
+        _, _, _, xs, ms, _ = arc_start(axes, af, j3, qx, qy, qz, qw, nx, ny, nz, w)
+        ax, ay, az = world_axis(axes, af, j3, qx, qy, qz, qw)
+        px, py, pz = _perpendicular(ax, ay, az)
+        # in the bone's frame, where p's component k is zero up to rounding (p is
+        # perpendicular to the axis): dropped, so exactly zero
+        lx, ly, lz = _rotate(-qx, -qy, -qz, qw, px, py, pz)
+        return ((_ZERO if k == 0 else lx), (_ZERO if k == 1 else ly),
+                (_ZERO if k == 2 else lz), xs, ms)
     return impl
 
 

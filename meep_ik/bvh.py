@@ -117,7 +117,12 @@ def _tokens(text):
 
 
 def _is_text(x):
-    return isinstance(x, str) and ("\n" in x or x.lstrip().upper().startswith("HIERARCHY"))
+    """BVH text, not a path: a str with a newline, or starting with the HIERARCHY keyword as
+    a whole word (a file named ``hierarchy_walk.bvh`` is a path)."""
+    if not isinstance(x, str):
+        return False
+    head = x.lstrip()
+    return "\n" in x or (head[:9].upper() == "HIERARCHY" and (len(head) == 9 or head[9].isspace()))
 
 
 def read_bvh(path_or_text, scale=1.0) -> BVH:
@@ -253,10 +258,15 @@ def read_bvh(path_or_text, scale=1.0) -> BVH:
     need = n_frames * width
     if len(rest) > need and (need == 0 or rest[need][1] != rest[need - 1][1]):
         rest = rest[:need]       # whole frame lines beyond 'Frames:' (real files have them): ignored
-    if len(rest) != need:
-        # name the first frame line whose count is off (frames are one line each)
+    nos = np.fromiter((no for _, no in rest), np.int64, len(rest))
+    # frames are one line each: every frame's values on one line, one frame per line (a right
+    # total with lines of 8 and 10 values would shift values into the wrong channels)
+    if len(rest) != need or (need > 0 and not (
+            (nos.reshape(n_frames, width) == nos[::width, None]).all()
+            and (np.diff(nos[::width]) > 0).all())):
+        # name the first frame line whose count is off
         lines = {}
-        for t, no in rest:
+        for no in nos.tolist():
             lines[no] = lines.get(no, 0) + 1
         for i, (no, cnt) in enumerate(sorted(lines.items())):
             if cnt != width:

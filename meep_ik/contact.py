@@ -58,8 +58,25 @@ def _per_item(name, x, n, dt, minimum=None):
     return a
 
 
+def _up_axis(up, terrain):
+    """The unit up as three floats; a heightfield terrain (heights along y) needs an up with
+    a +y component (with one along x or z only, its ground could face no up at all)."""
+    try:
+        u = np.array(up, np.float64)
+    except (TypeError, ValueError):
+        raise TypeError(f"up: expected 3 numbers, got {up!r}") from None
+    if u.shape != (3,) or not np.isfinite(u).all() or not (u != 0).any():
+        raise ValueError(f"up: expected a finite non-zero 3-vector, got {up!r}")
+    u = u / np.linalg.norm(u)
+    if getattr(terrain, "is_heightfield", False) and not u[1] > 0:
+        raise ValueError(f"up: a heightfield terrain has its heights along +y, so up needs a +y "
+                         f"component; pass e.g. up=(0, 1, 0), or build Z-up ground with "
+                         f"Terrain.from_mesh, got {up!r}")
+    return float(u[0]), float(u[1]), float(u[2])
+
+
 def terrain_contacts(terrain, parent_positions, bone_positions, limb_lengths, offset=0.0,
-                     distance=(0.0, 0.1), out=None, backend=None):
+                     distance=(0.0, 0.1), out=None, backend=None, up=(0.0, 1.0, 0.0)):
     """Batched two-raycast contact step.
 
     ``parent_positions``, ``bone_positions``: (n, 3) float32 (or both float64) world positions
@@ -67,10 +84,15 @@ def terrain_contacts(terrain, parent_positions, bone_positions, limb_lengths, of
     normalised by (for 1BSA the parent -> bone length, for 2BIK the whole limb).  ``offset``:
     metres along the normal, scalar or (n,).  ``distance``: ``(min, max)``, each a scalar or
     (n,), 0 <= min <= max.  ``out``: optional ``(point, normal, hit, influence)`` buffers
-    ((n, 3), (n, 3), bool (n,), (n,) in the positions' dtype), else new arrays.
+    ((n, 3), (n, 3), bool (n,), (n,) in the positions' dtype), else new arrays.  ``up``: the
+    world up axis (any length): ground faces it (a hit whose normal points away from it is no
+    contact), a zero parent -> bone vector casts ray 1 straight down it, and an item without
+    contact gets it as normal; with a heightfield terrain it needs a +y component (ValueError
+    otherwise).
     Returns :class:`Contacts`.  Cost: two ``Terrain.raycast`` calls plus ~10 ns per item.
     """
     dt, n = V.point_pair("parent_positions", parent_positions, "bone_positions", bone_positions)
+    ux, uy, uz = _up_axis(up, terrain)
     for name, a in (("parent_positions", parent_positions), ("bone_positions", bone_positions)):
         V.finite(name, a)
     limb = _per_item("limb_lengths", limb_lengths, n, dt)
@@ -106,13 +128,15 @@ def terrain_contacts(terrain, parent_positions, bone_positions, limb_lengths, of
     o1 = np.empty((n, 3), dt)
     d1 = np.empty((n, 3), dt)
     m1 = np.empty(n, dt)
-    _K.contact_ray1(parent_positions, bone_positions, reach, o1, d1, m1)
+    _K.contact_ray1(parent_positions, bone_positions, reach, o1, d1, m1, ux, uy, uz)
     r1 = terrain.raycast(o1, d1, m1, backend=backend)
     o2 = np.empty((n, 3), dt)
     d2 = np.empty((n, 3), dt)
     m2 = np.empty(n, dt)
-    _K.contact_ray2(bone_positions, limb, reach, r1.hit, r1.point, r1.normal, o2, d2, m2)
+    _K.contact_ray2(bone_positions, limb, reach, r1.hit, r1.point, r1.normal, o2, d2, m2, ux,
+                    uy, uz)
     r2 = terrain.raycast(o2, d2, m2, backend=backend)
     _K.contact_finish(bone_positions, limb, off, dmin, dmax, r1.hit, r1.point, r1.normal,
-                      r2.hit, r2.point, r2.normal, out.point, out.normal, out.hit, out.influence)
+                      r2.hit, r2.point, r2.normal, out.point, out.normal, out.hit, out.influence,
+                      ux, uy, uz)
     return out

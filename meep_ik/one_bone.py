@@ -170,14 +170,15 @@ def _weight(st, inf):
 def align_bones_to_terrain(terrain, rotations, axes, parent_positions, bone_positions,
                            limb_lengths, *, offset=0.0, distance=(0.0, 0.1), strength=1.0,
                            limit=math.pi, parent_rotations=None, out=None, contacts=None,
-                           parallel=False, backend=None):
+                           parallel=False, backend=None, up=(0.0, 1.0, 0.0)):
     """The 1BSA flow of SEMANTICS.md section 4: contact step, then :func:`align_bones`.
 
     Positions are float32 (n, 3) (or both float64) world positions of each bone's parent (A)
     and the bone (C);
     ``limb_lengths`` normalises ``distance`` (e.g. ``|C - A|``).  Bones whose ray 1 misses
     get influence 0 and stay exactly as they were.  ``contacts``: optional
-    ``(point, normal, hit, influence)`` buffers for the contact step.  Returns
+    ``(point, normal, hit, influence)`` buffers for the contact step.  ``up``: the world up
+    axis of the contact step (see :func:`~meep_ik.contact.terrain_contacts`).  Returns
     ``(out, contacts)``.  Every check, of the alignment arguments too, runs before the contact
     step writes anything.
     """
@@ -195,7 +196,7 @@ def align_bones_to_terrain(terrain, rotations, axes, parent_positions, bone_posi
                    [("rotations", rotations), ("out", out), ("axes", axes),
                     ("parent_rotations", parent_rotations)])
     c = terrain_contacts(terrain, parent_positions, bone_positions, limb_lengths, offset=offset,
-                         distance=distance, out=contacts, backend=backend)
+                         distance=distance, out=contacts, backend=backend, up=up)
     normals = c.normal if c.normal.dtype == np.float32 else c.normal.astype(np.float32)
     infl = c.influence if c.influence.dtype == np.float32 else c.influence.astype(np.float32)
     if n > 0:

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import difflib
 import enum
+import math
 import re
 from typing import Iterable, Mapping
 
@@ -583,7 +584,11 @@ class Skeleton:
         key = ("rest_axes",) + tuple(float(x) for x in world_axis)
         if key not in self._cache:
             ax = np.asarray(world_axis, np.float64)
-            ax = ax / np.linalg.norm(ax)
+            ln = float(np.linalg.norm(ax)) if ax.shape == (3,) else 0.0
+            if not (ln > 0.0 and math.isfinite(ln)):
+                raise ValueError(f"world_axis: expected a finite non-zero 3-vector, got "
+                                 f"{ax.tolist()}")
+            ax = ax / ln
             _, wr = self.rest_world()
             loc = q_rotate(q_conj(wr.astype(np.float64)), np.broadcast_to(ax, (len(self), 3)))
             loc /= np.linalg.norm(loc, axis=1, keepdims=True)

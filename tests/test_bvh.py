@@ -246,3 +246,47 @@ def test_cmu_clip():
     # real motion in metres: hips about a metre up, the root travels metres
     assert 0.8 < clip.local_positions[:, 0, 1].mean() < 1.2
     assert np.ptp(clip.local_positions[:, 0, [0, 2]], axis=0).max() > 3.0
+
+
+# ------------------------------------------------------------------ review
+_BVH_REVIEW = """HIERARCHY
+ROOT Hips
+{
+  OFFSET 0 0 0
+  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation
+  JOINT LeftUpLeg
+  {
+    OFFSET 0.1 -0.05 0
+    CHANNELS 3 Zrotation Xrotation Yrotation
+    End Site
+    {
+      OFFSET 0 -0.4 0
+    }
+  }
+}
+MOTION
+Frames: 2
+Frame Time: 0.0333333
+0 1 0 10 20 30 1 2 3
+0 1.1 0 11 21 31 4 5 6
+"""
+
+
+def test_read_bvh_relative_path_whose_name_starts_with_hierarchy(tmp_path, monkeypatch):
+    """read_bvh('hierarchy_walk.bvh') (an existing file, relative path) must read the file.
+    It was taken for BVH text (found by a review)."""
+    (tmp_path / "hierarchy_walk.bvh").write_text(_BVH_REVIEW)
+    monkeypatch.chdir(tmp_path)
+    clip = read_bvh("hierarchy_walk.bvh")
+    assert clip.n_frames == 2
+
+
+def test_read_bvh_refuses_frame_lines_with_wrong_counts_even_when_the_total_matches():
+    """Frame 0 misses one value and frame 1 has one extra (9 channels: 8 + 10 values).  The
+    reader's contract: 'frames are one line each', wrong channel counts raise ValueError naming
+    the line.  They were checked only when the total was off, and the values went silently
+    into the wrong channels (found by a review)."""
+    bad = _BVH_REVIEW.replace("0 1 0 10 20 30 1 2 3\n0 1.1 0 11 21 31 4 5 6\n",
+                           "0 1 0 10 20 30 1 2\n0 1.1 0 11 21 31 4 5 6 7\n")
+    with pytest.raises(ValueError, match="line 19"):
+        read_bvh(bad)

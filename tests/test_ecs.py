@@ -1222,3 +1222,92 @@ def test_cache_after_any_sequence_of_edits_equals_a_fresh_system(hill_terrain, o
                                      rotation=s["rotation"]), new)
         world.update(1 / 60)
         assert_matches_fresh(world, system)
+
+
+# ------------------------------------------------------------- review: placement, up, norms
+_SK_REVIEW = humanoid_skeleton()
+_FOOT = _SK_REVIEW.bone_by_type("foot-left")
+
+
+def _angle(a, b):
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    return float(np.arctan2(np.linalg.norm(np.cross(a, b)), np.dot(a, b)))
+
+
+def _solve_one(terrain, mesh, constraints, **system_kw):
+    world = World(terrain)
+    system = world.add_system(InverseKinematicsSystem(**system_kw))
+    world.create_entity(mesh, InverseKinematics(constraints))
+    world.update(1 / 60)
+    return system
+
+
+def _flat_heightfield(h=0.0):
+    return Terrain.from_heightfield(np.full((48, 48), h, np.float32), 0.25)
+
+
+def _z_up_humanoid():
+    """The Mixamo humanoid authored Z-up (as Blender / 3ds Max rigs are): model up = +Z."""
+    to_z_up = R.from_euler("x", 90, degrees=True)
+    sk = _SK_REVIEW
+    return Skeleton(sk.names, sk.parents,
+                    to_z_up.apply(sk.rest_positions.astype(np.float64)).astype(np.float32))
+
+
+def test_default_1bsa_axis_keeps_a_flat_foot_flat_under_a_non_yaw_mesh_rotation():
+    """A Z-up rig placed in the Y-up world by Mesh.rotation (-90 deg about X), standing in its
+    rest pose with flat feet on flat ground: the default 1BSA axis is 'the bone-local direction
+    that points world-up in the rest pose (a flat foot on flat ground stays flat)', so the foot
+    must not turn.  It was taken in model space (model +Y, here world -Z) and the foot
+    turned by ~1.55 rad (found by a review)."""
+    sk = _z_up_humanoid()
+    to_world = R.from_euler("x", -90, degrees=True)            # model +Z -> world +Y
+    mesh = Mesh(sk, position=(5.0, 0.0, 5.0), rotation=to_world.as_quat())
+    _, wr0 = mesh.world_pose(animated=True, dtype=np.float64)
+    assert _angle(R.from_quat(wr0[_FOOT]).apply([0, 0, 1]), [0, 1, 0]) < 1e-6   # foot is flat
+    system = _solve_one(_flat_heightfield(), mesh,
+                       [IKConstraint("foot-left", "1BSA", offset=0.06, distance=(0, 0.3))])
+    assert system.frame.reports["1BSA"].contacts.hit[0]
+    _, wr = mesh.world_pose(dtype=np.float64)
+    turned = (R.from_quat(wr0[_FOOT]).inv() * R.from_quat(wr[_FOOT])).magnitude()
+    assert turned < 1e-4, f"flat foot on flat ground turned by {turned:.3f} rad"
+
+
+def test_system_up_axis_other_than_y_still_finds_ground_contacts():
+    """InverseKinematicsSystem(up=(0, 0, 1)) in a Z-up world (Z-up ground mesh, Z-up rig,
+    feet 4 cm into the ground): contacts must be found and the feet placed.  The contact
+    step's ground test was hard-coded to normal.y > 0, so every hit on Z-up ground was
+    rejected and nothing was solved (found by a review)."""
+    v = np.array([[-10, -10, 0], [10, -10, 0], [10, 10, 0], [-10, 10, 0]], F)
+    ground = Terrain.from_mesh(v, np.array([[0, 1, 2], [0, 2, 3]]))
+    mesh = Mesh(_z_up_humanoid(), position=(0.0, 0.0, -0.1))
+    cons = [IKConstraint("foot-left", "2BIK", offset=0.06, distance=(0, 0.3)),
+            IKConstraint("foot-left", "1BSA", offset=0.06, distance=(0, 0.3))]
+    system = _solve_one(ground, mesh, cons, up=(0.0, 0.0, 1.0))
+    assert system.frame.reports["2BIK"].contacts.hit.all()
+    assert system.frame.reports["2BIK"].written.all()
+    wp, _ = mesh.world_pose(dtype=np.float64)
+    assert abs(wp[_FOOT, 2] - 0.06) < 1e-4
+
+
+@pytest.mark.parametrize("norm", [0.99, 2.0])
+def test_1bsa_with_a_non_unit_animated_foot_rotation_aligns_or_refuses(norm):
+    """Animated local rotations that are not exactly unit (a lerp blend, norm 0.99) are
+    accepted by Pose / Mesh and used normalised by forward kinematics and by 2BIK (which
+    flags NON_UNIT_QUATERNION and still reaches).  1BSA at full weight must then still align
+    the foot within 1e-4 rad (or refuse the pose with a ValueError).  They were misaligned by
+    ~2(1 - norm) rad (7e-3 rad at norm 0.99; found by a review): the solver passed them raw
+    to align_bones_to_terrain, which takes unit quaternions."""
+    anim = Pose.rest(_SK_REVIEW)
+    anim.local_rotations[_FOOT] = (R.from_euler("xz", [0.3, 0.2]).as_quat() * norm).astype(F)
+    mesh = Mesh(_SK_REVIEW, anim, position=(5.0, -0.1, 5.0))
+    try:
+        system = _solve_one(_flat_heightfield(), mesh,
+                           [IKConstraint("foot-left", "1BSA", offset=0.06, distance=(0, 0.3))])
+    except ValueError:
+        return
+    rep = system.frame.reports["1BSA"]
+    assert rep.weight[0] == 1.0
+    _, wr = mesh.world_pose(dtype=np.float64)              # FK uses rotations normalised
+    err = _angle(R.from_quat(wr[_FOOT]).apply([0, 1, 0]), rep.contacts.normal[0])
+    assert err <= 1e-4, f"foot misaligned by {err:.2e} rad"

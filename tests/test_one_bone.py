@@ -894,3 +894,31 @@ def test_kernel_overloads_used_in_loops_are_inlined():
             if (path.name, m.group(1)) not in per_call:
                 assert 'inline="always"' in m.group(2), f"{path.name}: {m.group(0)}"
     assert {"pick", "pick3", "world_axis"} <= set(found)
+
+
+def test_contact_step_up_axis():
+    """``terrain_contacts(up=...)``: on Z-up ground (a mesh) with up = +z, a foot above the
+    ground finds it, a hit from below is no contact, and items without contact get the up
+    axis as normal; with the default +y, the same Z-up ground (its normals along z) gives no
+    contact.  A heightfield terrain (heights along y) with an up that has no +y component is
+    a ValueError."""
+    v = np.array([[-10, -10, 0], [10, -10, 0], [10, 10, 0], [-10, 10, 0]], np.float64)
+    ground = Terrain.from_mesh(v, np.array([[0, 1, 2], [0, 2, 3]]))
+    A = np.array([[0.0, 0.0, 0.5], [1.0, 1.0, -0.5], [2.0, 2.0, 0.5]])
+    C = np.array([[0.0, 0.1, 0.05], [1.0, 1.0, -0.1], [2.0, 2.0, 0.5]])   # last: A == C
+    c = terrain_contacts(ground, A, C, 0.5, distance=(0.0, 0.5), up=(0, 0, 2.0))
+    assert c.hit.tolist() == [True, False, True]          # the second meets the ground from below
+    np.testing.assert_allclose(c.normal[[0, 2]], [[0, 0, 1], [0, 0, 1]], atol=1e-6)
+    np.testing.assert_array_equal(c.normal[1], [0, 0, 1])
+    assert c.influence[1] == 0.0 and c.influence[0] > 0.0
+    assert not terrain_contacts(ground, A, C, 0.5, distance=(0.0, 0.5)).hit.any()
+    hf = Terrain.from_heightfield(np.zeros((4, 4), F), 1.0)
+    for bad in ((0, 0, 1), (0, -1, 0), (1, -0.1, 0)):
+        with pytest.raises(ValueError, match="up"):
+            terrain_contacts(hf, A, C, 0.5, up=bad)
+    Ay = np.array([[1.0, 0.5, 1.0], [2.0, 0.3, 2.0]])          # Y-up feet over the heightfield
+    Cy = np.array([[1.0, 0.05, 1.1], [2.0, 0.3, 2.0]])
+    assert terrain_contacts(hf, Ay, Cy, 0.5, up=(0.2, 1, 0)).hit.all()   # tilted, +y: fine
+    for bad, err in (((0, 0, 0), ValueError), ((0, np.nan, 1), ValueError), ("up", TypeError)):
+        with pytest.raises(err, match="up"):
+            terrain_contacts(ground, A, C, 0.5, up=bad)

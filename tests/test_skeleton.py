@@ -500,3 +500,10 @@ def test_skeleton_fields_are_read_only():
     assert sk.bone_by_type("foot-left") == sk.index("LeftFoot")
     with pytest.raises(ValueError, match=r"no bone called 'LeftFot'; did you mean 'LeftFoot'"):
         sk.index("LeftFot")
+
+
+def test_rest_local_axes_refuses_a_zero_world_axis():
+    """Skeleton.rest_local_axes((0, 0, 0)) (public) must raise ValueError naming world_axis;
+    it gave an (n, 3) array of NaN (found by a review).  InverseKinematicsSystem guards its own ``up``; direct callers don't."""
+    with pytest.raises(ValueError, match="world_axis"):
+        humanoid_skeleton().rest_local_axes((0.0, 0.0, 0.0))

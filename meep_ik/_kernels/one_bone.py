@@ -1106,18 +1106,19 @@ def all_in_range(x, lo, hi):
 
 # --------------------------------------------------------------------- contact step
 @jit_inline
-def ground_contact(hit, normal, i):
+def ground_contact(hit, normal, i, ux, uy, uz):
     """Whether ray hit i is a foot contact: a hit whose normal (turned by ``Terrain.raycast``
-    to face the ray) has a +y component.  A ray meeting the ground from below (its start was
-    under the terrain) or an overhang's underside is none (see ``contact_finish``)."""
-    return hit[i] and normal[i, 1] > 0.0
+    to face the ray) has an upward component (along the unit up ``u``).  A ray meeting the
+    ground from below (its start was under the terrain) or an overhang's underside is none
+    (see ``contact_finish``)."""
+    return hit[i] and (normal[i, 0] * ux + normal[i, 1] * uy + normal[i, 2] * uz) > 0.0
 
 
 @jit
-def contact_ray1(parent_pos, bone_pos, reach, origins, dirs, maxd):
+def contact_ray1(parent_pos, bone_pos, reach, origins, dirs, maxd, ux, uy, uz):
     """Ray 1 per item: from the parent toward the bone, reaching ``reach[i]`` past the bone.
 
-    A zero parent->bone vector falls back to straight down (-y).
+    A zero parent->bone vector falls back to straight down (-u, the unit up).
     """
     n = parent_pos.shape[0]
     for i in range(n):
@@ -1133,7 +1134,7 @@ def contact_ray1(parent_pos, bone_pos, reach, origins, dirs, maxd):
             dx, dy, dz = dx / ln, dy / ln, dz / ln
         else:
             ln = 0.0
-            dx, dy, dz = 0.0, -1.0, 0.0
+            dx, dy, dz = -ux, -uy, -uz
         origins[i, 0] = ax
         origins[i, 1] = ay
         origins[i, 2] = az
@@ -1144,7 +1145,8 @@ def contact_ray1(parent_pos, bone_pos, reach, origins, dirs, maxd):
 
 
 @jit
-def contact_ray2(bone_pos, limb, reach, hit1, point1, normal1, origins, dirs, maxd):
+def contact_ray2(bone_pos, limb, reach, hit1, point1, normal1, origins, dirs, maxd, ux, uy,
+                 uz):
     """Ray 2 per item: from above the bone back down along the ray-1 normal.
 
     Starts ``depth + limb`` above the bone along the normal, where ``depth`` (>= 0) is how far
@@ -1158,7 +1160,7 @@ def contact_ray2(bone_pos, limb, reach, hit1, point1, normal1, origins, dirs, ma
         cx = np.float64(bone_pos[i, 0])
         cy = np.float64(bone_pos[i, 1])
         cz = np.float64(bone_pos[i, 2])
-        if ground_contact(hit1, normal1, i):
+        if ground_contact(hit1, normal1, i, ux, uy, uz):
             nx = np.float64(normal1[i, 0])
             ny = np.float64(normal1[i, 1])
             nz = np.float64(normal1[i, 2])
@@ -1184,16 +1186,17 @@ def contact_ray2(bone_pos, limb, reach, hit1, point1, normal1, origins, dirs, ma
 
 @jit
 def contact_finish(bone_pos, limb, offset, dmin, dmax, hit1, point1, normal1,
-                   hit2, point2, normal2, points, normals, hit, influence):
+                   hit2, point2, normal2, points, normals, hit, influence, ux, uy, uz):
     """Contact point (surface + offset along the normal), normal, hit and influence per item.
 
     ``hover = dot(bone - surface, normal) - offset`` normalised by the limb length; influence is
     1 at or below ``dmin`` (penetration included), 0 at or above ``dmax``, linear in between.
     Ray 2 refines ray 1; when ray 2 misses, ray 1's contact is kept.  No ray-1 hit: hit False,
-    influence 0, point = the bone, normal = +y (a solver given influence 0 leaves the bone).
+    influence 0, point = the bone, normal = the unit up ``u`` (a solver given influence 0
+    leaves the bone).
 
     Ground faces up: a hit whose normal (which ``Terrain.raycast`` turns to face the ray) has
-    no +y component is not a foot contact -- the ray met the ground from below (its start was
+    no component along ``u`` is not a foot contact -- the ray met the ground from below (its start was
     under the terrain: a parent inside a cliff, ray 2 started inside a wall) or the underside
     of an overhang.  Such a ray 1 means no contact; such a ray 2 is ignored (ray 1's contact
     kept).  Without this, on cliff-like ground (the elevation model in raw metres) a third of
@@ -1204,17 +1207,17 @@ def contact_finish(bone_pos, limb, offset, dmin, dmax, hit1, point1, normal1,
         cx = np.float64(bone_pos[i, 0])
         cy = np.float64(bone_pos[i, 1])
         cz = np.float64(bone_pos[i, 2])
-        if not ground_contact(hit1, normal1, i):
+        if not ground_contact(hit1, normal1, i, ux, uy, uz):
             hit[i] = False
             influence[i] = 0.0
             points[i, 0] = cx
             points[i, 1] = cy
             points[i, 2] = cz
-            normals[i, 0] = 0.0
-            normals[i, 1] = 1.0
-            normals[i, 2] = 0.0
+            normals[i, 0] = ux
+            normals[i, 1] = uy
+            normals[i, 2] = uz
             continue
-        if ground_contact(hit2, normal2, i):
+        if ground_contact(hit2, normal2, i, ux, uy, uz):
             sx = np.float64(point2[i, 0])
             sy = np.float64(point2[i, 1])
             sz = np.float64(point2[i, 2])

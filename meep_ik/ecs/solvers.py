@@ -36,7 +36,7 @@ import numpy as np
 from .. import _validate as V
 from ..contact import terrain_contacts
 from ..one_bone import align_bones_to_terrain
-from ..quat import q_conj, q_mul
+from ..quat import q_conj, q_mul, q_rotate
 from ..skeleton import _fk_sorted, _normalised
 from ..two_bone import NON_FINITE, two_bone_ik_batch
 
@@ -162,6 +162,8 @@ class IKFrame:
         self._tables = None       # (depth of each row, root slot of each row), on demand
         self._prepared = {}       # id(problem list) -> (that list, _Batch), set by the system
         self._skeletons = None    # the entities' skeletons in row order, set by the system
+        self._mesh_rot = None     # (E, 4) float64 the entities' mesh rotations, set by it too
+        self._bases = None        # (E,) int64 each entity's first row, set by it too
         self.reports = {}
 
     def world(self):
@@ -360,6 +362,47 @@ def _alignment_axes(problems, bones, up, skeletons=None):
     return axes
 
 
+def _placed_default_axes(axes, problems, bones, frame, batch):
+    """``axes`` with the default ones (constraints without ``axis``) of meshes whose rotation
+    tilts world up away from their model up -- a Z-up rig stood upright by its mesh
+    rotation, a tilted mesh -- replaced by the bone-local direction that points world-up in
+    the rest pose as the mesh places it.  ``_alignment_axes`` takes the rest pose in model
+    space, right when model up is world up (any yaw keeps it so: returned as is, the common
+    case, one vectorised test per frame)."""
+    rest = None if batch is None else batch.extra.get("default_rows")
+    if rest is None:
+        own = map(_AXIS, problems)
+        rest = np.flatnonzero(np.fromiter(map(operator.is_, own, repeat(None)), np.bool_,
+                                          len(problems)))
+        if batch is not None:
+            batch.extra["default_rows"] = rest
+    if rest.size == 0:
+        return axes
+    if frame._mesh_rot is not None:
+        ent = np.searchsorted(frame._bases, bones[rest, 1], side="right") - 1
+        rq = frame._mesh_rot[ent]
+        sks = [frame._skeletons[e] for e in ent.tolist()]
+        local = bones[rest, 1] - frame._bases[ent]
+    else:                          # a frame the system did not make: from the problems
+        rq = np.array([problems[i].mesh.rotation for i in rest.tolist()], np.float64)
+        sks = [problems[i].mesh.skeleton for i in rest.tolist()]
+        local = bones[rest, 1] - np.fromiter(map(_BASE, (problems[i] for i in rest.tolist())),
+                                             np.int64, rest.size)
+    up = np.asarray(frame.up, np.float64)
+    up = up / np.linalg.norm(up)
+    model_up = q_rotate(q_conj(_normalised(np.asarray(rq, np.float64))), up)
+    tilted = np.abs(model_up - up).max(axis=1) > 1e-9     # (1e-9 rad: nothing to turn for)
+    if not tilted.any():
+        return axes
+    sel = np.flatnonzero(tilted)
+    wr = np.array([sks[i].rest_world()[1][local[i]] for i in sel.tolist()], np.float64)
+    loc = q_rotate(q_conj(_normalised(wr)), model_up[sel])
+    axes = axes.copy()
+    axes[rest[sel]] = (loc / np.linalg.norm(loc, axis=1, keepdims=True)).astype(np.float32)
+    axes.setflags(write=False)
+    return axes
+
+
 def clamp_rotation_delta(old, new, limit):
     """``new`` rotations limited to at most ``limit`` radians from ``old``; returns a new array.
 
@@ -447,7 +490,7 @@ class TwoBoneInverseKinematicsSolver(IKSolver):
         limb = np.linalg.norm(B - A, axis=1) + np.linalg.norm(C - B, axis=1)
         ok = limb > 1e-6
         contacts = terrain_contacts(frame.terrain, A, C, np.where(ok, limb, 1.0),
-                                    offset=prm[0], distance=(prm[1], prm[2]))
+                                    offset=prm[0], distance=(prm[1], prm[2]), up=frame.up)
         weight = (prm[3] * contacts.influence * ok).astype(np.float32)
         lr = frame.local_rotations
         n = bones.shape[0]
@@ -479,7 +522,10 @@ class OneBoneSurfaceAlignmentSolver(IKSolver):
     ``distance`` normalised by ``|parent -> bone|``, then shortest-arc alignment clamped to
     ``limit``, slerped by ``strength x influence``).  The axis is the constraint's ``axis``,
     or by default the bone-local direction that points world-up in the skeleton's rest pose
-    (a flat foot on flat ground stays flat).  Bones with no hit or zero weight are unchanged.
+    as the mesh's rotation places it (a flat foot on flat ground stays flat, a Z-up rig stood
+    upright by its mesh rotation included).  Rotations are used normalised (a zero one as
+    identity), as forward kinematics and 2BIK use them.  Bones with no hit or zero weight are
+    unchanged.
     """
 
     chain_length = 2
@@ -496,17 +542,25 @@ class OneBoneSurfaceAlignmentSolver(IKSolver):
                                    None if batch is None else frame._skeletons)
             if batch is not None:       # kept with the batch: it changes only with the queue
                 batch.extra["axes"] = axes
+        axes = _placed_default_axes(axes, problems, bones, frame, batch)
         P, C = wp[rows[:, 0]], wp[rows[:, 1]]
         length = np.linalg.norm(C - P, axis=1)
         ok = length > 1e-6
         strength = (prm[3] * ok).astype(np.float32)
         lr = frame.local_rotations
         rot = lr[ic]
+        # used normalised (a zero quaternion as identity), as forward kinematics and 2BIK use
+        # them: the kernel takes unit quaternions, and a norm off by d would leave ~2d rad
+        # (a lerp-blended animation is not unit: 7e-3 rad at norm 0.99)
+        n2 = np.einsum("ij,ij->i", rot, rot)
+        off = np.abs(n2 - 1.0) > 1e-6          # (NaN: False; the frame rejected those)
+        if off.any():
+            rot[off] = _normalised(rot[off].astype(np.float64)).astype(np.float32)
         # positions float64 (the contact step keeps them so); alignment needs no positions
         out, contacts = align_bones_to_terrain(
             frame.terrain, rot, axes, P, C, np.where(ok, length, 1.0),
             offset=prm[0], distance=(prm[1], prm[2]), strength=strength,
-            limit=prm[4].astype(np.float32), parent_rotations=wr[rows[:, 0]])
+            limit=prm[4].astype(np.float32), parent_rotations=wr[rows[:, 0]], up=frame.up)
         weight = (strength * contacts.influence).astype(np.float32)
         written = contacts.hit & (weight > 0)
         if written.any():

@@ -192,6 +192,7 @@ class InverseKinematicsSystem:
         frame = IKFrame(terrain, np.array(self.up), lp, lr, plan.parents, plan.levels,
                         pos[plan.root_entity], rot[plan.root_entity])
         frame._skeletons = plan.skeletons
+        frame._mesh_rot, frame._bases = rot, plan.bases
         # copies: a solver or the caller may change these lists, the plan keeps its own
         self.queues = {k: list(q) for k, q in plan.queues.items()}
 

@@ -23,6 +23,7 @@ The step knows nothing about rotations: 1BSA uses the normal, 2BIK the point.
 """
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -60,19 +61,22 @@ def _per_item(name, x, n, dt, minimum=None):
 
 def _up_axis(up, terrain):
     """The unit up as three floats; a heightfield terrain (heights along y) needs an up with
-    a +y component (with one along x or z only, its ground could face no up at all)."""
+    a +y component (with one along x or z only, its ground could face no up at all).  Plain
+    float arithmetic: this runs on every call (~1 us, numpy's would be ~5)."""
     try:
-        u = np.array(up, np.float64)
+        if isinstance(up, np.ndarray):
+            up = up.tolist()
+        x, y, z = (float(c) for c in up)
     except (TypeError, ValueError):
         raise TypeError(f"up: expected 3 numbers, got {up!r}") from None
-    if u.shape != (3,) or not np.isfinite(u).all() or not (u != 0).any():
+    ln = math.sqrt(x * x + y * y + z * z)
+    if not (ln > 0.0 and math.isfinite(ln)):
         raise ValueError(f"up: expected a finite non-zero 3-vector, got {up!r}")
-    u = u / np.linalg.norm(u)
-    if getattr(terrain, "is_heightfield", False) and not u[1] > 0:
+    if not y > 0.0 and getattr(terrain, "is_heightfield", False):
         raise ValueError(f"up: a heightfield terrain has its heights along +y, so up needs a +y "
                          f"component; pass e.g. up=(0, 1, 0), or build Z-up ground with "
                          f"Terrain.from_mesh, got {up!r}")
-    return float(u[0]), float(u[1]), float(u[2])
+    return x / ln, y / ln, z / ln
 
 
 def terrain_contacts(terrain, parent_positions, bone_positions, limb_lengths, offset=0.0,

@@ -24,8 +24,10 @@ bone lengths hold to that absolute error there; and coordinate differences or le
 overflow float32 (beyond about 1e18, squared) are outside what the solver supports.
 """
 import threading
+from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
+import numba
 import numpy as np
 
 from . import _validate as V
@@ -77,6 +79,36 @@ def _token(n):
     return t
 
 
+# numba cannot unpack a tuple of more than 100 elements inside a parallel region
+# (UnsupportedParforsError), and the lock-step kernels take the chain length from one: longer
+# chains run the serial kernel on whole blocks of chains in Python threads (the kernels
+# release the GIL), the same code per chain, so the same bits as serial
+_PARFOR_TUPLE_MAX = 100
+
+
+def _lockstep(parallel, P, L, O, T, R, do_rot, it, tol, iters, d2, n):
+    """The unconstrained lock-step batch kernel for chains of ``n`` joints."""
+    tok = _token(n)
+    if not parallel:
+        K.solve_batch(P, L, O, T, R, do_rot, it, tol, iters, d2, tok)
+        return
+    if n <= _PARFOR_TUPLE_MAX:
+        K.solve_batch_parallel(P, L, O, T, R, do_rot, it, tol, iters, d2, tok)
+        return
+    m = P.shape[0]
+    blocks = -(-m // K.BLOCK)
+    workers = max(1, min(numba.get_num_threads(), blocks))
+    step = -(-blocks // workers) * K.BLOCK
+
+    def run(a):
+        b = min(m, a + step)
+        K.solve_batch(P[a:b], L if L.shape[0] == 1 else L[a:b], O[a:b], T[a:b], R[a:b], do_rot,
+                      it, tol, iters[a:b], d2[a:b], tok)
+
+    with ThreadPoolExecutor(workers) as pool:
+        list(pool.map(run, range(0, m, step)))
+
+
 def _scratch():
     """Per-thread workspace for one chain of up to 64 joints on the joint-limit path."""
     s = getattr(_tls, "scratch", None)
@@ -125,8 +157,14 @@ def _check_values(pos, lengths, origin, target):
 def _check_common(max_iterations, distance_tolerance):
     it = V.integer("max_iterations", max_iterations, minimum=1)
     tol = V.real("distance_tolerance", distance_tolerance, minimum=0.0)
-    # a tolerance beyond float32's range means "any distance": clamp instead of overflowing
-    return it, np.float32(min(tol, float(np.finfo(np.float32).max)))
+    # a tolerance beyond float32's range means "any distance": clamp instead of overflowing;
+    # rounded down, never up (the kernels compare float32 squared distances with it: rounded
+    # to nearest, a chain whose error is exactly the float32 above the tolerance counted as
+    # solved without a pass)
+    t32 = np.float32(min(tol, float(np.finfo(np.float32).max)))
+    if float(t32) > tol:
+        t32 = np.nextafter(t32, np.float32(-np.inf))
+    return it, t32
 
 
 def _check_lengths(lengths, n, shape, name="lengths", values=True):
@@ -321,8 +359,8 @@ def fabrik_solve_batch(positions, lengths, origins, targets, max_iterations=4, d
         kernel(positions, lens, origins, targets, rot, do_rot, it, tol, iterations, distance_sq, cone, hinge)
     elif m:
         # compiled once per chain length (the length of the tuple is part of its type)
-        kernel = K.solve_batch_parallel if parallel else K.solve_batch
-        kernel(positions, lens, origins, targets, rot, do_rot, it, tol, iterations, distance_sq, _token(n))
+        _lockstep(parallel, positions, lens, origins, targets, rot, do_rot, it, tol, iterations,
+                  distance_sq, n)
     return FabrikBatchResult(iterations, distance_sq)
 
 
@@ -390,8 +428,7 @@ def fabrik_solve_ragged(positions, lengths, offsets, origins, targets, max_itera
         K.gather_chains(positions, lengths, offsets, origins, targets, rot, do_rot, ids, P, L, O, T, Rg)
         it_g = np.zeros(k, np.int32)
         d2_g = np.zeros(k, np.float32)
-        kernel = K.solve_batch_parallel if parallel else K.solve_batch
-        kernel(P, L, O, T, Rg, do_rot, it, tol, it_g, d2_g, _token(n))
+        _lockstep(parallel, P, L, O, T, Rg, do_rot, it, tol, it_g, d2_g, n)
         K.scatter_chains(positions, offsets, rot, do_rot, ids, P, Rg, it_g, d2_g, iterations, distance_sq)
     ids = np.flatnonzero(rest)
     if ids.shape[0]:

@@ -861,3 +861,58 @@ def test_extreme_scalar_arguments_get_clear_errors():
         warnings.simplefilter("error")   # no overflow warning from the float32 cast
         res = F.fabrik3d_solve_primitive(**args, distance_tolerance=1e300)
     assert res.iterations == 0        # root pinned, bones kept, tip "within" it: already solved
+
+
+# ------------------------------------------------------------------ review
+def _straight_chains(m, n):
+    P = np.zeros((m, n, 3), np.float32)
+    P[:, :, 1] = np.arange(n) * 0.1
+    L = np.full(n - 1, 0.1, np.float32)
+    O = np.zeros((m, 3), np.float32)
+    T = np.tile(np.array([[1.0, 2.0, 0.5]], np.float32), (m, 1))
+    return P, L, O, T
+
+
+def test_parallel_batch_accepts_chains_longer_than_100_joints():
+    """numba unpacks no tuple of more than 100 elements in a parallel region, and the
+    lock-step kernels take the chain length from one: parallel=True failed to compile for
+    chains of 101 joints or more (found by a review); now bit-identical to serial."""
+    P, L, O, T = _straight_chains(4, 101)
+    Ps, Pp = P.copy(), P.copy()
+    rs = F.fabrik_solve_batch(Ps, L, O, T)
+    rp = F.fabrik_solve_batch(Pp, L, O, T, parallel=True)
+    assert np.array_equal(Ps, Pp) and np.array_equal(rs.iterations, rp.iterations)
+
+
+def test_ragged_parallel_with_64_chains_of_101_joints():
+    """The ragged lock-step group (>= RAGGED_LOCKSTEP_MIN chains of one length) had the same
+    limit."""
+    m, n = 64, 101
+    P, L, O, T = _straight_chains(m, n)
+    pos = P.reshape(m * n, 3).copy()
+    lens = np.tile(L, m)
+    off = (np.arange(m + 1) * n).astype(np.int64)
+    ps, pp = pos.copy(), pos.copy()
+    F.fabrik_solve_ragged(ps, lens, off, O, T)
+    F.fabrik_solve_ragged(pp, lens, off, O, T, parallel=True)
+    assert np.array_equal(ps, pp)
+
+
+def test_warmup_for_long_chain_length():
+    F.warmup(chain_lengths=[101])                 # compiled serial and parallel: no error
+
+
+def test_tolerance_rounded_up_to_float32_skips_a_chain_outside_tolerance():
+    # documented: early exit / "already solved" only when squared tip error <= tolerance.
+    # _check_common rounds the float64 tolerance to the *nearest* float32 (here 0.25 > tol),
+    # which defeats the kernels' round_down_np.float32; the chain (d2 = 0.25 > tol) is returned
+    # untouched with 0 passes, while the reference iterates.
+    p = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0]], np.float32)
+    L = np.ones(2, np.float32)
+    t = np.array([1.0, 0.5, 0.0], np.float32)
+    tol = 0.25 - 1e-9
+    _, ref_it, _ = fabrik_reference(p, L, np.zeros(3), t, 4, tol)
+    q = p.copy()
+    r = F.fabrik3d_solve_primitive(q.reshape(-1), L, np.zeros(3, np.float32), t, 4, tol)
+    assert ref_it >= 1
+    assert r.iterations >= 1 or r.distance_sq <= tol, r

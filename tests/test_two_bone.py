@@ -623,3 +623,75 @@ def test_status_names_and_warmup():
     assert status_names(MISSED) == ["UNREACHABLE", "SOFTENED", "ZERO_LENGTH_BONE", "PARTIAL_WEIGHT",
                                     "NON_FINITE"]
     tb.warmup()
+
+
+# ------------------------------------------------------------------ review
+_QI = np.array([0, 0, 0, 1], np.float32)
+
+
+def _fk_effector(a, b, c, a_lr_new, b_lr_new, a_lr_old=_QI, a_gr=_QI, b_gr=_QI):
+    a, b, c = (np.asarray(x, float) for x in (a, b, c))
+    agr, bgr = R.from_quat(np.asarray(a_gr, float)), R.from_quat(np.asarray(b_gr, float))
+    parent = agr * R.from_quat(np.asarray(a_lr_old, float)).inv()
+    ob, oc = agr.inv().apply(b - a), bgr.inv().apply(c - b)
+    a2 = parent * R.from_quat(np.asarray(a_lr_new, float))
+    b2 = a + a2.apply(ob)
+    return b2 + (a2 * R.from_quat(np.asarray(b_lr_new, float))).apply(oc)
+
+
+def test_float32_reach_with_long_upper_and_short_lower_bone():
+    """C on T within 1e-4 of the limb length in float32 for a reachable target with bones of
+    1000 and 0.5 m: the cosine rule's x and lab^2 - x^2 cancelled (x rounded past lab), the
+    knee height was lost and the effector missed by 0.43 m with status OK (found by a
+    review); now within 5e-5 m."""
+    a = np.zeros(3, np.float32)
+    b = np.array([0, -1000, 0], np.float32)
+    c = np.array([0, -1000, 0.5], np.float32)
+    t = np.array([480.1263427734375, -633.5170288085938, 606.8934326171875], np.float32)
+    al, bl = _QI.copy(), _QI.copy()
+    st = tb.two_joint_ik(a, b, c, t, 0.0, _QI, _QI, al, bl, return_status=True)
+    assert st & tb.MISSED == 0          # claims reached
+    miss = np.linalg.norm(_fk_effector(a, b, c, al, bl) - t)
+    assert miss <= 1e-4 * 1000.5, miss
+
+
+def test_float32_tiny_limb_is_not_reported_reached_when_rotations_collapse_to_identity():
+    """Bones of 1e-10 m in float32 (squared 1e-20, above the 1e-30 taken for zero): the
+    plane and frame products underflow; the rotations were reset to identity with status OK
+    (found by a review).  Now NON_FINITE, rotations exactly as they were."""
+    s = 1e-10
+    a = np.zeros(3, np.float32)
+    b = np.array([0, -s, 0], np.float32)
+    c = (b + np.array([np.sin(np.pi / 6), -np.cos(np.pi / 6), 0]) * s).astype(np.float32)
+    u = np.array([0.3, -0.9, 0.1]) / np.linalg.norm([0.3, -0.9, 0.1])
+    t = (u * s).astype(np.float32)
+    al, bl = _QI.copy(), _QI.copy()
+    st = tb.two_joint_ik(a, b, c, t, 0.0, _QI, _QI, al, bl, return_status=True)
+    miss = np.linalg.norm(_fk_effector(a, b, c, al, bl) - t) / (2 * s)
+    assert st & tb.MISSED or miss <= 1e-4, (tb.status_names(st), miss, al, bl)
+    assert st == tb.NON_FINITE and np.array_equal(al, _QI) and np.array_equal(bl, _QI)
+
+
+@pytest.mark.parametrize("long_first", [True, False])
+@pytest.mark.parametrize("ratio", [100.0, 1000.0])
+def test_float32_batch_reaches_with_very_unequal_bones(long_first, ratio):
+    """The batch, float32, bones of ratio 100:1 and 1000:1 in either order, random reachable
+    targets: every effector within 1e-4 of the limb length by forward kinematics."""
+    rng = np.random.default_rng(int(ratio) + long_first)
+    n = 500
+    l1, l2 = (ratio, 1.0) if long_first else (1.0, ratio)
+    a = np.zeros((n, 3), np.float32)
+    b = np.tile(np.array([0, -l1, 0], np.float32), (n, 1))
+    c = (b + np.array([0, 0, l2], np.float32)).astype(np.float32)
+    u = rng.normal(size=(n, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    d = rng.uniform(abs(l1 - l2) * 1.0001, (l1 + l2) * 0.9999, n)
+    t = (u * d[:, None]).astype(np.float32)
+    q = np.tile(_QI, (n, 1))
+    al, bl = q.copy(), q.copy()
+    status = tb.two_bone_ik_batch(a, b, c, t, 0.0, q, q, al, bl)
+    limb = l1 + l2
+    for i in range(n):
+        miss = np.linalg.norm(_fk_effector(a[i], b[i], c[i], al[i], bl[i]) - t[i])
+        assert miss <= 1e-4 * limb, (i, miss, tb.status_names(status[i]))
+

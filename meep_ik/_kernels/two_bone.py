@@ -347,13 +347,23 @@ def solve_limb(a, b, c, t, p, has_pole, eps, soften, w, a_gr, b_gr, a_lr, b_lr):
     v2x, v2y, v2z = v_cross(u2x, u2y, u2z, mx, my, mz)
 
     # ---- cosine rule: knee in the final plane ----
-    x = (lab2s - lbc2s + d * d) * i2d
+    # x = (lab^2 - lbc^2 + d^2) / 2d along u2, the knee height^2 = lab^2 - x^2; both from the
+    # products of differences lab - x = (lbc - (d - lab))(lbc + (d - lab)) / 2d and
+    # lab + x = (d + lab - lbc)(d + lab + lbc) / 2d: x itself and lab^2 - x^2 cancel when one
+    # bone is much the longer (x ~ +-lab; float32, 1000:1 bones: x rounded past lab, the
+    # knee height was lost and the effector missed by most of the short bone)
+    dl = d - lab
+    lmx = ((lbc - dl) * (lbc + dl)) * i2d
+    lpx = ((d + lab - lbc) * (d + lab + lbc)) * i2d
+    lmx = lmx if lmx > _Z else _Z      # (the clamps of x to [-lab, lab])
+    lpx = lpx if lpx > _Z else _Z
+    xpos = (lab2s - lbc2s + d * d) > _Z
+    x = (lab - lmx) if xpos else (lpx - lab)
     x = x if dpos else _Z
-    x = -lab if x < -lab else x
-    x = lab if x > lab else x
-    k2 = lab2s - x * x
-    kh = math.sqrt(k2 if k2 > _Z else _Z)
-    dx = d - x
+    k2 = lmx * lpx if dpos else lab2s
+    kh = math.sqrt(k2)
+    dx = (dl + lmx) if xpos else (d - x)
+    dx = dx if dpos else _Z
     fax = (x * u2x + kh * v2x) * iab
     fay = (x * u2y + kh * v2y) * iab
     faz = (x * u2z + kh * v2z) * iab
@@ -421,6 +431,11 @@ def solve_limb(a, b, c, t, p, has_pole, eps, soften, w, a_gr, b_gr, a_lr, b_lr):
     obz = obz * ib if ob_ok else _Z
     obw = obw * ib if ob_ok else _1
 
+    # bones so short (~1e-10 in float32) that the plane and frame products underflow: the
+    # normalisations above divided by 0, and the outputs were reset to identity with an OK
+    # status; counted as non-finite (rotations kept, NON_FINITE), like overflow
+    collapsed = not ((r4 < _INF) & (r3 < _INF) & oa_ok & ob_ok)
+    finite = finite & (not (collapsed & bones_ok & (w > _Z)))
     # ---- zero-length bone, zero weight or non-finite input: rotations exactly as they were ----
     keep = (lab2 <= _TINY) | (lbc2 <= _TINY) | (w <= _Z) | (not finite)
     if not bones_ok:

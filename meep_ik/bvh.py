@@ -109,10 +109,17 @@ class BVH:
 
 
 def _tokens(text):
-    """(token, line number) pairs of the text, 1-based lines."""
+    """(token, line number) pairs of the text, 1-based lines (``Frames:2`` and ``Time:0.03``,
+    written without the space some exporters leave out, as two tokens)."""
     out = []
     for no, line in enumerate(text.splitlines(), 1):
-        out.extend((t, no) for t in line.split())
+        for t in line.split():
+            for key in ("Frames:", "Time:"):
+                if t.startswith(key) and len(t) > len(key):
+                    out.append((key, no))
+                    t = t[len(key):]
+                    break
+            out.append((t, no))
     return out
 
 
@@ -137,9 +144,9 @@ def read_bvh(path_or_text, scale=1.0) -> BVH:
     if not np.isfinite(scale) or scale <= 0:
         raise ValueError(f"scale: expected a finite number > 0, got {scale}")
     if _is_text(path_or_text):
-        text = path_or_text
+        text = path_or_text.lstrip("\ufeff")
     elif isinstance(path_or_text, (str, os.PathLike)):
-        with open(path_or_text) as f:
+        with open(path_or_text, encoding="utf-8-sig") as f:     # (a UTF-8 byte-order mark)
             text = f.read()
     else:
         raise TypeError(f"path_or_text: expected a path or BVH text, got {type(path_or_text).__name__}")
@@ -219,6 +226,8 @@ def read_bvh(path_or_text, scale=1.0) -> BVH:
             elif t == "JOINT":
                 joint(me, at)
             elif t == "End":
+                if me in end_sites:        # one per joint: a second would overwrite the first
+                    fail(f"joint {name!r} has a second End Site", at)
                 expect("Site")
                 expect("{")
                 expect("OFFSET")

@@ -290,3 +290,23 @@ def test_read_bvh_refuses_frame_lines_with_wrong_counts_even_when_the_total_matc
                            "0 1 0 10 20 30 1 2\n0 1.1 0 11 21 31 4 5 6 7\n")
     with pytest.raises(ValueError, match="line 19"):
         read_bvh(bad)
+
+
+def test_read_bvh_byte_order_mark_glued_colons_and_a_second_end_site(tmp_path):
+    """A UTF-8 byte-order mark (file or text) is skipped; ``Frames:2`` / ``Time:0.03`` without
+    the space read as with it; a joint with two End Sites is refused, naming the line (the
+    second silently replaced the first).  (Found by a review.)"""
+    want = read_bvh(_BVH_REVIEW)
+    f = tmp_path / "bom.bvh"
+    f.write_bytes(b"\xef\xbb\xbf" + _BVH_REVIEW.encode())
+    for got in (read_bvh(str(f)), read_bvh("\ufeff" + _BVH_REVIEW),
+                read_bvh(_BVH_REVIEW.replace("Frames: 2", "Frames:2")
+                         .replace("Frame Time: 0.0333333", "Frame Time:0.0333333"))):
+        assert got.n_frames == want.n_frames
+        np.testing.assert_array_equal(got.local_rotations, want.local_rotations)
+    two = _BVH_REVIEW.replace("      OFFSET 0 -0.4 0\n    }\n", "      OFFSET 0 -0.4 0\n    }\n"
+                              "    End Site\n    {\n      OFFSET 0 -0.5 0\n    }\n", 1)
+    assert two != _BVH_REVIEW
+    with pytest.raises(ValueError, match="line 14: joint .LeftUpLeg. has a second End Site"):
+        read_bvh(two)
+

@@ -85,6 +85,20 @@ def _dist_limit_impl(dist, m):
     return None
 
 
+@jit_inline
+def _unoverflowed(dx, dy, dz, l2):
+    """``(dx, dy, dz, l2)``, the direction and its squared length ``l2``, scaled by the
+    largest component when ``l2`` overflowed (a finite float64 direction longer than
+    ~1.3e154): only the direction counts, and an inf length would make it zero (a miss)."""
+    if l2 == _INF:
+        sc = 1.0 / max(abs(dx), abs(dy), abs(dz))
+        dx *= sc
+        dy *= sc
+        dz *= sc
+        l2 = dx * dx + dy * dy + dz * dz
+    return dx, dy, dz, l2
+
+
 @jit
 def any_nonfinite_bits(bits, mask):
     """True if any value is NaN/inf, given the array's raw bits (a uint view) and the exponent mask.
@@ -159,12 +173,7 @@ def ray_prep(origins, dirs, maxd, cx, cy, cz, o32, d32, tfar, valid, slot):
             bad += 1
             m = 0.0
         l2 = dx * dx + dy * dy + dz * dz
-        if l2 == _INF:                     # |d| > ~1.3e154 (float64): scale it down first
-            sc = 1.0 / max(abs(dx), abs(dy), abs(dz))
-            dx *= sc
-            dy *= sc
-            dz *= sc
-            l2 = dx * dx + dy * dy + dz * dz
+        dx, dy, dz, l2 = _unoverflowed(dx, dy, dz, l2)
         lx = np.float32(ox - cx)
         ly = np.float32(oy - cy)
         lz = np.float32(oz - cz)
@@ -620,12 +629,7 @@ def hf_raycast(heights, grid, origins, dirs, maxd, hit, point, normal, dist):
                 if tv >= 0.0 and as_dist(dist, tv) <= tmax:
                     t = tv
         else:
-            if l2 == _INF:                 # |d| > ~1.3e154 (float64): scale it down first
-                sc = 1.0 / max(abs(dx), abs(dy), abs(dz))
-                dx *= sc
-                dy *= sc
-                dz *= sc
-                l2 = dx * dx + dy * dy + dz * dz
+            dx, dy, dz, l2 = _unoverflowed(dx, dy, dz, l2)
             ln = math.sqrt(l2)
             rx = _recip(ln, dx * idx)      # 1 / (cells per unit t) along x, z; 1 / dy
             rz = _recip(ln, dz * idz)

@@ -381,21 +381,28 @@ def _placed_default_axes(axes, problems, bones, frame, batch):
     if frame._mesh_rot is not None:
         ent = np.searchsorted(frame._bases, bones[rest, 1], side="right") - 1
         rq = frame._mesh_rot[ent]
-        sks = [frame._skeletons[e] for e in ent.tolist()]
-        local = bones[rest, 1] - frame._bases[ent]
     else:                          # a frame the system did not make: from the problems
         rq = np.array([problems[i].mesh.rotation for i in rest.tolist()], np.float64)
-        sks = [problems[i].mesh.skeleton for i in rest.tolist()]
-        local = bones[rest, 1] - np.fromiter(map(_BASE, (problems[i] for i in rest.tolist())),
-                                             np.int64, rest.size)
     up = np.asarray(frame.up, np.float64)
     up = up / np.linalg.norm(up)
     model_up = q_rotate(q_conj(_normalised(np.asarray(rq, np.float64))), up)
     tilted = np.abs(model_up - up).max(axis=1) > 1e-9     # (1e-9 rad: nothing to turn for)
     if not tilted.any():
         return axes
+    # only the tilted rows from here: their skeletons, and each skeleton's rest rotations
+    # gathered for its rows at once
     sel = np.flatnonzero(tilted)
-    wr = np.array([sks[i].rest_world()[1][local[i]] for i in sel.tolist()], np.float64)
+    if frame._mesh_rot is not None:
+        sks = [frame._skeletons[e] for e in ent[sel].tolist()]
+        local = bones[rest[sel], 1] - frame._bases[ent[sel]]
+    else:
+        mine = [problems[i] for i in rest[sel].tolist()]
+        sks = [p.mesh.skeleton for p in mine]
+        local = bones[rest[sel], 1] - np.fromiter(map(_BASE, mine), np.int64, sel.size)
+    wr = np.empty((sel.size, 4))
+    for sk in dict.fromkeys(sks):
+        of_sk = np.fromiter(map(operator.is_, sks, repeat(sk)), np.bool_, sel.size)
+        wr[of_sk] = sk.rest_world()[1][local[of_sk]]
     loc = q_rotate(q_conj(_normalised(wr)), model_up[sel])
     axes = axes.copy()
     axes[rest[sel]] = (loc / np.linalg.norm(loc, axis=1, keepdims=True)).astype(np.float32)

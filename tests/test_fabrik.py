@@ -270,6 +270,25 @@ def test_transpose8_moves_an_8x8_block():
     assert np.array_equal(dst, want)
 
 
+
+def test_select_is_the_conditional_expression():
+    # the kernels' select intrinsic: the conditional expression's value and type, for mixed
+    # float / int operands (unified as the expression unifies them), -0.0 and NaN kept
+    from numba import njit
+    from meep_ik._kernels._llvm import select
+
+    @njit
+    def both(c, a, b, i):
+        return select(c, a, b), (a if c else b), select(c, i, 0), (i if c else 0)
+
+    for c in (True, False):
+        for a, b in ((f32(-0.0), f32(0.0)), (f32(np.nan), f32(2.5)), (np.float64(1e300), f32(3))):
+            s, e, si, ei = both(c, a, b, np.int64(7))
+            assert type(s) is type(e) and np.array_equal(s, e, equal_nan=True)
+            assert np.signbit(s) == np.signbit(e) and si == ei and type(si) is type(ei)
+    with pytest.raises(Exception, match="select"):     # a non-boolean condition is refused
+        njit(lambda x: select(x, 1.0, 2.0))(1.5)
+
 def test_batch_with_chains_solved_on_entry_equals_singles():
     """Chains already solved on entry (root on the origin, tip within tolerance, bones at
     their lengths) sit in one block with chains whose tip is on target but whose bones are

@@ -13,6 +13,13 @@ functions with their own names, never one function jitted twice.
 
 ``jit_inline`` inlines at numba-IR level (``inline="always"``): for per-item helpers called
 inside a batch loop, where a call left in the loop body keeps LLVM from vectorising it.
+Kernels write conditional values as ``select(c, a, b)`` (``_llvm.select``), not
+``a if c else b``: numba's IR inlining copies every block of a helper with its whole
+variable scope once per call site, and each conditional expression is three blocks, so
+the nested helpers made the cold compile quadratic (``meep_ik.warmup()`` from an empty
+cache: 312 s with conditional expressions, 147 s with ``select``, same machine code).
+A conditional expression stays only where the branch not taken must not run (an index
+into an array that may be empty).
 """
 import llvmlite.binding as llvm
 from numba import njit

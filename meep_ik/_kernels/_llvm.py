@@ -21,6 +21,30 @@ def fma(typingctx, a, b, c):
     return None
 
 
+
+@intrinsic
+def select(typingctx, cond, a, b):
+    """``a if cond else b`` as one LLVM ``select`` (both ``a`` and ``b`` are evaluated).
+
+    The same value as the conditional expression for pure operands (numbers or booleans,
+    unified to one type as the conditional expression unifies them).  A
+    conditional expression becomes three numba IR blocks and a phi variable, and numba's
+    IR-level inlining (``jit_inline``) deep-copies every block with the whole variable
+    scope, once per call site: the kernels' cold compile time grows with blocks x
+    variables.  A select is one expression, so the helpers inline with a fraction of that
+    work; LLVM makes the same select of the phi either way (same machine code).
+    """
+    ty = typingctx.unify_types(a, b)     # (the conditional expression's own unification)
+    if isinstance(cond, types.Boolean) and isinstance(ty, (types.Float, types.Integer,
+                                                           types.Boolean)):
+        def codegen(context, builder, sig, args):
+            c = context.cast(builder, args[0], sig.args[0], types.boolean)
+            x = context.cast(builder, args[1], sig.args[1], ty)
+            y = context.cast(builder, args[2], sig.args[2], ty)
+            return builder.select(c, x, y)
+        return ty(cond, a, b), codegen
+    return None
+
 @intrinsic
 def prefer_512_bit_vectors(typingctx):
     """Mark the calling njit function ``"prefer-vector-width"="512"`` (a no-op call).

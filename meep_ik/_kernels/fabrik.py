@@ -38,7 +38,7 @@ import numpy as np
 from numba import prange
 
 from ._jit import jit, jit_inline, jit_parallel
-from ._llvm import flush_denormals, restore_fp_mode, transpose8
+from ._llvm import flush_denormals, restore_fp_mode, select, transpose8
 from .quat import q_from_unit_vectors, q_mul, q_normalize, v_normalize, v_dot, v_any_perpendicular
 
 F0 = np.float32(0.0)
@@ -152,10 +152,10 @@ def load_block(W, pos, lengths, origins, targets, c0, cnt, with_ref):
         dx, dy, dz = TX[k] - OX[k], TY[k] - OY[k], TZ[k] - OZ[k]
         d2 = dx * dx + dy * dy + dz * dz
         ok = d2 > TINY2
-        inv = F1 / np.sqrt(d2 if ok else F1)
-        UX[k] = dx * inv if ok else F0
-        UY[k] = dy * inv if ok else F1   # target on the origin: +Y
-        UZ[k] = dz * inv if ok else F0
+        inv = F1 / np.sqrt(select(ok, d2, F1))
+        UX[k] = select(ok, dx * inv, F0)
+        UY[k] = select(ok, dy * inv, F1)   # target on the origin: +Y
+        UZ[k] = select(ok, dz * inv, F0)
     # root reference for the root cone limit: bone 0's direction before the solve (only the
     # joint-limit path reads it)
     if not with_ref:
@@ -167,10 +167,10 @@ def load_block(W, pos, lengths, origins, targets, c0, cnt, with_ref):
             ex, ey, ez = X1[k] - X0[k], Y1[k] - Y0[k], Z1[k] - Z0[k]
             e2 = ex * ex + ey * ey + ez * ez
             ok = e2 > TINY2
-            inv = F1 / np.sqrt(e2 if ok else F1)
-            RX[k] = ex * inv if ok else UX[k]
-            RY[k] = ey * inv if ok else UY[k]
-            RZ[k] = ez * inv if ok else UZ[k]
+            inv = F1 / np.sqrt(select(ok, e2, F1))
+            RX[k] = select(ok, ex * inv, UX[k])
+            RY[k] = select(ok, ey * inv, UY[k])
+            RZ[k] = select(ok, ez * inv, UZ[k])
     else:
         for k in range(cnt):
             RX[k], RY[k], RZ[k] = UX[k], UY[k], UZ[k]
@@ -232,8 +232,8 @@ def prepare(W, n, cnt, tol, allow_straight, done, dcol):
         ex, ey, ez = XT[k] - TX[k], YT[k] - TY[k], ZT[k] - TZ[k]     # as tip_distance_sq
         near = ex * ex + ey * ey + ez * ez <= tol
         cand = far | (pinned & near)
-        FL[k] = F0 if cand else F1
-        special += 1 if cand else 0
+        FL[k] = select(cand, F0, F1)
+        special += select(cand, 1, 0)
     nact = cnt - special
     if special:
         for k in range(cnt):
@@ -281,10 +281,10 @@ def backward_pass(F, tok, cnt):
             # -u and s = l / 1.  Chosen *before* the sqrt and the division, not after: uops
             # waiting on the divider fill the scheduler and stall the loop (18.9 -> 15.5
             # cycles per 8 chains); the bits are those of ``xn - u * l``.
-            ex = dx if ok else -F[(B + 6) * S + c]
-            ey = dy if ok else -F[(B + 7) * S + c]
-            ez = dz if ok else -F[(B + 8) * S + c]
-            s = l / np.sqrt(d2 if ok else F1)
+            ex = select(ok, dx, -F[(B + 6) * S + c])
+            ey = select(ok, dy, -F[(B + 7) * S + c])
+            ez = select(ok, dz, -F[(B + 8) * S + c])
+            s = l / np.sqrt(select(ok, d2, F1))
             F[j * S + c] = xn + ex * s
             F[(n + j) * S + c] = yn + ey * s
             F[(2 * n + j) * S + c] = zn + ez * s
@@ -315,10 +315,10 @@ def forward_pass(F, tok, cnt, it, tol32, iters):
             dz = zn - z
             d2 = dx * dx + dy * dy + dz * dz
             ok = d2 > TINY2
-            ex = dx if ok else F[(B + 6) * S + c]      # selected before the divider, as above
-            ey = dy if ok else F[(B + 7) * S + c]
-            ez = dz if ok else F[(B + 8) * S + c]
-            s = l / np.sqrt(d2 if ok else F1)
+            ex = select(ok, dx, F[(B + 6) * S + c])      # selected before the divider, as above
+            ey = select(ok, dy, F[(B + 7) * S + c])
+            ez = select(ok, dz, F[(B + 8) * S + c])
+            s = l / np.sqrt(select(ok, d2, F1))
             X, Y, Z = x + ex * s, y + ey * s, z + ez * s
             F[(j + 1) * S + c] = X
             F[(n + j + 1) * S + c] = Y
@@ -328,12 +328,12 @@ def forward_pass(F, tok, cnt, it, tol32, iters):
                 flag = F[(B + 9) * S + c]
                 a = flag > F0
                 done = tx * tx + ty * ty + tz * tz <= tol32
-                iters[c] = it if a else iters[c]
-                F[(B + 9) * S + c] = -F1 if (a and done) else flag
+                iters[c] = select(a, it, iters[c])
+                F[(B + 9) * S + c] = select(a and done, -F1, flag)
                 # int32 counts (numba widens int arithmetic to int64; the casts keep the
                 # vector loop 8 lanes wide)
-                nact = np.int32(nact + (1 if (a and not done) else 0))
-                fin = np.int32(fin + (1 if (a and done) else 0))
+                nact = np.int32(nact + select(a and (not done), 1, 0))
+                fin = np.int32(fin + select(a and done, 1, 0))
     return nact, fin
 
 
@@ -359,11 +359,11 @@ def converge(W, F, tok, cnt, it, tol32, iters, done, dcol):
         flag = F[(B + 9) * S + c]
         a = flag > F0
         hit = dx * dx + dy * dy + dz * dz <= tol32
-        iters[c] = it if a else iters[c]
+        iters[c] = select(a, it, iters[c])
         # -1 marks a chain finishing now; ``retire`` takes its copy, outside this SIMD loop
-        F[(B + 9) * S + c] = -F1 if (a and hit) else flag
-        nact = np.int32(nact + (1 if (a and not hit) else 0))
-        fin = np.int32(fin + (1 if (a and hit) else 0))
+        F[(B + 9) * S + c] = select(a and hit, -F1, flag)
+        nact = np.int32(nact + select(a and (not hit), 1, 0))
+        fin = np.int32(fin + select(a and hit, 1, 0))
     if fin:
         retire(W, n, cnt, done, dcol)
     return nact > 0
@@ -383,7 +383,7 @@ def retire(W, n, cnt, done, dcol):
 def round_down_f32(x):
     """The largest float32 <= the float64 ``x``."""
     y = np.float32(x)
-    return np.nextafter(y, np.float32(-np.inf)) if np.float64(y) > x else y
+    return select(np.float64(y) > x, np.nextafter(y, np.float32(-np.inf)), y)
 
 
 @jit
@@ -634,7 +634,7 @@ def count_non_finite(a):
     finite x; an integer count vectorises, an early exit would not)."""
     bad = 0
     for i in range(a.shape[0]):
-        bad += 0 if a[i] - a[i] == 0 else 1
+        bad += select(a[i] - a[i] == 0, 0, 1)
     return bad
 
 
@@ -650,7 +650,7 @@ def check_batch(pos, lengths, origins, targets):
         return 2
     neg = 0
     for i in range(L.shape[0]):
-        neg += 1 if L[i] < 0 else 0
+        neg += select(L[i] < 0, 1, 0)
     if neg:
         return 3
     if count_non_finite(origins.ravel()):
@@ -690,10 +690,10 @@ def _solve_chain(pos, lengths, origin, target, max_iter, tol):
     dx, dy, dz = tx - ox, ty - oy, tz - oz
     d2 = dx * dx + dy * dy + dz * dz
     ok = d2 > TINY2
-    inv = F1 / np.sqrt(d2 if ok else F1)
-    ux = dx * inv if ok else F0
-    uy = dy * inv if ok else F1
-    uz = dz * inv if ok else F0
+    inv = F1 / np.sqrt(select(ok, d2, F1))
+    ux = select(ok, dx * inv, F0)
+    uy = select(ok, dy * inv, F1)
+    uz = select(ok, dz * inv, F0)
     total = F0
     for j in range(n - 1):
         total += lengths[j]
@@ -721,10 +721,10 @@ def _solve_chain(pos, lengths, origin, target, max_iter, tol):
             d2 = dx * dx + dy * dy + dz * dz
             ok = d2 > TINY2
             r = np.sqrt(d2)  # (the test below runs beside the sqrt, off the latency chain)
-            s = l / (r if ok else F1)
-            xn = xn + (dx * s if ok else -ux * l)
-            yn = yn + (dy * s if ok else -uy * l)
-            zn = zn + (dz * s if ok else -uz * l)
+            s = l / select(ok, r, F1)
+            xn = xn + select(ok, dx * s, -ux * l)
+            yn = yn + select(ok, dy * s, -uy * l)
+            zn = zn + select(ok, dz * s, -uz * l)
             pos[j, 0], pos[j, 1], pos[j, 2] = xn, yn, zn
         x, y, z = ox, oy, oz
         pos[0, 0], pos[0, 1], pos[0, 2] = x, y, z
@@ -736,10 +736,10 @@ def _solve_chain(pos, lengths, origin, target, max_iter, tol):
             d2 = dx * dx + dy * dy + dz * dz
             ok = d2 > TINY2
             r = np.sqrt(d2)  # (the test below runs beside the sqrt, off the latency chain)
-            s = l / (r if ok else F1)
-            x = x + (dx * s if ok else ux * l)
-            y = y + (dy * s if ok else uy * l)
-            z = z + (dz * s if ok else uz * l)
+            s = l / select(ok, r, F1)
+            x = x + select(ok, dx * s, ux * l)
+            y = y + select(ok, dy * s, uy * l)
+            z = z + select(ok, dz * s, uz * l)
             pos[j + 1, 0], pos[j + 1, 1], pos[j + 1, 2] = x, y, z
         it += 1
         dx, dy, dz = x - tx, y - ty, z - tz

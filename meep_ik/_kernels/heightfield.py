@@ -25,6 +25,7 @@ from numba import types
 from numba.extending import overload
 
 from ._jit import jit, jit_inline
+from ._llvm import select
 
 _INF = np.inf
 # unsigned indices: numba adds no negative-index fix-up for them
@@ -43,7 +44,7 @@ def pick(x, i):  # pragma: no cover - replaced by the overload in njit code
 def _pick_impl(x, i):
     if isinstance(x, types.Array):
         def impl(x, i):
-            return x[i if x.shape[0] > 1 else 0]
+            return x[select(x.shape[0] > 1, i, 0)]
         return impl
     return None
 
@@ -155,8 +156,8 @@ def ray_prep(origins, dirs, maxd, cx, cy, cz, o32, d32, tfar, valid, slot):
     sorted_ = slot.shape[0] > 0
     one_dir = d32.shape[0] == 1     # the rays share one direction (see same_rows): row 0 only
     for i in range(n):
-        k = slot[i] if sorted_ else i
-        kd = 0 if one_dir else k
+        k = slot[i] if sorted_ else i   # (a branch: slot is empty unless sorted)
+        kd = select(one_dir, 0, k)
         ox = np.float64(origins[i, 0])
         oy = np.float64(origins[i, 1])
         oz = np.float64(origins[i, 2])
@@ -230,7 +231,7 @@ def embree_retry_prep(valid, prim, o32, d32, tfar, lo, hi, eps, idx, o_out):
             continue
         t0 = 0.0
         t1 = np.float64(tfar[i])
-        kd = 0 if d32.shape[0] == 1 else i
+        kd = select(d32.shape[0] == 1, 0, i)
         for c in range(3):
             o = np.float64(o32[i, c])
             d = np.float64(d32[kd, c])
@@ -311,7 +312,7 @@ def embree_retry_accept(sel, prim2, o32, d32, verts, faces, prim, tfar):
         if p < 0:
             continue
         i = sel[j]
-        kd = 0 if d32.shape[0] == 1 else i
+        kd = select(d32.shape[0] == 1, 0, i)
         ox = np.float64(o32[i, 0])
         oy = np.float64(o32[i, 1])
         oz = np.float64(o32[i, 2])
@@ -393,8 +394,9 @@ def coherent_order(origins, cx, cz, lo, hi, g, counts, perm, slot):
     for i in range(n):
         x = (np.float64(origins[i, 0]) - cx - lo[0]) * sx
         z = (np.float64(origins[i, 2]) - cz - lo[2]) * sz
-        b = min(max(int(x) if x == x else 0, 0), g - 1) * g + min(max(int(z) if z == z else 0, 0), g - 1)
-        back += 1 if b < prev else 0
+        b = (min(max(select(x == x, int(x), 0), 0), g - 1) * g
+             + min(max(select(z == z, int(z), 0), 0), g - 1))
+        back += select(b < prev, 1, 0)
         prev = b
         slot[i] = b   # the cell, until the sort below replaces it by the slot
     if back * 16 < n:
@@ -437,13 +439,13 @@ def embree_post(origins, o32, d32, valid, tfar, prim, face_normals, plane_d, box
     nf = normal.reshape(normal.size)
     # every store in this loop body (no output array handed to a helper: see hf_raycast)
     for k in range(n):
-        i = perm[k] if sorted_ else k
+        i = perm[k] if sorted_ else k   # (a branch: perm is empty unless sorted)
         p = prim[k]
         ok = False
         t = _INF
         px = py = pz = nx = ny = nz = 0.0
         if valid[k] and p >= 0:
-            kd = 0 if one_dir else k
+            kd = select(one_dir, 0, k)
             ox = np.float64(o32[k, 0])
             oy = np.float64(o32[k, 1])
             oz = np.float64(o32[k, 2])
@@ -456,7 +458,7 @@ def embree_post(origins, o32, d32, valid, tfar, prim, face_normals, plane_d, box
             h = plane_d[p] - (nx * ox + ny * oy + nz * oz)    # signed height of o over the plane
             den = nx * dx + ny * dy + nz * dz
             # a ray in the triangle's plane (den 0: a grazing edge hit) is on it at its origin
-            t = h / den if den != 0.0 else 0.0
+            t = select(den != 0.0, h / den, 0.0)
             t = min(max(t, 0.0), np.float64(tfar[k]))
             cx = ox + t * dx
             cz = oz + t * dz
@@ -488,8 +490,8 @@ def _slab(o, r, lo, hi, t0, t1):
     ta = (lo - o) * r
     tb = (hi - o) * r
     inside = (o >= lo) & (o <= hi)
-    a = max(t0, min(ta, tb)) if r != 0.0 else (t0 if inside else 1.0)
-    b = min(t1, max(ta, tb)) if r != 0.0 else (t1 if inside else 0.0)
+    a = select(r != 0.0, max(t0, min(ta, tb)), select(inside, t0, 1.0))
+    b = select(r != 0.0, min(t1, max(ta, tb)), select(inside, t1, 0.0))
     return a, b
 
 
@@ -499,14 +501,14 @@ def _recip(ln, v):
     ``|u| <= 1e-250``: the ray then never crosses a cell boundary of that axis (and 1 / u
     could overflow).  From the raw direction, so the division does not wait for the
     normalisation's."""
-    return ln / v if abs(v) > 1e-250 * ln else 0.0
+    return select(abs(v) > 1e-250 * ln, ln / v, 0.0)
 
 
 @jit_inline
 def _cell_of(s, n):
     """The cell, along an axis of ``n`` cells, holding grid coordinate ``s``: floor(s) clamped
     to [0, n - 1] (NaN: 0; clamped before the int conversion, undefined out of range)."""
-    c = min(max(s, 0.0), n - 1.0) if s == s else 0.0
+    c = select(s == s, min(max(s, 0.0), n - 1.0), 0.0)
     return int(math.floor(c))
 
 
@@ -524,8 +526,8 @@ def _slopes(h00, h10, h01, h11, upper):
     """Height slopes per cell unit (du, dw) of one triangle of a cell, from its corner
     heights: ``upper`` False is the triangle with u >= w (corners 00, 10, 11), True the one
     with w > u (00, 01, 11); h00 is the corner height of both."""
-    su = (h11 - h01) if upper else (h10 - h00)
-    sw = (h01 - h00) if upper else (h11 - h10)
+    su = select(upper, h11 - h01, h10 - h00)
+    sw = select(upper, h01 - h00, h11 - h10)
     return su, sw
 
 
@@ -545,17 +547,17 @@ def _walk_cell(h00, h10, h01, h11, i, k, gx, gz, ux, uz, oy, dy, ta, tb, fa, rs,
     its second rays and on longer slanted rays.)"""
     s_a = (gx + ta * ux - i) - (gz + ta * uz - k)
     td = ta - s_a * rs
-    tsplit = td if (td > ta) & (td < tb) else tb
+    tsplit = select((td > ta) & (td < tb), td, tb)
     for piece in range(2):
-        pa = ta if piece == 0 else tsplit
-        pb = tsplit if piece == 0 else tb
+        pa = select(piece == 0, ta, tsplit)
+        pb = select(piece == 0, tsplit, tb)
         if piece == 1 and (tsplit >= tb or tsplit > tlim):
             break
         tm = 0.5 * (pa + pb)
         su, sw = _slopes(h00, h10, h01, h11, (gz + tm * uz - k) > (gx + tm * ux - i))
         fb = (oy + pb * dy) - (h00 + su * (gx + pb * ux - i) + sw * (gz + pb * uz - k))
         if fa == 0.0 or (fa > 0.0) != (fb > 0.0) or fb == 0.0:
-            t = pa if fa == fb else pa + (pb - pa) * (fa / (fa - fb))
+            t = select(fa == fb, pa, pa + (pb - pa) * (fa / (fa - fb)))
             return True, t, su, sw, fb, pb
         fa = fb
     return False, 0.0, 0.0, 0.0, fa, tb
@@ -605,7 +607,7 @@ def hf_raycast(heights, grid, origins, dirs, maxd, hit, point, normal, dist):
         dx = np.float64(df[r3])
         dy = np.float64(df[r3 + _U1])
         dz = np.float64(df[r3 + _U2])
-        tmax = np.float64(maxd[U(0) if one_max else r])
+        tmax = np.float64(maxd[select(one_max, U(0), r)])
         l2 = dx * dx + dy * dy + dz * dz
         t = -1.0                           # a miss unless found below
         su = 0.0
@@ -616,7 +618,7 @@ def hf_raycast(heights, grid, origins, dirs, maxd, hit, point, normal, dist):
         if not (l2 > 1e-30):               # |d| <= 1e-15: a zero direction, as in ray_prep
             pass
         elif dx == 0.0 and dz == 0.0:      # vertical: one cell (the common crowd case)
-            dy = 1.0 if dy > 0.0 else -1.0
+            dy = select(dy > 0.0, 1.0, -1.0)
             if gx >= 0.0 and gx < fnx and gz >= 0.0 and gz < fnz:     # half-open, as Embree
                 i = min(int(gx), nx - 1)
                 k = min(int(gz), nz - 1)
@@ -625,7 +627,7 @@ def hf_raycast(heights, grid, origins, dirs, maxd, hit, point, normal, dist):
                 h00, h10, h01, h11 = _corners(hf, ns, i, k)
                 su, sw = _slopes(h00, h10, h01, h11, w > u)
                 dh = h00 + su * u + sw * w - ly
-                tv = dh if dy > 0.0 else -dh
+                tv = select(dy > 0.0, dh, -dh)
                 if tv >= 0.0 and as_dist(dist, tv) <= tmax:
                     t = tv
         else:
@@ -654,12 +656,12 @@ def hf_raycast(heights, grid, origins, dirs, maxd, hit, point, normal, dist):
                 k = _cell_of(sz, nz)
                 # t of the next x / z cell boundary, measured from the ray origin (no
                 # accumulated error); selects, the signs are random from ray to ray
-                stx = 1 if rx > 0.0 else (-1 if rx < 0.0 else 0)
-                stz = 1 if rz > 0.0 else (-1 if rz < 0.0 else 0)
-                tx = ((i + (1 if rx > 0.0 else 0)) - gx) * rx if rx != 0.0 else _INF
-                tz = ((k + (1 if rz > 0.0 else 0)) - gz) * rz if rz != 0.0 else _INF
-                ddx = abs(rx) if rx != 0.0 else _INF
-                ddz = abs(rz) if rz != 0.0 else _INF
+                stx = select(rx > 0.0, 1, select(rx < 0.0, -1, 0))
+                stz = select(rz > 0.0, 1, select(rz < 0.0, -1, 0))
+                tx = select(rx != 0.0, (i + select(rx > 0.0, 1, 0) - gx) * rx, _INF)
+                tz = select(rz != 0.0, (k + select(rz > 0.0, 1, 0) - gz) * rz, _INF)
+                ddx = select(rx != 0.0, abs(rx), _INF)
+                ddz = select(rz != 0.0, abs(rz), _INF)
                 rs = _recip(1.0, ux - uz)  # 1 / (d(u - w)/dt)
                 h00, h10, h01, h11 = _corners(hf, ns, i, k)
                 # signed height above the surface at t0, in the first cell

@@ -72,7 +72,7 @@ from numba import prange, types
 from numba.extending import overload
 
 from ._jit import jit, jit_inline, jit_parallel
-from ._llvm import fma, prefer_512_bit_vectors
+from ._llvm import fma, prefer_512_bit_vectors, select
 
 F = np.float32
 _ONE = F(1.0)
@@ -274,8 +274,8 @@ def _local_normal(c, qx, qy, qz, qw, nx, ny, nz, w):
     ln = _dot3(lx, ly, lz, lx, ly, lz)
     lq = fma(qx, qx, fma(qy, qy, fma(qz, qz, qw * qw)))
     active = (w > _ZERO) & (ln > F(1e-12)) & (ln < _LAL_MAX) & (lq < _LQ_MAX)
-    s = _ONE if c > _ZERO else -_ONE     # the arc from -e_k to nl is the arc from e_k to -nl
-    return s * lx, s * ly, s * lz, math.sqrt(ln), (w if active else _ZERO)
+    s = select(c > _ZERO, _ONE, -_ONE)     # the arc from -e_k to nl is the arc from e_k to -nl
+    return s * lx, s * ly, s * lz, math.sqrt(ln), select(active, w, _ZERO)
 
 
 # ``_arc_axis``'s outputs in the local frame, ``(cx, cy, cz, xs, ms, wa)`` with
@@ -377,8 +377,8 @@ def _fallback_arc_impl(axes, af, j3, qx, qy, qz, qw, nx, ny, nz, w):
         # in the bone's frame, where p's component k is zero up to rounding (p is
         # perpendicular to the axis): dropped, so exactly zero
         lx, ly, lz = _rotate(-qx, -qy, -qz, qw, px, py, pz)
-        return ((_ZERO if k == 0 else lx), (_ZERO if k == 1 else ly),
-                (_ZERO if k == 2 else lz), xs, ms)
+        return (select(k == 0, _ZERO, lx), select(k == 1, _ZERO, ly),
+                select(k == 2, _ZERO, lz), xs, ms)
     return impl
 
 
@@ -465,12 +465,12 @@ def _apply_delta_impl(axes, dx, dy, dz, dw, qx, qy, qz, qw):
 
 @jit_inline
 def _clamp_w(w):
-    return min(w if w > _ZERO else _ZERO, _ONE)       # NaN -> 0
+    return min(select(w > _ZERO, w, _ZERO), _ONE)       # NaN -> 0
 
 
 @jit_inline
 def _half_limit(lim):
-    return _HALF * min(lim if lim > _ZERO else _ZERO, _PI)
+    return _HALF * min(select(lim > _ZERO, lim, _ZERO), _PI)
 
 
 @jit_inline
@@ -503,7 +503,7 @@ def _arc_axis(ax, ay, az, nx, ny, nz, w):
     cx = fma(cx, la, -(ca * ax))
     cy = fma(cy, la, -(ca * ay))
     cz = fma(cz, la, -(ca * az))
-    wa = w if active else _ZERO
+    wa = select(active, w, _ZERO)
     return cx, cy, cz, d * la, ms, wa
 
 
@@ -521,7 +521,7 @@ def _nondegenerate(cc, ms, xs):
     ``c = 0`` gives exactly no turn.  Tested where ``|c|^2`` is needed anyway (the angle
     path), not in the first loop: ~3% of a batch; the exact arc needs no test (see
     ``_fast_ok``)."""
-    return _ZERO if (cc <= F(1e-13) * (ms * ms)) & (xs < _ZERO) else _ONE
+    return select((cc <= F(1e-13) * (ms * ms)) & (xs < _ZERO), _ZERO, _ONE)
 
 
 @jit_inline
@@ -534,9 +534,9 @@ def _perpendicular(ax, ay, az):
     bz = abs(az)
     use_x = (bx <= by) & (bx <= bz)
     use_y = by <= bz              # only consulted when not use_x
-    px = _ZERO if use_x else (az if use_y else -ay)
-    py = -az if use_x else (_ZERO if use_y else ax)
-    pz = ay if use_x else (-ax if use_y else _ZERO)
+    px = select(use_x, _ZERO, select(use_y, az, -ay))
+    py = select(use_x, -az, select(use_y, _ZERO, ax))
+    pz = select(use_x, ay, select(use_y, -ax, _ZERO))
     return px, py, pz
 
 
@@ -557,8 +557,8 @@ def _arc_angle(cx, cy, cz, cc, xs, ms, ym):
     y = L * ym                                    # 0 for (near) opposite
     den = ms + abs(xs)                            # (m + |x|) * |a|^2
     big = y > _TAN_PI8 * den
-    num = (y - den) if big else y
-    dd = (y + den) if big else den
+    num = select(big, y - den, y)
+    dd = select(big, y + den, den)
     # the one division, guarded at float32's smallest normal number (not 1e-30: down to it
     # the quotient is exact, and an active bone's dd L stays above it unless the arc is ~0)
     inv = _ONE / max(dd * L, _F32_MIN)
@@ -566,10 +566,10 @@ def _arc_angle(cx, cy, cz, cc, xs, ms, ym):
     # 1 / |axis|, capped: with L = 0 (a zero axis: exactly aligned vectors) it would be
     # dd / 1.2e-38, inf for dd > ~4, and 0 * inf = NaN components (the cap keeps them 0)
     inv_l = min(dd * inv, _BIG)
-    at0 = _PI4 if big else _ZERO
+    at0 = select(big, _PI4, _ZERO)
     neg = xs < _ZERO
-    b2 = (_PI2 - at0) if neg else at0
-    s2 = -_ONE if neg else _ONE
+    b2 = select(neg, _PI2 - at0, at0)
+    s2 = select(neg, -_ONE, _ONE)
     return cx * inv_l, cy * inv_l, cz * inv_l, z, b2, s2
 
 
@@ -653,11 +653,11 @@ def _fast_arc(cx, cy, cz, cc, xs, ms):
     P = ms + abs(xs)
     E = fma(P, P, cc)
     pos = xs >= _ZERO
-    N2 = E if pos else cc * E
+    N2 = select(pos, E, cc * E)
     inv = _ONE / math.sqrt(max(N2, _TINY))    # (no inf for the batch's ineligible bones)
     Pi = P * inv
-    sc = inv if pos else Pi
-    return cx * sc, cy * sc, cz * sc, (Pi if pos else cc * inv)
+    sc = select(pos, inv, Pi)
+    return cx * sc, cy * sc, cz * sc, select(pos, Pi, cc * inv)
 
 
 def limit_cos(limit, cl, k):  # pragma: no cover
@@ -899,7 +899,7 @@ def align_range(rot, parents, axes, normals, weight, limit, out, buf):
                 wa = buf[_WA + i]
                 ok = _fast_ok(wa, xs, ms, limit_cos(limit, cl, ub + i))
                 dx, dy, dz, dw = _fast_arc(cx, cy, cz, cc, xs, ms)
-                buf[_FA + i] = _ONE if ok else _ZERO
+                buf[_FA + i] = select(ok, _ONE, _ZERO)
                 store3(axes, buf, _DX, _DY, _DZ, i, dx, dy, dz)
                 buf[_DW + i] = dw
                 # inactive bones (weight 0: feet in the air) keep their rotation whatever the
@@ -942,10 +942,10 @@ def align_range(rot, parents, axes, normals, weight, limit, out, buf):
                     f = buf[_FA + i] != _ZERO
                     fx, fy, fz = load3(axes, buf, _DX, _DY, _DZ, i)
                     ux, uy, uz = load3(axes, buf, _UX, _UY, _UZ, i)
-                    dx = fx if f else ux * sn
-                    dy = fy if f else uy * sn
-                    dz = fz if f else uz * sn
-                    dw = buf[_DW + i] if f else cs
+                    dx = select(f, fx, ux * sn)
+                    dy = select(f, fy, uy * sn)
+                    dz = select(f, fz, uz * sn)
+                    dw = select(f, buf[_DW + i], cs)
                     store3(axes, buf, _DX, _DY, _DZ, i, dx, dy, dz)
                     buf[_DW + i] = dw
             else:                # (no exact arcs: no FA row to read, ~6% faster)
@@ -969,10 +969,10 @@ def align_range(rot, parents, axes, normals, weight, limit, out, buf):
             il = fma(-_HALF, fma(ox, ox, fma(oy, oy, fma(oz, oz, ow * ow))), F(1.5))
             active = buf[_WA + i] > _ZERO
             rx, ry, rz, rw = input_rotation(parents, buf, i)
-            ox = ox * il if active else rx
-            oy = oy * il if active else ry
-            oz = oz * il if active else rz
-            ow = ow * il if active else rw
+            ox = select(active, ox * il, rx)
+            oy = select(active, oy * il, ry)
+            oz = select(active, oz * il, rz)
+            ow = select(active, ow * il, rw)
             j = u4 + _U4 * i
             of[j] = ox
             of[j + _U1] = oy
@@ -1234,7 +1234,7 @@ def contact_finish(bone_pos, limb, offset, dmin, dmax, hit1, point1, normal1,
         off = np.float64(offset[i])
         hover = (cx - sx) * nx + (cy - sy) * ny + (cz - sz) * nz - off
         L = np.float64(limb[i])
-        x = hover / L if L > 0.0 else (0.0 if hover <= 0.0 else np.inf)
+        x = select(L > 0.0, hover / L, select(hover <= 0.0, 0.0, np.inf))
         lo = np.float64(dmin[i])
         hi = np.float64(dmax[i])
         if hover <= 0.0 or x <= lo:      # penetrating (below surface + offset): full

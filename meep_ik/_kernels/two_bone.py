@@ -36,7 +36,7 @@ from numba import njit, prange, types
 from numba.extending import overload
 
 from ._jit import jit, jit_inline, jit_parallel
-from ._llvm import prefer_512_bit_vectors
+from ._llvm import prefer_512_bit_vectors, select
 from . import quat as _quat
 from .one_bone import pick
 
@@ -83,9 +83,9 @@ def _perp(x, y, z):
     use_x = (ax <= ay) & (ax <= az)
     use_y = (ay < ax) & (ay <= az)
     zero = x - x
-    px = zero if use_x else (z if use_y else -y)      # v x X, v x Y, v x Z
-    py = -z if use_x else (zero if use_y else x)
-    pz = y if use_x else (-x if use_y else zero)
+    px = select(use_x, zero, select(use_y, z, -y))      # v x X, v x Y, v x Z
+    py = select(use_x, -z, select(use_y, zero, x))
+    pz = select(use_x, y, select(use_y, -x, zero))
     return px, py, pz
 
 
@@ -137,10 +137,10 @@ def _frame_quat(e1x, e1y, e1z, e2x, e2y, e2z, f1x, f1y, f1z, f2x, f2y, f2z):
     use_w = (tw >= tx) & (tw >= ty) & (tw >= tz)
     use_x = (tx > tw) & (tx >= ty) & (tx >= tz)
     use_y = (ty > tw) & (ty > tx) & (ty >= tz)
-    qx = s21 if use_w else (tx if use_x else (p01 if use_y else p02))
-    qy = s02 if use_w else (p01 if use_x else (ty if use_y else p12))
-    qz = s10 if use_w else (p02 if use_x else (p12 if use_y else tz))
-    qw = tw if use_w else (s21 if use_x else (s02 if use_y else s10))
+    qx = select(use_w, s21, select(use_x, tx, select(use_y, p01, p02)))
+    qy = select(use_w, s02, select(use_x, p01, select(use_y, ty, p12)))
+    qz = select(use_w, s10, select(use_x, p02, select(use_y, p12, tz)))
+    qw = select(use_w, tw, select(use_x, s21, select(use_y, s02, s10)))
     return qx, qy, qz, qw
 
 
@@ -187,33 +187,33 @@ def solve_limb(a, b, c, t, p, has_pole, eps, soften, w, a_gr, b_gr, a_lr, b_lr):
     gb_ok = (gb2 > _TINY) & gb_fin
     la_ok = (la2 > _TINY) & la_fin
     lb_ok = (lb2 > _TINY) & lb_fin
-    sga = math.sqrt(ga2 if ga_ok else _1)
-    sgb = math.sqrt(gb2 if gb_ok else _1)
-    sla = math.sqrt(la2 if la_ok else _1)
-    slb = math.sqrt(lb2 if lb_ok else _1)
+    sga = math.sqrt(select(ga_ok, ga2, _1))
+    sgb = math.sqrt(select(gb_ok, gb2, _1))
+    sla = math.sqrt(select(la_ok, la2, _1))
+    slb = math.sqrt(select(lb_ok, lb2, _1))
     rg = _1 / (sga * sgb)
     rl = _1 / (sla * slb)
     iga = rg * sgb
     igb = rg * sga
     ila = rl * slb
     ilb = rl * sla
-    agx = agx * iga if ga_ok else _Z
-    agy = agy * iga if ga_ok else _Z
-    agz = agz * iga if ga_ok else _Z
-    agw = agw * iga if ga_ok else _1
-    bgx = bgx * igb if gb_ok else _Z
-    bgy = bgy * igb if gb_ok else _Z
-    bgz = bgz * igb if gb_ok else _Z
-    bgw = bgw * igb if gb_ok else _1
+    agx = select(ga_ok, agx * iga, _Z)
+    agy = select(ga_ok, agy * iga, _Z)
+    agz = select(ga_ok, agz * iga, _Z)
+    agw = select(ga_ok, agw * iga, _1)
+    bgx = select(gb_ok, bgx * igb, _Z)
+    bgy = select(gb_ok, bgy * igb, _Z)
+    bgz = select(gb_ok, bgz * igb, _Z)
+    bgw = select(gb_ok, bgw * igb, _1)
     # normalised copies of the local rotations (alx.. stay the input, returned when kept)
-    nlx = alx * ila if la_ok else _Z
-    nly = aly * ila if la_ok else _Z
-    nlz = alz * ila if la_ok else _Z
-    nlw = alw * ila if la_ok else _1
-    mlx = blx * ilb if lb_ok else _Z
-    mly = bly * ilb if lb_ok else _Z
-    mlz = blz * ilb if lb_ok else _Z
-    mlw = blw * ilb if lb_ok else _1
+    nlx = select(la_ok, alx * ila, _Z)
+    nly = select(la_ok, aly * ila, _Z)
+    nlz = select(la_ok, alz * ila, _Z)
+    nlw = select(la_ok, alw * ila, _1)
+    mlx = select(lb_ok, blx * ilb, _Z)
+    mly = select(lb_ok, bly * ilb, _Z)
+    mlz = select(lb_ok, blz * ilb, _Z)
+    mlw = select(lb_ok, blw * ilb, _1)
     ga2 = _1
     gb2 = _1
 
@@ -233,8 +233,8 @@ def solve_limb(a, b, c, t, p, has_pole, eps, soften, w, a_gr, b_gr, a_lr, b_lr):
     bones_ok = (lab2 > _TINY) & (lbc2 > _TINY)
     # NaN/inf positions give NaN/inf here; so do squares too large for the float type
     finite = finite & (lab2 * lbc2 < _INF) & (dt2 < _INF)
-    lab2s = lab2 if bones_ok else _1
-    lbc2s = lbc2 if bones_ok else _1
+    lab2s = select(bones_ok, lab2, _1)
+    lbc2s = select(bones_ok, lbc2, _1)
     lab = math.sqrt(lab2s)
     lbc = math.sqrt(lbc2s)
     dt = math.sqrt(dt2)
@@ -259,27 +259,27 @@ def solve_limb(a, b, c, t, p, has_pole, eps, soften, w, a_gr, b_gr, a_lr, b_lr):
         da = hi - ds
         soft = (dt > da) & (ds > _Z)
         ex = dt - da
-        dsoft = da + ds * ex / (ds + ex if soft else _1)
-        d = dsoft if soft else d
+        dsoft = da + ds * ex / select(soft, ds + ex, _1)
+        d = select(soft, dsoft, d)
         if soft:
             st |= SOFTENED
-    d = lo if d < lo else d
-    d = hi if d > hi else d
-    d = _Z if d < _Z else d            # eps > min bone length: empty interval
+    d = select(d < lo, lo, d)
+    d = select(d > hi, hi, d)
+    d = select(d < _Z, _Z, d)            # eps > min bone length: empty interval
 
     # ---- target direction u2 (bone A's direction when t == a) ----
     has_dir = dt2 > _TINY
     if not has_dir:
         st |= TARGET_AT_ROOT
-    dts = dt if has_dir else _1
+    dts = select(has_dir, dt, _1)
     dpos = d > _Z
-    dsafe = d if dpos else _1
+    dsafe = select(dpos, d, _1)
     r2 = _1 / (dts * dsafe)
     idt = r2 * dsafe
     i2d = _H * r2 * dts
-    u2x = atx * idt if has_dir else eabx
-    u2y = aty * idt if has_dir else eaby
-    u2z = atz * idt if has_dir else eabz
+    u2x = select(has_dir, atx * idt, eabx)
+    u2y = select(has_dir, aty * idt, eaby)
+    u2z = select(has_dir, atz * idt, eabz)
 
     # ---- current bend plane normal n (knee direction = u x n) ----
     nx, ny, nz = v_cross(abx, aby, abz, bcx, bcy, bcz)
@@ -295,10 +295,10 @@ def solve_limb(a, b, c, t, p, has_pole, eps, soften, w, a_gr, b_gr, a_lr, b_lr):
     fx, fy, fz = _perp(eabx, eaby, eabz)
     if straight & hint_par:
         st |= DEGENERATE_PLANE
-    nx = (fx if hint_par else hx) if straight else nx
-    ny = (fy if hint_par else hy) if straight else ny
-    nz = (fz if hint_par else hz) if straight else nz
-    nn2 = (v_dot(fx, fy, fz, fx, fy, fz) if hint_par else hh2) if straight else nn2
+    nx = select(straight, select(hint_par, fx, hx), nx)
+    ny = select(straight, select(hint_par, fy, hy), ny)
+    nz = select(straight, select(hint_par, fz, hz), nz)
+    nn2 = select(straight, select(hint_par, v_dot(fx, fy, fz, fx, fy, fz), hh2), nn2)
 
     # ---- final bend plane normal m (perpendicular to u2) ----
     # without a pole: the current normal with its u2 component removed (n not yet unit)
@@ -308,10 +308,10 @@ def solve_limb(a, b, c, t, p, has_pole, eps, soften, w, a_gr, b_gr, a_lr, b_lr):
     mz = nz - dnu * u2z
     mm2 = v_dot(mx, my, mz, mx, my, mz)
     along_n = mm2 <= _PAR2 * nn2
-    sgn = _1 if dnu < _Z else -_1
-    mx = sgn * eabx if along_n else mx
-    my = sgn * eaby if along_n else my
-    mz = sgn * eabz if along_n else mz
+    sgn = select(dnu < _Z, _1, -_1)
+    mx = select(along_n, sgn * eabx, mx)
+    my = select(along_n, sgn * eaby, my)
+    mz = select(along_n, sgn * eabz, mz)
     plane_bad = along_n
     if has_pole:
         qx = px - ax
@@ -323,9 +323,9 @@ def solve_limb(a, b, c, t, p, has_pole, eps, soften, w, a_gr, b_gr, a_lr, b_lr):
         finite = finite & (qq2 < _INF)
         pole_par = oo2 <= _PAR2 * qq2
         plane_bad = pole_par
-        mx = mx if pole_par else ox
-        my = my if pole_par else oy
-        mz = mz if pole_par else oz
+        mx = select(pole_par, mx, ox)
+        my = select(pole_par, my, oy)
+        mz = select(pole_par, mz, oz)
     if plane_bad:
         st |= DEGENERATE_PLANE
     # exact perpendicularity to u2; then n and m to unit length with one division
@@ -355,15 +355,15 @@ def solve_limb(a, b, c, t, p, has_pole, eps, soften, w, a_gr, b_gr, a_lr, b_lr):
     dl = d - lab
     lmx = ((lbc - dl) * (lbc + dl)) * i2d
     lpx = ((d + lab - lbc) * (d + lab + lbc)) * i2d
-    lmx = lmx if lmx > _Z else _Z      # (the clamps of x to [-lab, lab])
-    lpx = lpx if lpx > _Z else _Z
+    lmx = select(lmx > _Z, lmx, _Z)      # (the clamps of x to [-lab, lab])
+    lpx = select(lpx > _Z, lpx, _Z)
     xpos = (lab2s - lbc2s + d * d) > _Z
-    x = (lab - lmx) if xpos else (lpx - lab)
-    x = x if dpos else _Z
-    k2 = lmx * lpx if dpos else lab2s
+    x = select(xpos, lab - lmx, lpx - lab)
+    x = select(dpos, x, _Z)
+    k2 = select(dpos, lmx * lpx, lab2s)
     kh = math.sqrt(k2)
-    dx = (dl + lmx) if xpos else (d - x)
-    dx = dx if dpos else _Z
+    dx = select(xpos, dl + lmx, d - x)
+    dx = select(dpos, dx, _Z)
     fax = (x * u2x + kh * v2x) * iab
     fay = (x * u2y + kh * v2y) * iab
     faz = (x * u2z + kh * v2z) * iab
@@ -396,12 +396,12 @@ def solve_limb(a, b, c, t, p, has_pole, eps, soften, w, a_gr, b_gr, a_lr, b_lr):
     sb = sqa * sqb * gb2
 
     # ---- weight: shortest-path normalised blend from identity toward the delta ----
-    w = w if w > _Z else _Z            # NaN -> 0
-    w = w if w < _1 else _1
+    w = select(w > _Z, w, _Z)            # NaN -> 0
+    w = select(w < _1, w, _1)
     if w < _1:
         st |= PARTIAL_WEIGHT
-    wa = w if daw >= _Z else -w
-    wb = w if dbw >= _Z else -w
+    wa = select(daw >= _Z, w, -w)
+    wb = select(dbw >= _Z, w, -w)
     iw = _1 - w
     dax = wa * dax
     day = wa * day
@@ -417,19 +417,19 @@ def solve_limb(a, b, c, t, p, has_pole, eps, soften, w, a_gr, b_gr, a_lr, b_lr):
     ob2 = obx * obx + oby * oby + obz * obz + obw * obw
     oa_ok = oa2 > _TINY
     ob_ok = ob2 > _TINY
-    soa = math.sqrt(oa2 if oa_ok else _1)
-    sob = math.sqrt(ob2 if ob_ok else _1)
+    soa = math.sqrt(select(oa_ok, oa2, _1))
+    sob = math.sqrt(select(ob_ok, ob2, _1))
     r3 = _1 / (soa * sob)
     ia = r3 * sob
     ib = r3 * soa
-    oax = oax * ia if oa_ok else _Z
-    oay = oay * ia if oa_ok else _Z
-    oaz = oaz * ia if oa_ok else _Z
-    oaw = oaw * ia if oa_ok else _1
-    obx = obx * ib if ob_ok else _Z
-    oby = oby * ib if ob_ok else _Z
-    obz = obz * ib if ob_ok else _Z
-    obw = obw * ib if ob_ok else _1
+    oax = select(oa_ok, oax * ia, _Z)
+    oay = select(oa_ok, oay * ia, _Z)
+    oaz = select(oa_ok, oaz * ia, _Z)
+    oaw = select(oa_ok, oaw * ia, _1)
+    obx = select(ob_ok, obx * ib, _Z)
+    oby = select(ob_ok, oby * ib, _Z)
+    obz = select(ob_ok, obz * ib, _Z)
+    obw = select(ob_ok, obw * ib, _1)
 
     # bones so short (~1e-10 in float32) that the plane and frame products underflow: the
     # normalisations above divided by 0, and the outputs were reset to identity with an OK
@@ -442,14 +442,14 @@ def solve_limb(a, b, c, t, p, has_pole, eps, soften, w, a_gr, b_gr, a_lr, b_lr):
         st = ZERO_LENGTH_BONE | (st & NON_UNIT_QUATERNION)
     if not finite:
         st = NON_FINITE
-    oax = alx if keep else oax
-    oay = aly if keep else oay
-    oaz = alz if keep else oaz
-    oaw = alw if keep else oaw
-    obx = blx if keep else obx
-    oby = bly if keep else oby
-    obz = blz if keep else obz
-    obw = blw if keep else obw
+    oax = select(keep, alx, oax)
+    oay = select(keep, aly, oay)
+    oaz = select(keep, alz, oaz)
+    oaw = select(keep, alw, oaw)
+    obx = select(keep, blx, obx)
+    oby = select(keep, bly, oby)
+    obz = select(keep, blz, obz)
+    obw = select(keep, blw, obw)
     return oax, oay, oaz, oaw, obx, oby, obz, obw, st
 
 

@@ -32,7 +32,7 @@ division.  Only the type-preserving helpers of ``quat`` are used here (``q_mul``
 import math
 
 import numpy as np
-from numba import njit, prange, types
+from numba import prange, types
 from numba.extending import overload
 
 from ._jit import jit, jit_inline, jit_parallel

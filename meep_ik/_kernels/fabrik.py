@@ -329,11 +329,11 @@ def forward_pass(F, tok, cnt, it, tol32, iters):
                 a = flag > F0
                 done = tx * tx + ty * ty + tz * tz <= tol32
                 iters[c] = select(a, it, iters[c])
-                F[(B + 9) * S + c] = select(a and done, -F1, flag)
+                F[(B + 9) * S + c] = select(a & done, -F1, flag)
                 # int32 counts (numba widens int arithmetic to int64; the casts keep the
                 # vector loop 8 lanes wide)
-                nact = np.int32(nact + select(a and (not done), 1, 0))
-                fin = np.int32(fin + select(a and done, 1, 0))
+                nact = np.int32(nact + select(a & (not done), 1, 0))
+                fin = np.int32(fin + select(a & done, 1, 0))
     return nact, fin
 
 
@@ -361,9 +361,9 @@ def converge(W, F, tok, cnt, it, tol32, iters, done, dcol):
         hit = dx * dx + dy * dy + dz * dz <= tol32
         iters[c] = select(a, it, iters[c])
         # -1 marks a chain finishing now; ``retire`` takes its copy, outside this SIMD loop
-        F[(B + 9) * S + c] = select(a and hit, -F1, flag)
-        nact = np.int32(nact + select(a and (not hit), 1, 0))
-        fin = np.int32(fin + select(a and hit, 1, 0))
+        F[(B + 9) * S + c] = select(a & hit, -F1, flag)
+        nact = np.int32(nact + select(a & (not hit), 1, 0))
+        fin = np.int32(fin + select(a & hit, 1, 0))
     if fin:
         retire(W, n, cnt, done, dcol)
     return nact > 0

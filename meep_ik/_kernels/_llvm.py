@@ -1,5 +1,5 @@
-"""LLVM-level helpers for njit kernels: exact fused multiply-add, 512-bit vector tuning and
-an 8 x 8 register transpose.
+"""LLVM-level helpers for njit kernels: exact fused multiply-add, a select, 512-bit vector
+tuning and an 8 x 8 register transpose.
 
 All keep results bit-identical between the scalar and SIMD forms of a loop (and so between
 single, batch, serial and parallel paths), which ``fastmath`` does not promise.
@@ -32,7 +32,9 @@ def select(typingctx, cond, a, b):
     IR-level inlining (``jit_inline``) deep-copies every block with the whole variable
     scope, once per call site: the kernels' cold compile time grows with blocks x
     variables.  A select is one expression, so the helpers inline with a fraction of that
-    work; LLVM makes the same select of the phi either way (same machine code).
+    work; LLVM turns the phi into the same select anyway (the batch loops compile to the
+    same instructions either way).  Not for an operand that must not run when not chosen,
+    such as an index into an array that may be empty.
     """
     ty = typingctx.unify_types(a, b)     # (the conditional expression's own unification)
     if isinstance(cond, types.Boolean) and isinstance(ty, (types.Float, types.Integer,
@@ -44,6 +46,7 @@ def select(typingctx, cond, a, b):
             return builder.select(c, x, y)
         return ty(cond, a, b), codegen
     return None
+
 
 @intrinsic
 def prefer_512_bit_vectors(typingctx):

@@ -48,9 +48,10 @@ def warmup(chain_lengths=()):
     pass the lengths your batches use in ``chain_lengths`` (e.g. ``(8,)``) to load those too;
     a length never seen before compiles in ~3 s once, then loads from the disk cache.
     """
-    from . import fabrik, one_bone, terrain, two_bone
+    from . import fabrik, one_bone, skeleton, terrain, two_bone
 
     fabrik.warmup(chain_lengths)
     two_bone.warmup()
     terrain.warmup()
     one_bone.warmup()
+    skeleton.warmup()

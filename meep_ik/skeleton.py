@@ -30,6 +30,7 @@ from typing import Iterable, Mapping
 import numpy as np
 
 from . import _validate as V
+from ._kernels import skeleton as _SK
 from .quat import q_conj, q_mul, q_rotate
 
 __all__ = [
@@ -316,46 +317,37 @@ def _fk_sorted(parent_rows, bounds, lp, lr, root_pos, root_rot):
     value for roots).  ``lp`` (K, 3) and ``lr`` (K, 4) float64 local transforms, ``lr``
     already :func:`_normalised`; ``root_pos`` (r, 3) / ``root_rot`` (r, 4) float64: the
     transform of each level-0 bone.  Returns ``(world_positions (K, 3), world_rotations
-    (K, 4))`` float64 (transposed views).
+    (K, 4))`` float64, C-contiguous.
 
     The IK system runs this on just the bones its solvers read and their ancestors (a third
-    of a humanoid), so it is built for speed: components as contiguous rows (x, y, z, w each
-    one vector) instead of the (..., 4) layout, so every product is one contiguous numpy
-    op.  Each output value is the same sequence of float64 operations as
-    :func:`~meep_ik.quat.q_mul` and :func:`~meep_ik.quat.q_rotate` (cross products as
-    numpy's ``np.cross`` forms them), so the results are identical to :func:`_fk`'s (tests
-    compare them bit for bit).
+    of a humanoid), every frame, so it is one njit loop over the rows
+    (:func:`meep_ik._kernels.skeleton.fk_sorted`) with the same float64 operations in the
+    same order as :func:`~meep_ik.quat.q_mul` and :func:`~meep_ik.quat.q_rotate` (cross
+    products as numpy's ``np.cross`` forms them): the results are identical to
+    :func:`_fk`'s (tests compare them bit for bit).
     """
-    v = np.ascontiguousarray(lp.T)
-    q = np.ascontiguousarray(lr.T)
     k = lp.shape[0]
-    wp = np.empty((3, k))
-    wr = np.empty((4, k))
-    for d in range(len(bounds) - 1):
-        s, e = int(bounds[d]), int(bounds[d + 1])
-        if d == 0:
-            ax, ay, az, aw = root_rot.T
-            px, py, pz = root_pos.T
-        else:
-            par = parent_rows[s:e]
-            ax, ay, az, aw = wr[:, par]
-            px, py, pz = wp[:, par]
-        bx, by, bz, bw = q[:, s:e]
-        # q_mul(parent, local)
-        wr[0, s:e] = aw * bx + ax * bw + ay * bz - az * by
-        wr[1, s:e] = aw * by - ax * bz + ay * bw + az * bx
-        wr[2, s:e] = aw * bz + ax * by - ay * bx + az * bw
-        wr[3, s:e] = aw * bw - ax * bx - ay * by - az * bz
-        # parent position + q_rotate(parent, local): t = 2 u x v; v + w t + u x t
-        vx, vy, vz = v[:, s:e]
-        tx = 2 * (ay * vz - az * vy)
-        ty = 2 * (az * vx - ax * vz)
-        tz = 2 * (ax * vy - ay * vx)
-        wp[0, s:e] = px + (vx + aw * tx + (ay * tz - az * ty))
-        wp[1, s:e] = py + (vy + aw * ty + (az * tx - ax * tz))
-        wp[2, s:e] = pz + (vz + aw * tz + (ax * ty - ay * tx))
-    return wp.T, wr.T
+    nroots = int(bounds[1]) if len(bounds) > 1 else 0
+    # the kernel indexes without bounds checks: the shapes are checked here, the parent rows
+    # (each an earlier row) are the callers' construction
+    if not (lr.shape[0] == k == parent_rows.shape[0] and nroots <= k
+            and root_pos.shape[0] >= nroots and root_rot.shape[0] >= nroots):
+        raise ValueError("_fk_sorted: inconsistent row counts")
+    wp = np.empty((k, 3))
+    wr = np.empty((k, 4))
+    f8 = np.float64
+    _SK.fk_sorted(np.ascontiguousarray(parent_rows, np.int64), nroots,
+                  np.ascontiguousarray(lp, f8), np.ascontiguousarray(lr, f8),
+                  np.ascontiguousarray(root_pos, f8), np.ascontiguousarray(root_rot, f8), wp, wr)
+    return wp, wr
 
+
+def warmup():
+    """Compile (or load from the disk cache) the forward-kinematics kernel of the IK system
+    (:func:`_fk_sorted`) on a two-bone chain."""
+    _fk_sorted(np.array([0, 0]), np.array([0, 1, 2]), np.zeros((2, 3)),
+               np.tile([0.0, 0.0, 0.0, 1.0], (2, 1)), np.zeros((1, 3)),
+               np.array([[0.0, 0.0, 0.0, 1.0]]))
 
 def _check_parents(parents, n=None):
     if not isinstance(parents, np.ndarray) or parents.dtype.kind not in "iu":

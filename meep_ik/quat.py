@@ -29,6 +29,14 @@ def q_conj(q):
 def q_rotate(q, v):
     """Rotate (..., 3) vectors ``v`` by unit quaternions ``q`` (..., 4)."""
     q, v = np.asarray(q), np.asarray(v)
-    u, w = q[..., :3], q[..., 3:]
-    t = 2 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
+    ux, uy, uz, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    vx, vy, vz = v[..., 0], v[..., 1], v[..., 2]
+    # v + w t + u x t with t = 2 u x v, the cross products written out as np.cross forms
+    # them (the same products and differences, so the same bits), without its per-call
+    # overhead (~10 us, most of this function's time on the IK system's small batches)
+    tx = 2 * (uy * vz - uz * vy)
+    ty = 2 * (uz * vx - ux * vz)
+    tz = 2 * (ux * vy - uy * vx)
+    return np.stack([vx + w * tx + (uy * tz - uz * ty),
+                     vy + w * ty + (uz * tx - ux * tz),
+                     vz + w * tz + (ux * ty - uy * tx)], axis=-1)

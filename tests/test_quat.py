@@ -145,3 +145,25 @@ def test_numpy_quaternion_helpers_match_scipy():
     np.testing.assert_allclose(NQ.q_rotate(a, v), R.from_quat(a).apply(v), atol=1e-12)
     assert all(same_rotation(x, y) for x, y in zip(NQ.q_conj(a), R.from_quat(a).inv().as_quat()))
     assert NQ.q_mul(a.astype(np.float32), b.astype(np.float32)).dtype == np.float32
+
+
+@pytest.mark.parametrize("dq, dv", [(np.float64, np.float64), (np.float32, np.float32),
+                                    (np.float32, np.float64), (np.float64, np.float32)])
+def test_numpy_q_rotate_is_the_cross_product_form_bit_for_bit(dq, dv):
+    # q_rotate writes np.cross out by hand (speed); the skeleton's forward kinematics and
+    # its njit twin rely on these exact products and differences, any broadcast, any dtype
+    import meep_ik.quat as NQ
+
+    def with_cross(q, v):
+        u, w = q[..., :3], q[..., 3:]
+        t = 2 * np.cross(u, v)
+        return v + w * t + np.cross(u, t)
+
+    rng = np.random.default_rng(5)
+    for qs, vs in (((60, 4), (60, 3)), ((60, 4), (3,)), ((4,), (5, 60, 3)), ((5, 1, 4), (60, 3)),
+                   ((4,), (3,))):
+        q = (rng.normal(size=qs) * 3).astype(dq)
+        v = (rng.normal(size=vs) * 100).astype(dv)
+        got, want = NQ.q_rotate(q, v), with_cross(q, v)
+        assert got.shape == want.shape and got.dtype == want.dtype
+        assert np.array_equal(got, want)

@@ -343,11 +343,13 @@ def _fk_sorted(parent_rows, bounds, lp, lr, root_pos, root_rot):
 
 
 def warmup():
-    """Compile (or load from the disk cache) the forward-kinematics kernel of the IK system
-    (:func:`_fk_sorted`) on a two-bone chain."""
+    """Compile (or load from the disk cache) the forward-kinematics kernels (the IK
+    system's :func:`_fk_sorted` and :func:`forward_kinematics`'s) on a two-bone chain."""
     _fk_sorted(np.array([0, 0]), np.array([0, 1, 2]), np.zeros((2, 3)),
                np.tile([0.0, 0.0, 0.0, 1.0], (2, 1)), np.zeros((1, 3)),
                np.array([[0.0, 0.0, 0.0, 1.0]]))
+    forward_kinematics(np.array([-1, 0]), np.zeros((2, 3), np.float32),
+                       np.tile(np.array([0, 0, 0, 1], np.float32), (2, 1)))
 
 def _check_parents(parents, n=None):
     if not isinstance(parents, np.ndarray) or parents.dtype.kind not in "iu":
@@ -385,8 +387,8 @@ def forward_kinematics(parents, local_positions, local_rotations, root_position=
     ``out``: optional ``(world_positions, world_rotations)`` buffers of the inputs' shapes and
     ``dtype``.  ``dtype``: float32 (default) or float64 output (world positions far from the
     origin keep sub-millimetre precision only in float64).  Returns ``(world_positions,
-    world_rotations)``, computed in float64 and vectorised per depth level (one step over all
-    bones of one depth of all poses).
+    world_rotations)``, computed in float64 (one njit pass over the poses, each bone after
+    its parent).
     """
     dtype = np.dtype(dtype)
     if dtype not in (np.float32, np.float64):
@@ -405,7 +407,11 @@ def forward_kinematics(parents, local_positions, local_rotations, root_position=
         "root_position", root_position, lead, 3).reshape(m, 1, 3)
     rr = np.tile([0.0, 0.0, 0.0, 1.0], (m, 1, 1)) if root_rotation is None else _normalised(
         _root("root_rotation", root_rotation, lead, 4).reshape(m, 1, 4))
-    wp, wr = _fk(parents, _levels(_depths(parents)), lp, lr, rp, rr)
+    wp = np.empty((m, n, 3))
+    wr = np.empty((m, n, 4))
+    # one njit pass, bit for bit the per-level numpy form (_fk; tests compare them)
+    _SK.fk_poses(parents, lp, _normalised(lr), np.ascontiguousarray(rp.reshape(m, 3)),
+                 np.ascontiguousarray(rr.reshape(m, 4)), wp, wr)
     if out is None:
         return (wp.astype(dtype, copy=False).reshape(lead + (n, 3)),
                 wr.astype(dtype, copy=False).reshape(lead + (n, 4)))

@@ -357,6 +357,28 @@ def test_depth_sorted_forward_kinematics_is_the_reference_bit_for_bit(n, seed, k
     np.testing.assert_array_equal(gr, wr[0][rows])
 
 
+
+@settings(max_examples=30, deadline=None)
+@given(n=st.integers(1, 40), m=st.integers(1, 4), seed=st.integers(0, 2**32 - 1))
+def test_forward_kinematics_is_the_per_level_form_bit_for_bit(n, m, seed):
+    """``forward_kinematics`` (one njit pass, bones in index order) gives the very bits of
+    the per-level numpy form ``_fk``, for any tree, m poses, rotations not of unit length
+    or zero, and root transforms per pose."""
+    from meep_ik.skeleton import _depths, _fk, _levels, _normalised, forward_kinematics
+
+    rng = np.random.default_rng(seed)
+    parents = random_tree(rng, n).astype(np.int64)
+    lp = rng.uniform(-2, 2, (m, n, 3)).astype(F)
+    lr = (unit_quats(rng, (m, n)) * rng.uniform(0.5, 2.0, (m, n, 1))).astype(F)
+    lr[rng.random((m, n)) < 0.1] = 0.0
+    rp = rng.uniform(-1e4, 1e4, (m, 3))
+    rr = unit_quats(rng, (m,)).astype(np.float64) * 1.5
+    wp, wr = forward_kinematics(parents, lp, lr, rp, rr, dtype=np.float64)
+    want_p, want_r = _fk(parents, _levels(_depths(parents)), lp.astype(np.float64),
+                         lr.astype(np.float64), rp[:, None], _normalised(rr)[:, None])
+    np.testing.assert_array_equal(wp, want_p)
+    np.testing.assert_array_equal(wr, want_r)
+
 def test_forward_kinematics_batch_equals_one_pose_at_a_time_and_out_buffers():
     rng = np.random.default_rng(1)
     sk = humanoid_skeleton()

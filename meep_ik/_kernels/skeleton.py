@@ -1,14 +1,32 @@
-"""Forward-kinematics kernel for the IK system (njit only; ``meep_ik.skeleton`` prepares the
-rows and checks nothing else is needed).
+"""Forward-kinematics kernels (njit only; ``meep_ik.skeleton`` checks the input first).
 
-``fk_sorted`` walks bones sorted by depth once, each bone after its parent.  Every output
-value is the same sequence of float64 operations, in the same order, as the per-level numpy
-form it replaces (``skeleton._fk`` on whole levels, ``quat.q_mul`` / ``quat.q_rotate``): no
-fastmath, so no fused multiply-add, and the bits are the same.  The numpy form paid ~30
-small array operations per depth level, ~0.1-0.2 ms per call whatever the crowd size; this
-loop costs ~10 ns per bone.
+``fk_sorted`` (the IK system's: the bones its solvers read and their ancestors) walks bones
+sorted by depth once, each bone after its parent; ``fk_poses`` (``forward_kinematics``)
+walks every pose of one skeleton the same way, bones in index order (each parent comes
+first).  Every output value is the same sequence of float64 operations, in the same order,
+as the per-level numpy form (``skeleton._fk``, with ``quat.q_mul`` / ``quat.q_rotate``): no
+fastmath, so no fused multiply-add, and the same bits (tests compare them).  The numpy form
+pays ~30 small array operations per depth level, ~0.1-0.2 ms per call whatever the size;
+these loops cost a few ns per bone.
 """
-from ._jit import jit
+from ._jit import jit, jit_inline
+
+
+@jit_inline
+def _place(ax, ay, az, aw, px, py, pz, bx, by, bz, bw, vx, vy, vz):
+    """A bone's world transform from its parent's (rotation ``a``, position ``p``) and its
+    local one (rotation ``b``, offset ``v``): ``(a * b, p + q_rotate(a, v))``, in the
+    operation order of ``quat.q_mul`` / ``quat.q_rotate``."""
+    rx = aw * bx + ax * bw + ay * bz - az * by
+    ry = aw * by - ax * bz + ay * bw + az * bx
+    rz = aw * bz + ax * by - ay * bx + az * bw
+    rw = aw * bw - ax * bx - ay * by - az * bz
+    # t = 2 u x v; v + w t + u x t
+    tx = 2.0 * (ay * vz - az * vy)
+    ty = 2.0 * (az * vx - ax * vz)
+    tz = 2.0 * (ax * vy - ay * vx)
+    return (rx, ry, rz, rw, px + (vx + aw * tx + (ay * tz - az * ty)),
+            py + (vy + aw * ty + (az * tx - ax * tz)), pz + (vz + aw * tz + (ax * ty - ay * tx)))
 
 
 @jit
@@ -23,23 +41,32 @@ def fk_sorted(parent_rows, nroots, lp, lr, root_pos, root_rot, wp, wr):
     """
     for i in range(lp.shape[0]):
         if i < nroots:
-            ax, ay, az, aw = root_rot[i, 0], root_rot[i, 1], root_rot[i, 2], root_rot[i, 3]
-            px, py, pz = root_pos[i, 0], root_pos[i, 1], root_pos[i, 2]
+            a, c = root_rot[i], root_pos[i]
         else:
             j = parent_rows[i]
-            ax, ay, az, aw = wr[j, 0], wr[j, 1], wr[j, 2], wr[j, 3]
-            px, py, pz = wp[j, 0], wp[j, 1], wp[j, 2]
-        bx, by, bz, bw = lr[i, 0], lr[i, 1], lr[i, 2], lr[i, 3]
-        # parent * local (quat.q_mul's order of operations)
-        wr[i, 0] = aw * bx + ax * bw + ay * bz - az * by
-        wr[i, 1] = aw * by - ax * bz + ay * bw + az * bx
-        wr[i, 2] = aw * bz + ax * by - ay * bx + az * bw
-        wr[i, 3] = aw * bw - ax * bx - ay * by - az * bz
-        # parent position + q_rotate(parent, local): t = 2 u x v; v + w t + u x t
-        vx, vy, vz = lp[i, 0], lp[i, 1], lp[i, 2]
-        tx = 2.0 * (ay * vz - az * vy)
-        ty = 2.0 * (az * vx - ax * vz)
-        tz = 2.0 * (ax * vy - ay * vx)
-        wp[i, 0] = px + (vx + aw * tx + (ay * tz - az * ty))
-        wp[i, 1] = py + (vy + aw * ty + (az * tx - ax * tz))
-        wp[i, 2] = pz + (vz + aw * tz + (ax * ty - ay * tx))
+            a, c = wr[j], wp[j]
+        wr[i, 0], wr[i, 1], wr[i, 2], wr[i, 3], wp[i, 0], wp[i, 1], wp[i, 2] = _place(
+            a[0], a[1], a[2], a[3], c[0], c[1], c[2], lr[i, 0], lr[i, 1], lr[i, 2], lr[i, 3],
+            lp[i, 0], lp[i, 1], lp[i, 2])
+
+
+@jit
+def fk_poses(parents, lp, lr, root_pos, root_rot, wp, wr):
+    """World transforms of m poses of one skeleton.
+
+    ``parents`` (n,) int64, each bone's parent an earlier bone (-1: a root, placed by
+    ``root_pos`` (m, 3) / ``root_rot`` (m, 4) of its pose).  ``lp`` (m, n, 3), ``lr``
+    (m, n, 4) float64 local transforms (``lr`` normalised).  Writes ``wp`` (m, n, 3) and
+    ``wr`` (m, n, 4) float64.
+    """
+    for p in range(lp.shape[0]):
+        for i in range(lp.shape[1]):
+            j = parents[i]
+            if j < 0:
+                a, c = root_rot[p], root_pos[p]
+            else:
+                a, c = wr[p, j], wp[p, j]
+            (wr[p, i, 0], wr[p, i, 1], wr[p, i, 2], wr[p, i, 3],
+             wp[p, i, 0], wp[p, i, 1], wp[p, i, 2]) = _place(
+                a[0], a[1], a[2], a[3], c[0], c[1], c[2], lr[p, i, 0], lr[p, i, 1], lr[p, i, 2],
+                lr[p, i, 3], lp[p, i, 0], lp[p, i, 1], lp[p, i, 2])

@@ -289,7 +289,9 @@ def _normalised(q):
 
 
 def _fk(parents, levels, lp, lr, root_pos, root_rot):
-    """Forward kinematics in float64 on (m, n, 3) / (m, n, 4) arrays.
+    """Forward kinematics in float64 on (m, n, 3) / (m, n, 4) arrays, per depth level in
+    numpy: the reference the njit kernels (``_kernels/skeleton.py``) are tested against, bit
+    for bit.
 
     ``root_pos`` (m, k, 3) and ``root_rot`` (m, k, 4), k = 1 or the number of roots
     (``levels[0]`` order): the transform every root bone is placed in.  Each depth level is
@@ -350,6 +352,7 @@ def warmup():
                np.array([[0.0, 0.0, 0.0, 1.0]]))
     forward_kinematics(np.array([-1, 0]), np.zeros((2, 3), np.float32),
                        np.tile(np.array([0, 0, 0, 1], np.float32), (2, 1)))
+
 
 def _check_parents(parents, n=None):
     if not isinstance(parents, np.ndarray) or parents.dtype.kind not in "iu":

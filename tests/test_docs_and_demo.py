@@ -48,7 +48,7 @@ def test_warmup_loads_the_batch_kernels_for_the_given_chain_lengths():
     assert 7 in lengths(K.solve_batch) and 7 in lengths(K.solve_batch_parallel)
     assert 3 in lengths(K.solve_batch)          # the tiny chain every warmup solves
     from meep_ik._kernels import skeleton as SK
-    assert SK.fk_sorted.signatures               # the IK system's forward kinematics
+    assert SK.fk_sorted.signatures and SK.fk_poses.signatures    # forward kinematics
     with pytest.raises(ValueError, match="chain_lengths: expected an int >= 1"):
         meep_ik.warmup(chain_lengths=(0,))
 

@@ -7,7 +7,7 @@ first).  Every output value is the same sequence of float64 operations, in the s
 as the per-level numpy form (``skeleton._fk``, with ``quat.q_mul`` / ``quat.q_rotate``): no
 fastmath, so no fused multiply-add, and the same bits (tests compare them).  The numpy form
 pays ~30 small array operations per depth level, ~0.1-0.2 ms per call whatever the size;
-these loops cost a few ns per bone.
+these loops ~10 ns per bone with the wrapper's conversions (measured at 21,000 bones).
 """
 from ._jit import jit, jit_inline
 

@@ -9,8 +9,8 @@
 * :class:`Skeleton` -- bone names, parent indices (parents before children), the rest pose as
   local positions ``(n, 3)`` and local rotations ``(n, 4)`` (x, y, z, w), float32; and the
   humanoid tag of each bone.
-* :func:`forward_kinematics` -- local -> world transforms, vectorised over bones of one depth
-  and over any number of poses (a crowd sharing a rig), computed in float64.
+* :func:`forward_kinematics` -- local -> world transforms of any number of poses (a crowd
+  sharing a rig), computed in float64 in one njit pass.
 * :func:`find_skeleton_bone_by_type` -- bone index by tag, ``None`` when the rig has none.
 * :func:`humanoid_skeleton` -- a small ready-made humanoid (Mixamo names), for examples/tests.
 

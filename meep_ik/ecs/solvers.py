@@ -168,7 +168,7 @@ class IKFrame:
 
     def world(self):
         """``(world_positions (B, 3) float64, world_rotations (B, 4) float32)`` of the current
-        local pose; recomputed (float64 forward kinematics, per depth level) after
+        local pose; recomputed (float64 forward kinematics, ``_fk_sorted``) after
         :meth:`changed`.  Positions stay float64 so entities far from the world origin keep
         their precision (solvers recentre each limb before any float32 step)."""
         if self._world is None:

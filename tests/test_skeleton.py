@@ -319,8 +319,9 @@ def test_forward_kinematics_matches_scipy_matrices(n, m, seed, with_root):
 
 
 @settings(max_examples=40, deadline=None)
-@given(n=st.integers(1, 40), seed=st.integers(0, 2**32 - 1), keep=st.floats(0.05, 1.0))
-def test_depth_sorted_forward_kinematics_is_the_reference_bit_for_bit(n, seed, keep):
+@given(n=st.integers(1, 40), seed=st.integers(0, 2**32 - 1), keep=st.floats(0.05, 1.0),
+       far=st.booleans())
+def test_depth_sorted_forward_kinematics_is_the_reference_bit_for_bit(n, seed, keep, far):
     """``_fk_sorted`` (the IK system's forward kinematics of just some bones and their
     ancestors, components as rows) gives the very bits of ``_fk``, for any tree, any subset,
     rotations not of unit length or zero, and roots placed anywhere."""
@@ -333,7 +334,9 @@ def test_depth_sorted_forward_kinematics_is_the_reference_bit_for_bit(n, seed, k
     lr[rng.random(n) < 0.1] = 0.0
     levels = _levels(_depths(parents))
     roots = levels[0]
-    rp = rng.uniform(-1e4, 1e4, (len(roots), 3))
+    # roots far away or near the origin (far away, a root's offset rounds off the last bits
+    # of the rotated local offsets, which must match too)
+    rp = rng.uniform(-1e4, 1e4, (len(roots), 3)) * (1.0 if far else 1e-4)
     rr = unit_quats(rng, (len(roots),)).astype(np.float64)
     wp, wr = _fk(parents, levels, lp[None], lr[None], rp[None], rr[None])
     # a subset closed under parents, sorted by depth
@@ -359,8 +362,9 @@ def test_depth_sorted_forward_kinematics_is_the_reference_bit_for_bit(n, seed, k
 
 
 @settings(max_examples=30, deadline=None)
-@given(n=st.integers(1, 40), m=st.integers(1, 4), seed=st.integers(0, 2**32 - 1))
-def test_forward_kinematics_is_the_per_level_form_bit_for_bit(n, m, seed):
+@given(n=st.integers(1, 40), m=st.integers(1, 4), seed=st.integers(0, 2**32 - 1),
+       far=st.booleans())
+def test_forward_kinematics_is_the_per_level_form_bit_for_bit(n, m, seed, far):
     """``forward_kinematics`` (one njit pass, bones in index order) gives the very bits of
     the per-level numpy form ``_fk``, for any tree, m poses, rotations not of unit length
     or zero, and root transforms per pose."""
@@ -371,7 +375,7 @@ def test_forward_kinematics_is_the_per_level_form_bit_for_bit(n, m, seed):
     lp = rng.uniform(-2, 2, (m, n, 3)).astype(F)
     lr = (unit_quats(rng, (m, n)) * rng.uniform(0.5, 2.0, (m, n, 1))).astype(F)
     lr[rng.random((m, n)) < 0.1] = 0.0
-    rp = rng.uniform(-1e4, 1e4, (m, 3))
+    rp = rng.uniform(-1e4, 1e4, (m, 3)) * (1.0 if far else 1e-4)   # (see the test above)
     rr = unit_quats(rng, (m,)).astype(np.float64) * 1.5
     wp, wr = forward_kinematics(parents, lp, lr, rp, rr, dtype=np.float64)
     want_p, want_r = _fk(parents, _levels(_depths(parents)), lp.astype(np.float64),

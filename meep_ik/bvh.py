@@ -29,6 +29,8 @@ ValueError naming the line and what is wrong.
 from __future__ import annotations
 
 import os
+import sys
+from itertools import chain
 
 import numpy as np
 
@@ -39,6 +41,7 @@ __all__ = ["BVH", "read_bvh", "euler_to_quaternions"]
 _AXES = {"X": 0, "Y": 1, "Z": 2}
 _ROT = {f"{a}rotation": a for a in "XYZ"}
 _POS = {f"{a}position": a for a in "XYZ"}
+_F32_MAX = 1e38         # offsets and positions beyond this are inf as float32 (or nearly)
 
 
 def euler_to_quaternions(axes, degrees_values):
@@ -48,6 +51,11 @@ def euler_to_quaternions(axes, degrees_values):
     (..., len(axes)) angles in degrees.  Returns (..., 4): ``q = q(axes[0]) * q(axes[1]) * ...``
     (Hamilton product), i.e. the matrix ``R(axes[0]) @ R(axes[1]) @ ...``.
     """
+    if not isinstance(axes, str):
+        raise TypeError(f"axes: expected a str such as 'ZYX', got {type(axes).__name__}")
+    bad = sorted(set(axes.upper()) - set(_AXES))
+    if bad:
+        raise ValueError(f"axes: {axes!r} has {bad}; use the letters X, Y and Z")
     a = np.asarray(degrees_values, np.float64)
     if a.shape[-1:] != (len(axes),):
         raise ValueError(f"degrees_values: expected last axis {len(axes)}, got shape {a.shape}")
@@ -140,7 +148,10 @@ def read_bvh(path_or_text, scale=1.0) -> BVH:
     malformed input (unknown keyword, missing brace, bad number, wrong channel or frame
     counts), FileNotFoundError for a missing file.
     """
-    scale = float(scale)
+    try:
+        scale = float(scale)
+    except (TypeError, ValueError):
+        raise TypeError(f"scale: expected a number > 0, got {scale!r}") from None
     if not np.isfinite(scale) or scale <= 0:
         raise ValueError(f"scale: expected a finite number > 0, got {scale}")
     if _is_text(path_or_text):
@@ -175,12 +186,21 @@ def read_bvh(path_or_text, scale=1.0) -> BVH:
         except ValueError:
             fail(f"expected {what}, got {t!r}", pos - 1)
 
+    def offset(who):
+        """The three OFFSET numbers of ``who``, finite in float32 once scaled."""
+        xyz = [number(f"an OFFSET number of {who}") for _ in range(3)]
+        if not all(abs(v * scale) < _F32_MAX for v in xyz):    # (NaN fails too)
+            fail(f"the OFFSET of {who}, {xyz} times scale {scale:g}, is not finite in float32",
+                 pos - 1)
+        return xyz
+
     def expect(word):
         t = take(repr(word))
         if t != word:
             fail(f"expected {word!r}, got {t!r}", pos - 1)
 
     names, parents, offsets, channels, end_sites = [], [], [], [], {}
+    has_channels = set()
 
     def joint(parent, keyword_at):
         """Parse a ROOT / JOINT block whose keyword is at toks[keyword_at]; pos is after it."""
@@ -208,10 +228,11 @@ def read_bvh(path_or_text, scale=1.0) -> BVH:
             if t == "OFFSET":
                 if offsets[me] is not None:
                     fail(f"joint {name!r} has two OFFSETs", at)
-                offsets[me] = [number(f"an OFFSET number of {name!r}") for _ in range(3)]
+                offsets[me] = offset(repr(name))
             elif t == "CHANNELS":
-                if channels[me]:
+                if me in has_channels:
                     fail(f"joint {name!r} has two CHANNELS lines", at)
+                has_channels.add(me)
                 k = number(f"the channel count of {name!r}", int)
                 if k < 0:
                     fail(f"negative channel count {k}", at)
@@ -231,8 +252,7 @@ def read_bvh(path_or_text, scale=1.0) -> BVH:
                 expect("Site")
                 expect("{")
                 expect("OFFSET")
-                end_sites[me] = np.array([number("an End Site OFFSET number") for _ in range(3)],
-                                         np.float64)
+                end_sites[me] = np.array(offset(f"the End Site of {name!r}"), np.float64)
                 expect("}")
             else:
                 fail(f"unexpected {t!r} in joint {name!r} (expected OFFSET, CHANNELS, JOINT, "
@@ -245,7 +265,11 @@ def read_bvh(path_or_text, scale=1.0) -> BVH:
         at = pos
         t = take("ROOT or MOTION")
         if t == "ROOT":
-            joint(-1, at)
+            try:
+                joint(-1, at)
+            except RecursionError:
+                fail("joints nested too deeply for Python's recursion limit "
+                     f"(sys.getrecursionlimit() = {sys.getrecursionlimit()})", at)
         elif t == "MOTION":
             if not names:
                 fail("MOTION before any ROOT joint", at)
@@ -294,6 +318,14 @@ def read_bvh(path_or_text, scale=1.0) -> BVH:
         raise ValueError(f"BVH line {rest[bad][1]}: frame value {rest[bad][0]!r} is not finite")
 
     off = np.array(offsets, np.float64) * scale
+    big = [c for c, chs in enumerate(chain.from_iterable(channels)) if chs in _POS]
+    if big:                 # position channels: finite in float32 once scaled and added
+        over = ~(np.abs(values[:, big]) * scale < _F32_MAX / 2)
+        if over.any():
+            i, k = np.argwhere(over)[0]
+            t, no = rest[int(i) * width + big[int(k)]]
+            raise ValueError(f"BVH line {no}: position value {t!r} (times scale {scale:g}) is "
+                             "not finite in float32")
     n = len(names)
     lp = np.broadcast_to(off, (n_frames, n, 3)).copy()
     lr = np.zeros((n_frames, n, 4))

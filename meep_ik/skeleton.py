@@ -363,16 +363,19 @@ def _check_parents(parents, n=None):
         if parents.size and parents.dtype.kind not in "iu":
             raise TypeError(f"parents: expected an int array (n,), got dtype {parents.dtype}; "
                             "use np.asarray(parents, dtype=np.int32)")
-    parents = parents.astype(np.int64).reshape(-1) if parents.ndim == 1 else None
-    if parents is None:
+    if parents.ndim != 1:
         raise ValueError("parents: expected a 1-D int array (n,), one parent index per bone")
+    raw = parents
+    parents = parents.astype(np.int64)
     if n is not None and parents.shape[0] != n:
         raise ValueError(f"parents: has {parents.shape[0]} bones but the pose has {n}")
     idx = np.arange(parents.shape[0])
     bad = (parents < -1) | (parents >= idx)
+    if raw.dtype.kind == "u":
+        bad |= parents < 0           # >= 2**63 wrapped round to negative: no parent index
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
-        raise ValueError(f"parents: bone {i} has parent {int(parents[i])}; each parent must come "
+        raise ValueError(f"parents: bone {i} has parent {int(raw[i])}; each parent must come "
                          "before its child (parents[i] < i) and roots use -1")
     return parents
 
@@ -384,7 +387,8 @@ def forward_kinematics(parents, local_positions, local_rotations, root_position=
     ``parents``: (n,) int, ``parents[i] < i``, -1 for a root.
     ``local_positions``: (..., n, 3) float32 and ``local_rotations``: (..., n, 4) float32
     (x, y, z, w; used normalised, a zero quaternion as identity); leading axes are poses, e.g.
-    (m, n, 3) for m characters sharing the rig.
+    (m, n, 3) for m characters sharing the rig.  Their values are not checked: NaN / inf in
+    a bone's local pose give NaN / inf at that bone and the bones below it.
     ``root_position`` (..., 3) / ``root_rotation`` (..., 4): the model-to-world transform every
     root bone is placed in (default: identity); any float dtype, broadcast over the poses.
     ``out``: optional ``(world_positions, world_rotations)`` buffers of the inputs' shapes and
@@ -550,7 +554,11 @@ class Skeleton:
     def chain(self, bone: int, length: int) -> tuple[int, ...]:
         """``length`` bones ending at ``bone``, root-most first (``(thigh, shin, foot)`` for a
         foot and 3).  ValueError when ``bone`` has fewer than ``length - 1`` ancestors."""
-        out = [int(bone)]
+        bone = V.integer("bone", bone, minimum=0)
+        length = V.integer("length", length, minimum=1)
+        if bone >= len(self):
+            raise ValueError(f"bone: {bone} is out of range; the skeleton has {len(self)} bones")
+        out = [bone]
         while len(out) < length:
             p = int(self.parents[out[-1]])
             if p < 0:
@@ -582,9 +590,12 @@ class Skeleton:
     def rest_local_axes(self, world_axis=(0.0, 1.0, 0.0)):
         """(n, 3) float32: per bone, the bone-local unit direction that points along
         ``world_axis`` in the rest pose (the default 1BSA axis: a flat foot stays flat)."""
-        key = ("rest_axes",) + tuple(float(x) for x in world_axis)
+        try:
+            ax = np.array(world_axis, np.float64)
+        except (TypeError, ValueError):
+            raise TypeError(f"world_axis: expected 3 numbers, got {world_axis!r}") from None
+        key = ("rest_axes",) + tuple(ax.reshape(-1).tolist())
         if key not in self._cache:
-            ax = np.asarray(world_axis, np.float64)
             ln = float(np.linalg.norm(ax)) if ax.shape == (3,) else 0.0
             if not (ln > 0.0 and math.isfinite(ln)):
                 raise ValueError(f"world_axis: expected a finite non-zero 3-vector, got "

@@ -179,10 +179,38 @@ def _broken(old, new, count=1):
     ("Frames: 3", "Frames: three", r"BVH line 27: expected the frame count after 'Frames:', got 'three'"),
     ("Frame Time: 0.033333", "Frame Time: -1", r"BVH line 28: frame time must be finite and >= 0"),
     ("MOTION", "MOTON", r"BVH line 26: unexpected 'MOTON' in joint 'Hips'|expected ROOT or MOTION"),
+    # numbers float32 cannot hold (found by a review: a NaN offset failed later without a line,
+    # an inf End Site offset and a 1e300 position value were kept as inf)
+    ("  OFFSET 1.0 -0.5 0.0", "  OFFSET nan -0.5 0.0", r"BVH line 8: the OFFSET of 'LeftUpLeg', \[nan"),
+    ("  OFFSET 1.0 -0.5 0.0", "  OFFSET 1e39 -0.5 0.0", r"BVH line 8: the OFFSET of 'LeftUpLeg'.*not finite in float32"),
+    ("OFFSET 0.0 -0.5 1.5", "OFFSET 0.0 inf 1.5", r"BVH line 20: the OFFSET of the End Site of 'LeftFoot'"),
+    ("1.000000 9.000000", "1.000000 1e300", r"BVH line 29: position value '1e300' \(times scale 1\) is not finite in float32"),
+    # an empty CHANNELS line counts as the joint's one CHANNELS line
+    ("    CHANNELS 3 Zrotation Yrotation Xrotation\n    JOINT LeftLeg",
+     "    CHANNELS 0\n    CHANNELS 3 Zrotation Yrotation Xrotation\n    JOINT LeftLeg",
+     r"BVH line 10: joint 'LeftUpLeg' has two CHANNELS lines"),
 ])
 def test_malformed_files_name_the_line(old, new, message):
     with pytest.raises(ValueError, match=message):
         read_bvh(_broken(old, new))
+
+
+def test_bad_scale_deep_nesting_and_euler_axes_are_clear_errors():
+    text, _ = leg_text()
+    for bad in ("abc", None):
+        with pytest.raises(TypeError, match="scale: expected a number"):
+            read_bvh(text, scale=bad)
+    with pytest.raises(ValueError, match=r"BVH line 8: the OFFSET of 'LeftUpLeg'.*times scale 1e\+37"):
+        read_bvh(_broken("  OFFSET 1.0 -0.5 0.0", "  OFFSET 100 -0.5 0.0"), scale=1e37)
+    deep = "HIERARCHY\nROOT J0\n{\nOFFSET 0 0 0\n" + "".join(
+        f"JOINT J{i}\n{{\nOFFSET 0 1 0\n" for i in range(1, 1500)) + "}\n" * 1500 + \
+        "MOTION\nFrames: 0\nFrame Time: 0.1\n"
+    with pytest.raises(ValueError, match=r"BVH line 2: joints nested too deeply"):
+        read_bvh(deep)
+    with pytest.raises(ValueError, match=r"axes: 'XW' has \['W'\]"):
+        euler_to_quaternions("XW", [1.0, 2.0])
+    with pytest.raises(TypeError, match="axes: expected a str"):
+        euler_to_quaternions(None, [1.0])
 
 
 def test_malformed_structure_and_frames():

@@ -1311,3 +1311,98 @@ def test_1bsa_with_a_non_unit_animated_foot_rotation_aligns_or_refuses(norm):
     _, wr = mesh.world_pose(dtype=np.float64)              # FK uses rotations normalised
     err = _angle(R.from_quat(wr[_FOOT]).apply([0, 1, 0]), rep.contacts.normal[0])
     assert err <= 1e-4, f"foot misaligned by {err:.2e} rad"
+
+
+@pytest.mark.parametrize("scale", [1e-15, 1e-20, 1e20])
+def test_2bik_uses_a_far_from_unit_local_rotation_normalised_as_forward_kinematics_does(scale):
+    """A shin rotation scaled by 1e-15 or 1e20 places the bones as the unit one does (forward
+    kinematics normalises it), so 2BIK must solve that limb the same way: it used to pass
+    the rotation raw to the kernel, which takes |q|^2 <= 1e-30 as identity (the ankle then
+    missed its contact by 0.13 m) and flags an overflowing |q|^2 as NON_FINITE (the limb was
+    not written; found by a review).  Same contact, ankle on it, same solved pose."""
+    shin = _SK_REVIEW.index("LeftLeg")
+    q = np.array([math.sin(0.15), 0.0, 0.0, math.cos(0.15)])
+    ground = Terrain.from_heightfield([[0.1 * i] * 64 for i in range(64)], spacing=0.5)
+    got = []
+    for s in (1.0, scale):
+        anim = Pose.rest(_SK_REVIEW)
+        anim.local_rotations[shin] = (q * s).astype(F)
+        mesh = Mesh(_SK_REVIEW, anim, position=(4.0, 0.75, 5.0))
+        system = _solve_one(ground, mesh, [IKConstraint("foot-left", "2BIK", distance=(5, 5))])
+        rep = system.frame.reports["2BIK"]
+        assert rep.written[0]
+        wp, wr = mesh.world_pose(dtype=np.float64)
+        assert np.linalg.norm(wp[_FOOT] - rep.contacts.point[0]) < 1e-5
+        got.append(wr)
+    np.testing.assert_allclose(got[1], got[0], atol=1e-6)
+
+
+def test_1bsa_limit_beyond_float32_is_no_limit():
+    """IKConstraint takes any finite limit >= 0; 1e39 (inf in float32) used to make the
+    1BSA solver raise a ValueError about an inf limit (found by a review).  Any limit >= pi
+    is no limit: the same pose as pi."""
+    poses = []
+    for limit in (math.pi, 1e39):
+        mesh = Mesh(_SK_REVIEW, position=(4.0, 0.8, 5.0))
+        slope = Terrain.from_heightfield([[0.1 * i] * 64 for i in range(64)], spacing=0.5)
+        _solve_one(slope, mesh, [IKConstraint("foot-left", "1BSA", limit=limit)])
+        poses.append(mesh.pose.local_rotations.copy())
+    np.testing.assert_array_equal(poses[1], poses[0])
+    assert not np.array_equal(poses[0], Mesh(_SK_REVIEW).pose.local_rotations)
+
+
+def test_a_constraints_list_with_other_items_is_a_type_error_naming_the_entity():
+    """A dict in InverseKinematics.constraints, or constraints set to None, raised an
+    AttributeError / a bare TypeError from inside the system (found by a review): a
+    TypeError naming the entity (and the item), nothing written, every frame until it is
+    mended, and then the system runs again."""
+    world = World(_flat_heightfield())
+    world.add_system(InverseKinematicsSystem())
+    ik = InverseKinematics([IKConstraint("foot-left")])
+    mesh = Mesh(_SK_REVIEW, position=(5.0, 0.1, 5.0))
+    world.create_entity(mesh, ik)
+    world.update(1 / 60)
+    for bad, match in (({"effector": "foot-left"}, r"entity 0, constraint 1: expected an "
+                        r"IKConstraint, got dict; ik.add"),
+                       (None, r"entity 0: InverseKinematics.constraints is a NoneType")):
+        if bad is None:
+            ik.constraints = None
+        else:
+            ik.constraints.append(bad)
+        mesh.pose.local_rotations[:] = 0.5
+        for _ in range(2):
+            with pytest.raises(TypeError, match=match):
+                world.update(1 / 60)
+        assert (mesh.pose.local_rotations == 0.5).all()
+        ik.constraints = [IKConstraint("foot-left")]
+        world.update(1 / 60)
+        assert not (mesh.pose.local_rotations == 0.5).all()
+
+
+def test_a_read_only_animated_pose_is_accepted_a_read_only_output_pose_is_not():
+    """IK only reads a mesh's animated pose: read-only arrays there (memory-mapped clips) are
+    accepted and give the same result; the output pose must be writable (it was the other
+    way round for the animated pose, with a message saying the solver writes it)."""
+    ground = _flat_heightfield()
+    cons = [IKConstraint("foot-left", "2BIK", distance=(0, 0.5)),
+            IKConstraint("foot-left", "1BSA", distance=(0, 0.5))]
+    ref = Mesh(_SK_REVIEW, position=(5.0, 0.1, 5.0))
+    _solve_one(ground, ref, cons)
+    lp, lr = _SK_REVIEW.rest_positions.copy(), _SK_REVIEW.rest_rotations.copy()
+    lp.setflags(write=False)
+    lr.setflags(write=False)
+    mesh = Mesh(_SK_REVIEW, Pose(lp, lr), position=(5.0, 0.1, 5.0))
+    _solve_one(ground, mesh, cons)
+    np.testing.assert_array_equal(mesh.pose.local_rotations, ref.pose.local_rotations)
+    with pytest.raises(ValueError, match="pose.local_rotations: the solver writes into this array"):
+        Mesh(_SK_REVIEW, pose=Pose(lp.copy(), lr))
+
+
+def test_system_and_constraint_arguments_are_checked_by_name():
+    with pytest.raises(TypeError, match="up: expected 3 numbers"):
+        InverseKinematicsSystem(up="abc")
+    with pytest.raises(TypeError, match="registry: expected a SolverRegistry"):
+        InverseKinematicsSystem(registry={})
+    # a finite direction whose norm overflows float64 is still a direction
+    c = IKConstraint("foot-left", "1BSA", axis=(1e300, 1e300, 0.0))
+    np.testing.assert_allclose(c.axis, [math.sqrt(0.5), math.sqrt(0.5), 0.0], rtol=1e-7)

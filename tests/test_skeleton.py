@@ -533,3 +533,22 @@ def test_rest_local_axes_refuses_a_zero_world_axis():
     it gave an (n, 3) array of NaN (found by a review).  InverseKinematicsSystem guards its own ``up``; direct callers don't."""
     with pytest.raises(ValueError, match="world_axis"):
         humanoid_skeleton().rest_local_axes((0.0, 0.0, 0.0))
+
+
+def test_chain_parents_and_rest_axes_arguments_are_checked_by_name():
+    """Found by a review: chain(-1, 2) wrapped round to the last bone, a uint64 parent of
+    2**64 - 1 wrapped to -1 (a root), rest_local_axes("abc") failed inside float()."""
+    h = humanoid_skeleton()
+    with pytest.raises(ValueError, match="bone: expected an int >= 0"):
+        h.chain(-1, 2)
+    with pytest.raises(ValueError, match="bone: 99 is out of range; the skeleton has 21 bones"):
+        h.chain(99, 2)
+    with pytest.raises(ValueError, match="length: expected an int >= 1"):
+        h.chain(3, 0)
+    parents = np.array([2 ** 64 - 1, 0, 1], np.uint64)
+    lp = np.zeros((3, 3), np.float32)
+    lr = np.tile(np.array([0, 0, 0, 1], np.float32), (3, 1))
+    with pytest.raises(ValueError, match="parents: bone 0 has parent 18446744073709551615"):
+        forward_kinematics(parents, lp, lr)
+    with pytest.raises(TypeError, match="world_axis: expected 3 numbers"):
+        h.rest_local_axes("abc")

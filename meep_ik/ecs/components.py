@@ -47,10 +47,11 @@ def _axis(a):
         raise TypeError(f"axis: expected 3 numbers (a bone-local direction) or None, got {a!r}") from None
     if v.shape != (3,):
         raise ValueError(f"axis: expected 3 numbers (x, y, z), got shape {v.shape}")
-    n = float(np.linalg.norm(v))
-    if not math.isfinite(n) or n < 1e-9:
+    big = float(np.abs(v).max())
+    n = big * float(np.linalg.norm(v / big)) if 0.0 < big < math.inf else big
+    if not math.isfinite(n) or n < 1e-9:    # (the norm of scaled v: no overflow for 1e300)
         raise ValueError(f"axis: expected a finite non-zero direction, got {v.tolist()}")
-    out = (v / n).astype(np.float32)
+    out = (v / big / (n / big)).astype(np.float32)
     out.setflags(write=False)
     return out
 
@@ -67,7 +68,8 @@ class IKConstraint:
     * ``distance``: ``(min, max)`` hover, as a fraction of the limb length, mapped to full /
       no influence (default ``(0, 0.1)``); 0 <= min <= max.
     * ``strength``: overall influence in [0, 1] (default 1).
-    * ``limit``: radians >= 0, the most any bone's rotation may change (default 0.9 pi).
+    * ``limit``: radians >= 0, the most any bone's rotation may change (default 0.9 pi;
+      pi or more: no limit).
     * ``axis``: 1BSA only, the bone-local axis to align with the normal (3 numbers, stored as
       a unit float32 vector); ``None`` (default) = the bone's rest-pose up.
     """
@@ -259,13 +261,15 @@ class InverseKinematics:
 
 class Pose:
     """Local pose of one skeleton instance: ``local_positions`` (n, 3) and ``local_rotations``
-    (n, 4) float32 C-contiguous writable arrays (x, y, z, w), caller-owned and never copied."""
+    (n, 4) float32 C-contiguous arrays (x, y, z, w), caller-owned and never copied.  They
+    may be read-only in a mesh's ``animated`` pose (IK only reads it), not in its output
+    ``pose``."""
 
     __slots__ = ("_local_positions", "_local_rotations")
 
     def __init__(self, local_positions, local_rotations):
-        V.array("local_positions", local_positions, (None, 3), writable=True)
-        V.array("local_rotations", local_rotations, (local_positions.shape[0], 4), writable=True)
+        V.array("local_positions", local_positions, (None, 3))
+        V.array("local_rotations", local_rotations, (local_positions.shape[0], 4))
         V.no_alias([("local_rotations", local_rotations)], [("local_positions", local_positions)])
         self._local_positions = local_positions
         self._local_rotations = local_rotations
@@ -301,9 +305,9 @@ class Pose:
     def copy(self):
         return Pose(self.local_positions.copy(), self.local_rotations.copy())
 
-    def _check(self, name, n):
-        V.array(f"{name}.local_positions", self.local_positions, (n, 3), writable=True)
-        V.array(f"{name}.local_rotations", self.local_rotations, (n, 4), writable=True)
+    def _check(self, name, n, writable):
+        V.array(f"{name}.local_positions", self.local_positions, (n, 3), writable=writable)
+        V.array(f"{name}.local_rotations", self.local_rotations, (n, 4), writable=writable)
 
 
 def _vec(name, v, k, unit=False):
@@ -350,7 +354,7 @@ class Mesh:
         self._animated = Pose.rest(skeleton) if animated is None else animated
         if not isinstance(self._animated, Pose):
             raise TypeError(f"animated: expected a Pose, got {type(self._animated).__name__}")
-        self._animated._check("animated", n)
+        self._animated._check("animated", n, False)
         self._pose = self._animated.copy() if pose is None else pose
         if not isinstance(self._pose, Pose):
             raise TypeError(f"pose: expected a Pose, got {type(self._pose).__name__}")
@@ -421,8 +425,8 @@ class Mesh:
         n = len(self._skeleton)
         if not isinstance(self.animated, Pose) or not isinstance(self.pose, Pose):
             raise TypeError("Mesh.animated and Mesh.pose must be Pose objects")
-        self.animated._check("animated", n)
-        self.pose._check("pose", n)
+        self.animated._check("animated", n, False)
+        self.pose._check("pose", n, True)
         V.no_alias([("pose.local_positions", self.pose.local_positions),
                     ("pose.local_rotations", self.pose.local_rotations)],
                    [("animated.local_positions", self.animated.local_positions),

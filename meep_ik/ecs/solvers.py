@@ -466,6 +466,21 @@ def _clamp(old, new, limit):
     return out, over
 
 
+def _used_normalised(q):
+    """``q`` (m, 4) float32 local rotations with each row that is off unit length
+    (``|q|^2`` more than 1e-6 from 1) replaced, in place, by its float64 normalisation (a
+    zero row by identity): the rotations forward kinematics places the bones with.  The
+    kernels take unit quaternions; raw, a norm off by d would leave ~2d rad (a lerp-blended
+    animation is not unit: 7e-3 rad at norm 0.99), a norm below 1e-15 would count as a zero
+    quaternion and one above ~1e19 overflow float32 products.  Unit rows keep their bits.
+    Returns ``q``."""
+    n2 = np.einsum("ij,ij->i", q, q)
+    off = ~(np.abs(n2 - 1.0) <= 1e-6)      # (NaN / inf, of an overflowing square, too)
+    if off.any():
+        q[off] = _normalised(q[off].astype(np.float64)).astype(np.float32)
+    return q
+
+
 class TwoBoneInverseKinematicsSolver(IKSolver):
     """``"2BIK"``: a limb (A = effector's grandparent, B = parent, C = effector, e.g. thigh,
     shin, foot) reaches the ground under C.
@@ -475,6 +490,7 @@ class TwoBoneInverseKinematicsSolver(IKSolver):
     metres along the normal), then one :func:`~meep_ik.two_bone.two_bone_ik_batch` to the
     contact point weighted by ``strength x influence``, keeping each limb's current bend plane;
     then every rotation delta of A and B (local, ``old^-1 new``) is clamped to ``limit``.
+    Rotations are used normalised (a zero one as identity), as forward kinematics uses them.
     Limbs with no ground hit, zero weight, a zero-length limb or non-finite pose are left
     exactly as they were.  ``eps`` (metres) keeps limbs off full extension.
     """
@@ -503,7 +519,8 @@ class TwoBoneInverseKinematicsSolver(IKSolver):
         n = bones.shape[0]
         # A's and B's local rotations in one array (A rows, then B rows): one gather and one
         # clamp for both; every row is computed on its own, so the bits are those of two calls
-        ab0 = lr[np.concatenate([ia, ib])]
+        # (used normalised, as forward kinematics and 1BSA use them)
+        ab0 = _used_normalised(lr[np.concatenate([ia, ib])])
         ab = ab0.copy()
         # the limb solve is translation invariant: recentre on A before the float32 cast, so
         # a character 10 km from the origin is solved as precisely as one at it
@@ -555,19 +572,15 @@ class OneBoneSurfaceAlignmentSolver(IKSolver):
         ok = length > 1e-6
         strength = (prm[3] * ok).astype(np.float32)
         lr = frame.local_rotations
-        rot = lr[ic]
-        # used normalised (a zero quaternion as identity), as forward kinematics and 2BIK use
-        # them: the kernel takes unit quaternions, and a norm off by d would leave ~2d rad
-        # (a lerp-blended animation is not unit: 7e-3 rad at norm 0.99)
-        n2 = np.einsum("ij,ij->i", rot, rot)
-        off = np.abs(n2 - 1.0) > 1e-6          # (NaN: False; the frame rejected those)
-        if off.any():
-            rot[off] = _normalised(rot[off].astype(np.float64)).astype(np.float32)
+        rot = _used_normalised(lr[ic])         # (as forward kinematics and 2BIK use them)
+        # any limit >= pi is no limit (the kernel clamps it to pi): clipped first, so that a
+        # huge one does not become inf in float32 (a ValueError of align_bones)
+        limit = np.minimum(prm[4], np.pi).astype(np.float32)
         # positions float64 (the contact step keeps them so); alignment needs no positions
         out, contacts = align_bones_to_terrain(
             frame.terrain, rot, axes, P, C, np.where(ok, length, 1.0),
             offset=prm[0], distance=(prm[1], prm[2]), strength=strength,
-            limit=prm[4].astype(np.float32), parent_rotations=wr[rows[:, 0]], up=frame.up)
+            limit=limit, parent_rotations=wr[rows[:, 0]], up=frame.up)
         weight = (strength * contacts.influence).astype(np.float32)
         written = contacts.hit & (weight > 0)
         if written.any():

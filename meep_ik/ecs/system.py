@@ -11,8 +11,8 @@ import numpy as np
 from .. import _validate as V
 from ..skeleton import _levels
 from ._epoch import EPOCH
-from .components import InverseKinematics, Mesh
-from .solvers import IKFrame, IKProblem, SolveReport, _Batch, default_registry
+from .components import IKConstraint, InverseKinematics, Mesh
+from .solvers import IKFrame, IKProblem, SolveReport, SolverRegistry, _Batch, default_registry
 from .world import World
 
 __all__ = ["InverseKinematicsSystem"]
@@ -28,6 +28,40 @@ _GEN = operator.attrgetter("_gen")
 _ROW = operator.attrgetter("constraint._row")
 _BY_KEY = operator.attrgetter("by_key")
 _BUFFERS = ("local_positions", "local_rotations")
+
+
+class _NotAList(tuple):
+    """An empty stand-in for a ``constraints`` that is not iterable (``got``: what it was):
+    equal to nothing, so the entity is checked again, and ``_resolve`` names it (a hidden
+    entity is not checked, as ever)."""
+
+    def __new__(cls, got):
+        t = super().__new__(cls)
+        t.got = got
+        return t
+
+    __hash__ = tuple.__hash__
+
+    def __eq__(self, other):
+        return False
+
+    def __ne__(self, other):
+        return True
+
+
+def _constraint_lists(iks):
+    """Every component's ``constraints`` as a tuple (one C-level pass), a :class:`_NotAList`
+    for one that is not iterable."""
+    try:
+        return list(map(tuple, map(_CONSTRAINTS, iks)))
+    except TypeError:
+        out = []
+        for ik in iks:
+            try:
+                out.append(tuple(ik.constraints))
+            except TypeError:
+                out.append(_NotAList(type(ik.constraints).__name__))
+        return out
 
 
 def _pick(items, idx):
@@ -84,8 +118,14 @@ class InverseKinematicsSystem:
     """
 
     def __init__(self, registry=None, up=(0.0, 1.0, 0.0)):
+        if registry is not None and not isinstance(registry, SolverRegistry):
+            raise TypeError(f"registry: expected a SolverRegistry or None, got "
+                            f"{type(registry).__name__}")
         self.registry = default_registry if registry is None else registry
-        u = np.asarray(up, np.float64)
+        try:
+            u = np.array(up, np.float64)
+        except (TypeError, ValueError):
+            raise TypeError(f"up: expected 3 numbers, got {up!r}") from None
         if u.shape != (3,) or not np.isfinite(u).all() or np.linalg.norm(u) < 1e-9:
             raise ValueError(f"up: expected a finite non-zero 3-vector, got {up!r}")
         self.up = tuple(float(x) for x in u / np.linalg.norm(u))
@@ -140,9 +180,15 @@ class InverseKinematicsSystem:
             mesh._check()
         except (TypeError, ValueError) as err:
             raise type(err)(f"entity {e}: {err}") from None
+        if isinstance(cons, _NotAList):
+            raise TypeError(f"entity {e}: InverseKinematics.constraints is a {cons.got}; set it "
+                            "to a list of IKConstraint (ik.add(...) makes them)")
         sk = mesh.skeleton
         items = {}
         for i, c in enumerate(cons):
+            if not isinstance(c, IKConstraint):
+                raise TypeError(f"entity {e}, constraint {i}: expected an IKConstraint, got "
+                                f"{type(c).__name__}; ik.add(...) makes one from fields")
             try:
                 solver = registry.get(c.solver)
             except ValueError as err:
@@ -260,7 +306,7 @@ class InverseKinematicsSystem:
                         cols.append(list(map(operator.attrgetter(name), poses)))
                     except AttributeError:     # not a Pose: Mesh._check names it below
                         cols.append([getattr(x, name, None) for x in poses])
-        cons = list(map(tuple, map(_CONSTRAINTS, iks)))
+        cons = _constraint_lists(iks)
 
         blocks = [None] * n
         if prev is not None:
@@ -278,7 +324,11 @@ class InverseKinematicsSystem:
                     same = list(map(operator.and_, same, map(operator.is_, new, old)))
             blocks = [b if ok else None for b, ok in zip(old_blocks, same)]
             if EPOCH.fields != prev.fields_at:
-                gens = np.fromiter(map(_GEN, chain.from_iterable(cons)), np.int64)
+                try:
+                    gens = np.fromiter(map(_GEN, chain.from_iterable(cons)), np.int64)
+                except AttributeError:   # not an IKConstraint: _resolve names it (if visible)
+                    gens = np.fromiter((getattr(c, "_gen", -1) for c in chain.from_iterable(cons)),
+                                       np.int64)
                 newer = gens > prev.fields_at
                 if newer.any():
                     owner = np.repeat(np.arange(n), np.fromiter(map(len, cons), np.int64, n))
@@ -543,7 +593,13 @@ class _Plan:
                 and type(world) is World
                 and self.basis == (world, registry, solvers, up)
                 # a plain list, changed without notice: compared element by element (identity)
-                and list(map(tuple, map(_CONSTRAINTS, self.iks))) == self.cons)
+                and self._same_constraints())
+
+    def _same_constraints(self):
+        try:
+            return list(map(tuple, map(_CONSTRAINTS, self.iks))) == self.cons
+        except TypeError:            # not a list any more: the new plan's checks name it
+            return False
 
     def refresh_params(self):
         """(5, N) parameter arrays of every batch from its constraints (after one was set):

@@ -40,13 +40,20 @@ over the terrain get more Embree calls (see below), usually empty.
 The main pass traces a plain Embree scene (a robust one costs ~25% more per ray).  A plain
 scene can let rays through where they meet shared triangle edges or vertices exactly, so a
 valid ray that misses although it crosses the terrain's box is traced again in a robust
-scene (built the first time a batch needs it).  Even a robust scene leaks at shared vertices
-now and then (seen here: 1 in ~4,000 rays aimed at grid vertices at 45 degrees), so what is
-still missed is traced once more with the origin nudged sideways by 2e-6 x the terrain size,
+scene (built the first time a batch needs it), and so is a ray whose hit may lie past such
+a leak, up to that hit: one that meets its triangle from below (a ray let through the
+ground hits the ground behind from below) and, on a grid, a slanted ray in the vertical
+plane of a grid line or cell diagonal (where every crossing is on an edge, a ray can leak
+out again and hit from above); the retry keeps a hit only if it is nearer, so a ray that
+really starts under the ground keeps its hit (the check costs ~6-10 ns per ray, and up to
+3 robust traces per ray that starts under the ground; none for rays straight down on a
+grid).  Even a robust scene leaks at shared vertices now and then (seen here: 1 in ~4,000
+rays aimed at grid vertices at 45 degrees), so what is still missed is traced once more with the origin nudged sideways by 2e-6 x the terrain size,
 then once more nudged to the other side; a nudged hit counts only where the original ray
 itself meets that triangle (checked in float64 to one float32 ulp, its distance taken from
 the original ray), so the nudge never invents a hit near an edge.  Tests prove both (rays
-through every vertex and edge midpoint of rough ground, at several slants: no leaks).
+through every vertex and edge midpoint of rough ground, at several slants: no misses,
+and where the backends differ the ray only touches or grazes the ground in between).
 Both backends treat the far border of a grid as outside (Embree's edge tie-breaking there),
 and an Embree hit on a grid counts only inside the grid's half-open extent: Embree's float32
 edge test also accepts rays that pass an outer edge by about an ulp (a quarter of rays
@@ -83,6 +90,7 @@ _SORT_CELLS = 64
 _NO_IDX = np.empty(0, np.int64)
 _NO_SLOT = np.empty(0, np.int32)
 _NO_ROWS = np.empty((0, 3), np.float32)
+_NO_KEEP = np.empty((0, 3), np.float64)
 _F32_MAX = float(np.finfo(np.float32).max)
 
 
@@ -190,19 +198,24 @@ class Terrain:
         self.bounds = np.stack([lo, hi])                 # (2, 3) float64
         self.center = 0.5 * (lo + hi)                    # recentring offset, float64
         ext = float(np.max(hi - lo)) or 1.0
-        # the retry box: grown in y, shrunk in x / z so a ray on the outer border (a miss by
-        # Embree's half-open rule, and by the heightfield kernel's) is not nudged inside
-        pad = np.array([-1e-4, 1e-4, -1e-4]) * ext
+        # the retry box: grown in y and on the near x / z sides, shrunk on the far x / z
+        # sides, so a ray on the far border (outside the half-open [x0, x_max) of Embree and
+        # of the heightfield kernel) is not nudged inside, and one on the near border (inside:
+        # vertical rays there missed in the plain scene on some grid sizes) is retried
+        pad = 1e-4 * ext
         self._local_lo = (lo - self.center - pad).astype(np.float32)
-        self._local_hi = (hi - self.center + pad).astype(np.float32)
+        self._local_hi = (hi - self.center + np.array([-pad, pad, -pad])).astype(np.float32)
         self._nudge = 2e-6 * ext                         # retry offset (see embree_retry_prep)
         # where an Embree hit may lie (see _K.embree_post): a grid's half-open x / z extent in
         # the traced frame, at the float32 border coordinates Embree sees; anywhere for a mesh
         if heights is not None:
             f32 = (np.array([lo[0], hi[0], lo[2], hi[2]]) - self.center[[0, 0, 2, 2]]).astype(np.float32)
             self._hit_box = f32.astype(np.float64)
+            # the grid lines in the traced frame (see _K.embree_suspect_hits)
+            self._grid_lines = np.array([self._hit_box[0], self._hit_box[2], spacing[0], spacing[1]])
         else:
             self._hit_box = np.array([-np.inf, np.inf, -np.inf, np.inf])
+            self._grid_lines = np.empty(0)
 
     # ----------------------------------------------------------------- constructors
     @classmethod
@@ -485,6 +498,17 @@ class Terrain:
         # computes each hit's distance itself
         prim = scene.run(o32, d32, dists=tfar)
         tf = tfar
+        # hits the plain scene may have found past a leak (see _K.embree_suspect_hits):
+        # retried below with the misses, for a nearer hit.  None on a grid under rays
+        # straight down (faces wound up: no hit from below; vertical rays: no plane test)
+        sus_sel = _NO_IDX
+        if not (self._heights is not None and d32.shape[0] == 1 and d32[0, 1] < 0
+                and d32[0, 0] == 0 and d32[0, 2] == 0):
+            args = (valid, prim, o32, d32, tf, self.face_normals, self._plane_d, self._grid_lines)
+            m = _K.embree_suspect_hits(*args, _NO_IDX, _NO_KEEP)
+            if m:
+                sus_sel, sus_keep = np.empty(m, np.int64), np.empty((m, 3), np.float64)
+                _K.embree_suspect_hits(*args, sus_sel, sus_keep)
         # misses over the terrain get a second look in the robust scene (the plain one lets
         # rays through at shared edges and vertices), then, for what is still missed there,
         # nudged to one side and to the other (robust Embree, too, leaks at shared vertices:
@@ -506,6 +530,11 @@ class Terrain:
                 # keep a retried hit only where the original ray meets that triangle
                 _K.embree_retry_accept(idx, r2["primID"], o32, d32, self._local_vertices,
                                        self.faces, prim, tf)
+            if sus_sel.shape[0]:
+                _K.embree_suspect_recheck(sus_sel, sus_keep, prim, tf, o32, d32,
+                                          self.face_normals, self._plane_d)
+        if sus_sel.shape[0]:
+            _K.embree_suspect_restore(sus_sel, sus_keep, prim, tf)
         _K.embree_post(origins, o32, d32, valid, tf, prim, self.face_normals, self._plane_d,
                        self._hit_box, *out, perm)
         return out

@@ -592,9 +592,84 @@ def test_no_leaks_at_vertices_and_edges_of_rough_ground():
         dv = np.array(dvec, float) / np.linalg.norm(dvec)
         o = (target - 5 * dv).astype(F)
         d = np.tile(dv.astype(F), (n, 1))
+        got = {}
         for be in ("embree", "heightfield"):
-            r = t.raycast(o, d, backend=be)
+            r = got[be] = t.raycast(o, d, backend=be)
             assert r.hit[inner].all(), (be, dvec, np.count_nonzero(~r.hit & inner))
+        # and at the same crossing.  The plain Embree scene let rays through the ground at a
+        # vertex or edge and report ground behind: from below, or, in the vertical plane of a
+        # grid line or diagonal, from above after leaking out again (found by a review: 1,000
+        # of these 65,000 rays at [0, -1, 1]; a float64 brute force says the heightfield
+        # kernel is right on every ray that clearly crosses the ground).  Where the two
+        # differ, the ray must not lie clearly under the ground between the two distances
+        # (that is a leak); a ray that touches a peak exactly at a vertex or grazes the
+        # ground (within 1e-5) may count the touch or not (a few thousand rays here).
+        a, b = got["embree"], got["heightfield"]
+        both = a.hit & b.hit
+        apart = np.flatnonzero(inner & both & (np.abs(a.distance - b.distance) > 1e-3))
+        s = np.linspace(0.0, 1.0, 201)[1:-1]
+        t0 = np.minimum(a.distance[apart], b.distance[apart])[:, None]
+        t1 = np.maximum(a.distance[apart], b.distance[apart])[:, None]
+        ts = t0 + 1e-4 + (t1 - t0 - 2e-4) * s
+        p = o[apart, None].astype(np.float64) + ts[..., None] * d[apart, None].astype(np.float64)
+        below = p[..., 1] - _surface(h, 0.5, p[..., 0], p[..., 2])
+        leaked = below.max(axis=1) < -1e-5
+        assert not leaked.any(), (dvec, np.count_nonzero(leaked), a.distance[apart][leaked][:5],
+                                  b.distance[apart][leaked][:5])
+        assert (a.hit == b.hit)[inner].all()
+
+
+def _surface(h, spacing, x, z):
+    """The height of the triangulated grid ``h`` (origin 0) at (x, z), float64: cell (i, k)
+    split along its (00, 11) diagonal, as ``Terrain`` builds its mesh."""
+    u, w = x / spacing, z / spacing
+    i = np.clip(np.floor(u).astype(int), 0, h.shape[0] - 2)
+    k = np.clip(np.floor(w).astype(int), 0, h.shape[1] - 2)
+    u, w = u - i, w - k
+    h = h.astype(np.float64)
+    h00, h10, h01, h11 = h[i, k], h[i + 1, k], h[i, k + 1], h[i + 1, k + 1]
+    return np.where(u >= w, h00 + u * (h10 - h00) + w * (h11 - h10),
+                    h00 + w * (h01 - h00) + u * (h11 - h01))
+
+
+@pytest.mark.parametrize("shape", [(20, 30), (30, 20), (9, 11), (100, 120)])
+def test_vertical_rays_on_the_near_border_hit(shape):
+    """The grid covers [x0, x_max) x [z0, z_max): a ray straight down on x == x0 or z == z0
+    is inside.  Embree's plain scene missed them on these grid sizes and the retry box,
+    shrunk on both sides, never retried them (found by a review); now on the far sides only."""
+    h = np.random.default_rng(0).uniform(0, 1, shape).astype(F)
+    t = Terrain.from_heightfield(h, 1.0)
+    lo, hi = t.bounds
+    s = np.array([0.1, 3.5, 7.0, 7.75])
+    down = np.tile(np.array([0, -1, 0], F), (4, 1))
+    on_x0 = np.stack([np.full(4, lo[0]), np.full(4, 10.0), s], 1).astype(F)
+    on_z0 = np.stack([s, np.full(4, 10.0), np.full(4, lo[2])], 1).astype(F)
+    mesh = Terrain.from_mesh(t.vertices, t.faces)
+    for o in (on_x0, on_z0):
+        a = t.raycast(o, down, backend="heightfield")
+        b = t.raycast(o, down, backend="embree")
+        assert a.hit.all() and b.hit.all() and mesh.raycast(o, down).hit.all()
+        np.testing.assert_allclose(b.distance, a.distance, atol=1e-5)
+
+
+def test_rays_from_below_the_ground_keep_their_hit():
+    """A ray that starts under the ground and goes up hits the surface from below: the
+    retry of hits from below (for rays let through the ground) finds nothing nearer and
+    gives back the very same hit, on a grid and on a mesh."""
+    rng = np.random.default_rng(4)
+    t = wavy(n=32, spacing=1.0)
+    m = 4000
+    xz = rng.uniform(2, 30, (m, 2))
+    g = t.raycast(np.stack([xz[:, 0], np.full(m, 10.0), xz[:, 1]], 1).astype(F),
+                  np.tile(np.array([0, -1, 0], F), (m, 1))).point
+    d = rng.normal(size=(m, 3)) * [0.3, 0, 0.3] + [0, 1, 0]
+    d = (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(F)
+    o = (g - 0.5 * d).astype(F)
+    for terrain in (t, Terrain.from_mesh(t.vertices, t.faces)):
+        r = terrain.raycast(o, d, backend="embree")
+        assert r.hit.all()
+        np.testing.assert_allclose(r.distance, 0.5, atol=1e-4)
+        assert (np.einsum("ij,ij->i", r.normal, d) < 0).all()      # facing the ray
 
 
 def test_rays_grazing_the_outer_border_agree():

@@ -271,6 +271,119 @@ def embree_retry_prep(valid, prim, o32, d32, tfar, lo, hi, eps, idx, o_out):
     return m
 
 
+@jit_inline
+def _near_line(v):
+    """Whether ``v`` (in cells) lies within 1e-4 cell of a whole number (a grid line)."""
+    return abs(v - math.floor(v + 0.5)) <= 1e-4
+
+
+@jit
+def embree_suspect_hits(valid, prim, o32, d32, tfar, face_normals, plane_d, grid, sel, keep):
+    """Hits the plain scene may have found past a leak, made into misses of the segment up to
+    that hit, for the retry to look for a nearer hit in the robust scene.
+
+    The plain scene lets a ray through the ground at a shared edge or vertex now and then
+    (see ``embree_retry_prep``).  With more ground behind the crossing the ray hits that,
+    instead of missing: (1) from below (``(d . n) n_y > 0``; rays aimed at the vertices and
+    edge midpoints of a rough DEM: 136 of 186,659), or (2) from above after it came back out
+    of the ground through another shared edge, which happens to rays in the vertical plane
+    of a grid line or cell diagonal (every crossing there is on an edge: ~1 in 300 such rays
+    aimed at vertices of rough ground).  Suspects are (1), and on a grid (``grid`` = local
+    ``x_lo, z_lo, dx, dz``; empty for a mesh) every slanted ray within 1e-4 cell of such a
+    plane.  A ray that starts under the ground hits from below too, rightly: the retry then
+    finds nothing nearer and ``embree_suspect_restore`` puts its hit back.  Per suspect ray i:
+    ``sel[j] = i``, ``keep[j] = (prim[i], tfar[i])``, then ``prim[i] = -1`` and ``tfar[i]`` =
+    the hit's plane distance (float64, clamped to ``[0, tfar]``, as ``embree_post`` computes
+    it).  Returns their number, and only counts when ``sel`` is empty (the caller allocates
+    for the few).
+    """
+    fill = sel.shape[0] > 0
+    one_dir = d32.shape[0] == 1
+    on_grid = grid.shape[0] == 4
+    m = 0
+    for i in range(prim.shape[0]):
+        p = prim[i]
+        if not valid[i] or p < 0:
+            continue
+        kd = select(one_dir, 0, i)
+        dx = np.float64(d32[kd, 0])
+        dy = np.float64(d32[kd, 1])
+        dz = np.float64(d32[kd, 2])
+        nx = np.float64(face_normals[p, 0])
+        ny = np.float64(face_normals[p, 1])
+        nz = np.float64(face_normals[p, 2])
+        den = nx * dx + ny * dy + nz * dz
+        suspect = den * ny > 0.0
+        if not suspect and on_grid and dx * dx + dz * dz > 1e-12:
+            u = (np.float64(o32[i, 0]) - grid[0]) / grid[2]     # the origin, in cells
+            w = (np.float64(o32[i, 2]) - grid[1]) / grid[3]
+            hu = dx / grid[2]                                   # the direction, in cells
+            hw = dz / grid[3]
+            tol = 1e-7 * (abs(hu) + abs(hw))
+            suspect = ((abs(hu) <= tol and _near_line(u)) or (abs(hw) <= tol and _near_line(w))
+                       or (abs(hu - hw) <= tol and _near_line(u - w)))
+        if not suspect:
+            continue
+        if fill:
+            h = plane_d[p] - (nx * np.float64(o32[i, 0]) + ny * np.float64(o32[i, 1])
+                              + nz * np.float64(o32[i, 2]))
+            sel[m] = i
+            keep[m, 0] = p
+            keep[m, 1] = np.float64(tfar[i])
+            t = np.float32(min(max(select(den != 0.0, h / den, 0.0), 0.0), np.float64(tfar[i])))
+            keep[m, 2] = t
+            tfar[i] = t
+            prim[i] = -1
+        m += 1
+    return m
+
+
+@jit
+def embree_suspect_recheck(sel, keep, prim, tfar, o32, d32, face_normals, plane_d):
+    """After a retry pass, per suspect ray (``embree_suspect_hits``) with a hit ``p`` at ``t``:
+    nearer than its best hit so far (by more than 8 float32 ulps of the ray's scale) and
+    from above: kept.  Nearer and from below: that becomes the best hit (``keep``), and the
+    ray looks again before it (``prim = -1``, ``tfar = t``: the robust scene, too, can leak
+    at a vertex).  Not nearer (the same exit, met on the neighbouring triangle): it looks
+    again."""
+    one_dir = d32.shape[0] == 1
+    for j in range(sel.shape[0]):
+        i = sel[j]
+        p = prim[i]
+        if p < 0:
+            continue
+        kd = select(one_dir, 0, i)
+        ox = np.float64(o32[i, 0])
+        oy = np.float64(o32[i, 1])
+        oz = np.float64(o32[i, 2])
+        nx = np.float64(face_normals[p, 0])
+        ny = np.float64(face_normals[p, 1])
+        nz = np.float64(face_normals[p, 2])
+        den = nx * np.float64(d32[kd, 0]) + ny * np.float64(d32[kd, 1]) + nz * np.float64(d32[kd, 2])
+        t = min(max(select(den != 0.0, (plane_d[p] - (nx * ox + ny * oy + nz * oz)) / den, 0.0),
+                    0.0), np.float64(tfar[i]))
+        tol = (max(abs(ox), abs(oy), abs(oz)) + keep[j, 2]) * (2.0 ** -20)
+        if t < keep[j, 2] - tol:
+            if den * ny > 0.0:
+                keep[j, 0] = p
+                keep[j, 2] = np.float32(t)
+                tfar[i] = np.float32(t)
+                prim[i] = -1
+        else:
+            prim[i] = -1
+
+
+@jit
+def embree_suspect_restore(sel, keep, prim, tfar):
+    """After the retry: the rays of ``embree_suspect_hits`` for which it found no other
+    triangle get their hit and max distance back (bit for bit, as if never retried)."""
+    for j in range(sel.shape[0]):
+        i = sel[j]
+        if prim[i] < 0:
+            prim[i] = np.int64(keep[j, 0])
+            tfar[i] = np.float32(keep[j, 1])
+
+
 @jit
 def embree_retry_take(sel, prim2, prim):
     """Hits of the un-nudged robust retry of rays ``sel``: taken as they are."""

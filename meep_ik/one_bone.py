@@ -121,7 +121,7 @@ def align_bones(rotations, axes, normals, strength=1.0, influence=None, limit=ma
     weight = _weight(st, inf)
     if rotations.shape[0] == 0:
         return out
-    kernel, axes = _K.kernel_for(axes, parallel)
+    kernel, axes = _K.kernel_for(axes, bool(parallel))
     kernel(rotations, parent_rotations, axes, normals, weight, lim, out, inplace)
     return out
 
@@ -200,7 +200,7 @@ def align_bones_to_terrain(terrain, rotations, axes, parent_positions, bone_posi
     normals = c.normal if c.normal.dtype == np.float32 else c.normal.astype(np.float32)
     infl = c.influence if c.influence.dtype == np.float32 else c.influence.astype(np.float32)
     if n > 0:
-        kernel, axes = _K.kernel_for(axes, parallel)
+        kernel, axes = _K.kernel_for(axes, bool(parallel))
         kernel(rotations, parent_rotations, axes, normals, _weight(st, infl), lim, out, inplace)
     return out, Contacts(*c)
 

@@ -227,7 +227,8 @@ class Terrain:
         samples, all finite.  ``spacing`` is one number or ``(spacing_x, spacing_z)``, > 0.
         ``backend="auto"`` uses the njit heightfield path; ``"embree"`` traces its mesh.
         Heights spanning more than float32 holds around their mid-height (~6.8e38), or a grid
-        that wide, are a ``ValueError``.
+        that wide, a spacing below 1e-30 or slopes (height step / spacing) beyond 1e15 are a
+        ``ValueError``.
         """
         h = _float_array("heights", heights, "(nx, nz)", 2)
         if h.shape[0] < 2 or h.shape[1] < 2:
@@ -254,6 +255,17 @@ class Terrain:
         if 0.5 * max(h.shape[0] - 1, h.shape[1] - 1) * float(sp.max()) > _F32_MAX:
             raise ValueError(f"spacing: the grid spans more than float32 (which Embree traces in) holds "
                              f"around its centre (~6.8e38); use a smaller spacing, got {sp.tolist()}")
+        if float(sp.min()) < 1e-30:
+            raise ValueError(f"spacing: below 1e-30, where the float32 vertex coordinates and the "
+                             f"normals' products no longer hold; rescale the grid (e.g. to another "
+                             f"unit), got {sp.tolist()}")
+        with np.errstate(over="ignore"):      # (a step beyond float32 is inf: too steep)
+            step = max(float(np.abs(np.diff(h32, axis=0)).max()) / sp[0],
+                       float(np.abs(np.diff(h32, axis=1)).max()) / sp[1])
+        if step > 1e15:
+            raise ValueError(f"spacing: slopes up to {step:.3g} (height step / spacing), beyond "
+                             f"the 1e15 whose squares the normals need; rescale the heights or "
+                             f"the spacing, got {sp.tolist()}")
         o = o.copy()
         o[1] += shift
         t = cls(heights=h32, spacing=sp, origin=o, backend=backend)

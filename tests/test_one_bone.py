@@ -212,6 +212,25 @@ def test_parallel_equals_serial_bitwise_and_inplace_equals_out(use_parents, shar
     assert np.array_equal(a[::11], q[::11])
 
 
+def test_parallel_flag_is_read_as_a_truth_value_on_every_path():
+    """``parallel=np.True_`` (or 1) with a shared coordinate axis raised a TypeError that
+    named no argument (the flag indexed a tuple of kernels), in ``align_bones_to_terrain``
+    after the contact buffers were written (found by a review); the general path always took
+    its truth value.  Now every path does: the same bits as ``parallel=True``."""
+    q, ax, nr, par, w, lim = _all_variants(5000, 9)
+    up = np.array([0.0, 1.0, 0.0], F)
+    want = align_bones(q, up, nr, w, None, lim, out=np.empty_like(q), parallel=True)
+    for flag in (np.True_, 1, np.False_, 0):
+        got = align_bones(q, up, nr, w, None, lim, out=np.empty_like(q), parallel=flag)
+        assert np.array_equal(got.view(np.uint32), want.view(np.uint32))
+    t = Terrain.from_heightfield(np.zeros((4, 4), F), 1.0)
+    p = np.tile(np.array([1.5, 1.0, 1.5], F), (3, 1))
+    b = np.tile(np.array([1.5, 0.0, 1.5], F), (3, 1))
+    rot = np.tile(np.array([0.1, 0.0, 0.0, 1.0], F) / np.float32(np.sqrt(1.01)), (3, 1))
+    out, c = align_bones_to_terrain(t, rot.copy(), up, p, b, 1.0, parallel=np.True_)
+    np.testing.assert_allclose(out, np.tile([0, 0, 0, 1], (3, 1)), atol=1e-6)
+
+
 def test_batch_equals_loop_of_singles():
     q, ax, nr, par, w, lim = _all_variants(300, 7)
     batch = align_bones(q, ax, nr, w, None, lim, parent_rotations=par, out=np.empty_like(q))

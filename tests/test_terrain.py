@@ -392,6 +392,19 @@ def test_bad_construction_rules():
         Terrain.from_heightfield(np.zeros((2, 2), F), (1.0, -1.0))
     with pytest.raises(ValueError, match="origin"):
         Terrain.from_heightfield(np.zeros((2, 2), F), 1.0, origin=(0, 0))
+    # spacings float32 coordinates or the normals' products cannot hold (found by a review:
+    # 1e-300 gave zero normals, 1e-45 collapsed the Embree mesh): an error, not bad hits
+    hills = np.array([[0.0, 1.0], [0.2, 0.4]], F)
+    for sp in (1e-300, 1e-45, (1.0, 1e-31)):
+        with pytest.raises(ValueError, match="spacing: below 1e-30"):
+            Terrain.from_heightfield(hills, sp)
+    with pytest.raises(ValueError, match="spacing: slopes up to 1e\\+16"):
+        Terrain.from_heightfield(hills, 1e-16)
+    tiny = Terrain.from_heightfield(hills, 1e-12)            # slopes 1e12: still fine
+    o = np.array([[0.5e-12, 5.0, 0.25e-12]])
+    for be in ("heightfield", "embree"):
+        r = tiny.raycast(o, np.array([[0.0, -1.0, 0.0]]), backend=be)
+        assert r.hit[0] and abs(np.linalg.norm(r.normal[0]) - 1.0) < 1e-6, be
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 0, 1]], float)
     with pytest.raises(ValueError, match="faces: the mesh is empty"):
         Terrain.from_mesh(v, np.empty((0, 3), np.int32))

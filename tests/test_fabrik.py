@@ -446,6 +446,34 @@ def test_cone_limits_hold_at_every_bone(seed, n, cone):
         assert angle(bones[i], bones[i - 1]) <= cone + 1e-4
 
 
+@pytest.mark.parametrize("cone", [0.5, 1.2])
+def test_cone_limited_chain_toward_a_target_behind_the_root_keeps_its_bone_lengths(cone):
+    """A target straight behind the root (opposite bone 0's start): bone 0's direction is
+    then (nearly) opposite its reference, where d - (d . r) r is mostly rounding and partly
+    along r, and the clamped bone came out 35-70% long for ~1 in 200 directions (found by a
+    review; the float64 reference had the same flaw at 1e-15).  Every bone keeps its length
+    on 400 random directions, njit (single and batch) and reference alike."""
+    rng = np.random.default_rng(11)
+    lengths = np.ones(2, f32)
+    cones = np.full(2, cone, f32)
+    for _ in range(400):
+        v = rng.normal(size=3)
+        v = (v / np.linalg.norm(v)).astype(f32)
+        pos = np.stack([np.zeros(3), v, 2.0 * v]).astype(f32)
+        target = (-1.5 * v).astype(f32)
+        p = pos.copy()
+        F.fabrik3d_solve_primitive(p.reshape(-1), lengths, np.zeros(3, f32), target, 10, 0.0,
+                                   cone_limits=cones)
+        np.testing.assert_allclose(bone_lengths(p), lengths, rtol=1e-5)
+        P = pos[None].copy()
+        F.fabrik_solve_batch(P, lengths, np.zeros((1, 3), f32), target[None], 10, 0.0,
+                             cone_limits=cones)
+        assert np.array_equal(P[0], p)
+        q, _, _ = fabrik_reference(pos.tolist(), lengths.tolist(), [0.0] * 3, target.tolist(), 10,
+                                   0.0, cone_limits=cones.tolist())
+        np.testing.assert_allclose(bone_lengths(np.array(q)), lengths, rtol=1e-9)
+
+
 def test_hinge_keeps_bones_in_plane_and_still_reaches():
     n = 4
     lengths = np.ones(n - 1, f32)

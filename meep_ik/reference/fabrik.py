@@ -25,6 +25,8 @@ def _constrain(d, r, cone, h):
         k = _dot(d, h)
         d = _unit(_add_scaled(d, h, -k), r)
     if cone < math.pi:
+        if not hinge:
+            r = _unit(r, r)
         c = _dot(d, r)
         cmax = math.cos(cone)
         if c < cmax:
@@ -32,7 +34,11 @@ def _constrain(d, r, cone, h):
                 f = (h[1] * r[2] - h[2] * r[1], h[2] * r[0] - h[0] * r[2], h[0] * r[1] - h[1] * r[0])
             else:
                 f = _perpendicular(r)
-            q = _unit(_add_scaled(d, r, -c), f)
+            # the part of d across r, projected twice (for d nearly opposite r it is mostly
+            # rounding); within 1e-6 rad of -r, where any side is as good, the fallback f
+            q = _add_scaled(d, r, -c)
+            q = _add_scaled(q, r, -_dot(q, r))
+            q = _unit(q, f) if _dot(q, q) > 1e-12 else f
             s = math.sin(cone)
             d = (r[0] * cmax + q[0] * s, r[1] * cmax + q[1] * s, r[2] * cmax + q[2] * s)
     return d

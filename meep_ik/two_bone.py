@@ -102,7 +102,8 @@ def two_joint_ik(a, b, c, t, eps, a_gr, b_gr, a_lr, b_lr, pole=None, weight=1.0,
         without one the limb keeps its current bend plane, turned the least that makes it
         contain the target (a straight limb bends toward bone B's local -Z axis).
     eps : float >= 0, keeps the limb off full extension and off full fold: the target
-        distance is clamped to ``[||ab|-|bc|| + eps, |ab|+|bc| - eps]``.
+        distance is clamped to ``[||ab|-|bc|| + eps, |ab|+|bc| - eps]`` (an eps above the
+        shorter bone empties it: ``|ab|+|bc| - eps`` then, but never below ``||ab|-|bc||``).
     a_gr, b_gr : (4,) current world rotations of bones A and B (x, y, z, w).
     a_lr, b_lr : (4,) local rotations of A and B, written in place (unit length on output).
     weight : float, 0 = unchanged, 1 = full solve; a shortest-path normalised blend between.

@@ -145,6 +145,46 @@ def test_unreachable_target_extends_limb_toward_it():
                             limb["a_lr"].copy(), limb["b_lr"].copy())
 
 
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("times", [1.01, 2.5])
+def test_eps_beyond_the_shorter_bone_gives_a_distance_the_bones_span(seed, times):
+    """An eps above the shorter bone empties [||ab|-|bc|| + eps, |ab|+|bc| - eps]: the target
+    distance is then |ab|+|bc| - eps, or the folded ||ab|-|bc|| where that is shorter, with
+    unit rotations (beyond twice the shorter bone it used to be a distance no triangle has:
+    frames that were not orthonormal, NaN for eps 1e20 on bones of 5e18 and 1; found by a
+    review).  Single, batch and reference agree."""
+    limb = random_limb(seed)
+    lab, lbc = lengths(limb)
+    u = np.array([0.2, -0.9, 0.4]) / np.linalg.norm([0.2, -0.9, 0.4])
+    t = limb["a"] + u * 0.5 * (lab + lbc)
+    eps = times * min(lab, lbc)
+    a_lr, b_lr, status = solve(limb, t, eps=eps)
+    assert status & UNREACHABLE
+    for q in (a_lr, b_lr):
+        assert abs(np.linalg.norm(q) - 1.0) < 1e-12
+    _, c2, _, _ = fk(limb, a_lr, b_lr)
+    want = max(lab + lbc - eps, abs(lab - lbc))
+    np.testing.assert_allclose(c2, limb["a"] + u * want, atol=1e-6 * (lab + lbc))
+    ra, rb, _ = ref.solve_limb(*(limb[k].tolist() for k in "abc"), t.tolist(), eps,
+                               *(limb[k].tolist() for k in ("a_gr", "b_gr", "a_lr", "b_lr")))
+    _, c3, _, _ = fk(limb, ra, rb)
+    np.testing.assert_allclose(c3, c2, atol=1e-6 * (lab + lbc))
+    f = np.float32
+    one = lambda x: np.asarray(x, f)[None].copy()  # noqa: E731
+    AL, BL = one(limb["a_lr"]), one(limb["b_lr"])
+    two_bone_ik_batch(one(limb["a"]), one(limb["b"]), one(limb["c"]), one(t), eps,
+                      one(limb["a_gr"]), one(limb["b_gr"]), AL, BL)
+    _, c4, _, _ = fk(limb, AL[0], BL[0])
+    np.testing.assert_allclose(c4, c2, atol=1e-4 * (lab + lbc))
+    # the review's extreme case: finite, unit
+    q = np.array([0, 0, 0, 1], f)
+    AL, BL = q[None].copy(), q[None].copy()
+    two_bone_ik_batch(np.array([[0, 0, -4.989747594080027e18]], f), np.array([[0, 0, 1]], f),
+                      np.zeros((1, 3), f), np.zeros((1, 3), f), 1e20, q[None], q[None], AL, BL)
+    assert np.isfinite(AL).all() and np.isfinite(BL).all()
+    np.testing.assert_allclose(np.linalg.norm(np.concatenate([AL, BL]), axis=1), 1.0, atol=1e-6)
+
+
 def test_soften_eases_without_pop():
     limb = random_limb(11)
     lab, lbc = lengths(limb)

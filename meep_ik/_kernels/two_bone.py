@@ -265,7 +265,11 @@ def solve_limb(a, b, c, t, p, has_pole, eps, soften, w, a_gr, b_gr, a_lr, b_lr):
             st |= SOFTENED
     d = select(d < lo, lo, d)
     d = select(d > hi, hi, d)
-    d = select(d < _Z, _Z, d)            # eps > min bone length: empty interval
+    # eps beyond the shorter bone leaves [lo, hi] empty (d = hi above): the nearest distance
+    # the bones can span instead, so the triangle below exists (it did not: frames that were
+    # not orthonormal, and NaN for eps 1e20 on bones of 5e18 and 1; found by a review)
+    dmin = abs(lab - lbc)
+    d = select(d < dmin, dmin, d)
 
     # ---- target direction u2 (bone A's direction when t == a) ----
     has_dir = dt2 > _TINY

@@ -107,7 +107,7 @@ def solve_limb(a, b, c, t, eps, a_gr, b_gr, a_lr, b_lr, pole=None, weight=1.0, s
             d = da + ds * (dt - da) / (ds + dt - da)
             status |= SOFTENED
     d = min(max(d, lo), hi)
-    d = max(d, 0.0)
+    d = max(d, abs(lab - lbc))      # eps beyond the shorter bone: [lo, hi] is empty
 
     # target direction
     if dt2 > TINY:

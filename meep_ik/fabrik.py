@@ -264,7 +264,8 @@ def fabrik_solve(positions, rotations, lengths, origin, target, max_iterations=4
     positions: float32 (n, 3), root first; rotations: float32 (n, 4) world rotations x, y, z, w.
     After the position pass, bone i's rotation becomes ``delta * rotation`` where ``delta`` is
     the shortest arc from the bone's direction before to its direction after.  The tip joint has
-    no bone of its own and keeps its world rotation; a bone of zero length keeps its rotation.
+    no bone of its own and keeps its world rotation; a bone of zero length (shorter than 1e-12,
+    before or after the solve) keeps its rotation.
     The pre-solve pose is kept in a preallocated per-thread 64-joint scratch (longer chains
     allocate a temporary).
     Other arguments as in :func:`fabrik3d_solve_primitive`.  Returns :class:`FabrikResult`.

@@ -18,7 +18,8 @@ Status codes are bit flags (combine with ``|``, test with ``&``); ``reached`` is
                              pole on the root-target line, target along the plane normal):
                              a fallback plane is used, the target is still reached
 ``NON_UNIT_QUATERNION`` 32   an input quaternion was not unit length; it is used normalised
-                             (a zero quaternion counts as identity) and the outputs are unit
+                             (one of squared norm <= 1e-30, a zero one among them, counts as
+                             identity) and the outputs are unit
 ``PARTIAL_WEIGHT``     64    ``weight < 1``: blended short of the solution
 ``NON_FINITE``         128   NaN/inf in the limb's input (batch only: the single call raises),
                              or finite values whose squared lengths / norms overflow the float
@@ -63,8 +64,11 @@ _NAMES = (
 
 def status_names(status):
     """Readable names of the bits set in one status value: ``status_names(5)`` ->
-    ``['UNREACHABLE', 'TARGET_AT_ROOT']``; ``['OK']`` for 0."""
-    status = int(status)
+    ``['UNREACHABLE', 'TARGET_AT_ROOT']``; ``['OK']`` for 0.  ``status``: an int (or numpy
+    integer, e.g. an element of the batch's uint8 status array) in [0, 255]."""
+    status = V.integer("status", status, minimum=0)
+    if status > 255:
+        raise ValueError(f"status: expected a status value in [0, 255] (bit flags), got {status}")
     names = [n for bit, n in _NAMES if status & bit]
     return names or ["OK"]
 

@@ -474,6 +474,18 @@ def test_cone_limited_chain_toward_a_target_behind_the_root_keeps_its_bone_lengt
         np.testing.assert_allclose(bone_lengths(np.array(q)), lengths, rtol=1e-9)
 
 
+def test_rotation_reference_takes_a_zero_rotation_as_identity_like_the_kernel():
+    """A zero world rotation: the njit solve makes it identity times the arc; the reference
+    divided by its zero norm (found by a review)."""
+    before = np.array([[0, 0, 0], [0, 1, 0], [0, 2, 0]], f32)
+    rots = np.array([[0, 0, 0, 0], [0, 0, 0, 1], [0, 0, 0, 1]], f32)
+    P, Rt = before.copy(), rots.copy()
+    F.fabrik_solve(P, Rt, np.ones(2, f32), np.zeros(3, f32), np.array([1.5, 0, 0], f32), 20)
+    want = fabrik_rotations_reference(before.tolist(), P.astype(float).tolist(), rots.tolist())
+    np.testing.assert_allclose(Rt, np.array(want), atol=1e-6)
+    assert np.isfinite(Rt).all()
+
+
 def test_hinge_keeps_bones_in_plane_and_still_reaches():
     n = 4
     lengths = np.ones(n - 1, f32)

@@ -662,6 +662,11 @@ def test_status_names_and_warmup():
     assert status_names(UNREACHABLE | TARGET_AT_ROOT) == ["UNREACHABLE", "TARGET_AT_ROOT"]
     assert status_names(MISSED) == ["UNREACHABLE", "SOFTENED", "ZERO_LENGTH_BONE", "PARTIAL_WEIGHT",
                                     "NON_FINITE"]
+    assert status_names(np.uint8(5)) == ["UNREACHABLE", "TARGET_AT_ROOT"]
+    # values that are no status (found by a review: 256 read as OK, 1.9 and "1" as UNREACHABLE)
+    for bad, exc in ((256, ValueError), (-1, ValueError), (1.9, TypeError), ("1", TypeError)):
+        with pytest.raises(exc, match="status"):
+            status_names(bad)
     tb.warmup()
 
 

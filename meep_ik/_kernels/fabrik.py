@@ -528,7 +528,8 @@ def rotate_bones(before, after, rot):
     """World rotations follow their bones: rot[i] <- arc(before bone i -> after bone i) * rot[i].
 
     ``before``/``after`` (n, 3) joint positions, ``rot`` (n, 4).  float64 math.  The tip joint
-    has no bone and keeps its rotation; a bone of zero length before or after keeps its rotation.
+    has no bone and keeps its rotation; a bone of zero length (shorter than 1e-12) before or after
+    keeps its rotation.
     """
     for i in range(before.shape[0] - 1):
         bx = np.float64(before[i + 1, 0]) - before[i, 0]

@@ -127,7 +127,8 @@ def _from_unit_vectors(u, v):
 def fabrik_rotations_reference(before, after, rotations):
     """World rotations after a solve: bone i gets the shortest arc before->after times its rotation.
 
-    The tip joint and zero-length bones keep their rotation.  Returns a new list.
+    The tip joint and zero-length bones (shorter than 1e-12) keep their rotation; a zero
+    rotation counts as identity.  Returns a new list.
     """
     out = [tuple(float(c) for c in r) for r in rotations]
     for i in range(len(before) - 1):
@@ -137,5 +138,5 @@ def fabrik_rotations_reference(before, after, rotations):
             continue
         q = _qmul(_from_unit_vectors(_unit(b, b), _unit(a, a)), out[i])
         nq = math.sqrt(sum(x * x for x in q))
-        out[i] = tuple(x / nq for x in q)
+        out[i] = tuple(x / nq for x in q) if nq > 0.0 else (0.0, 0.0, 0.0, 1.0)
     return out

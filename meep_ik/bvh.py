@@ -325,7 +325,7 @@ def read_bvh(path_or_text, scale=1.0) -> BVH:
             i, k = np.argwhere(over)[0]
             t, no = rest[int(i) * width + big[int(k)]]
             raise ValueError(f"BVH line {no}: position value {t!r} (times scale {scale:g}) is "
-                             "not finite in float32")
+                             "not finite in float32 once added to its offset (limit 5e37)")
     n = len(names)
     lp = np.broadcast_to(off, (n_frames, n, 3)).copy()
     lr = np.zeros((n_frames, n, 4))

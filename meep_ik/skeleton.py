@@ -363,6 +363,9 @@ def _check_parents(parents, n=None):
         if parents.size and parents.dtype.kind not in "iu":
             raise TypeError(f"parents: expected an int array (n,), got dtype {parents.dtype}; "
                             "use np.asarray(parents, dtype=np.int32)")
+    if parents.dtype.kind == "u" and parents.size:
+        raise TypeError(f"parents: unsigned ints ({parents.dtype}) cannot hold -1 for a root; "
+                        "use np.asarray(parents, dtype=np.int32)")
     if parents.ndim != 1:
         raise ValueError("parents: expected a 1-D int array (n,), one parent index per bone")
     raw = parents
@@ -371,8 +374,6 @@ def _check_parents(parents, n=None):
         raise ValueError(f"parents: has {parents.shape[0]} bones but the pose has {n}")
     idx = np.arange(parents.shape[0])
     bad = (parents < -1) | (parents >= idx)
-    if raw.dtype.kind == "u":
-        bad |= parents < 0           # >= 2**63 wrapped round to negative: no parent index
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
         raise ValueError(f"parents: bone {i} has parent {int(raw[i])}; each parent must come "
@@ -594,7 +595,7 @@ class Skeleton:
             ax = np.array(world_axis, np.float64)
         except (TypeError, ValueError):
             raise TypeError(f"world_axis: expected 3 numbers, got {world_axis!r}") from None
-        key = ("rest_axes",) + tuple(ax.reshape(-1).tolist())
+        key = ("rest_axes", ax.shape) + tuple(ax.reshape(-1).tolist())
         if key not in self._cache:
             ln = float(np.linalg.norm(ax)) if ax.shape == (3,) else 0.0
             if not (ln > 0.0 and math.isfinite(ln)):

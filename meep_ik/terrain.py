@@ -90,7 +90,7 @@ _SORT_CELLS = 64
 _NO_IDX = np.empty(0, np.int64)
 _NO_SLOT = np.empty(0, np.int32)
 _NO_ROWS = np.empty((0, 3), np.float32)
-_NO_KEEP = np.empty((0, 3), np.float64)
+_NO_KEEP = np.empty((0, 4), np.float64)
 _F32_MAX = float(np.finfo(np.float32).max)
 
 
@@ -202,9 +202,11 @@ class Terrain:
         # sides, so a ray on the far border (outside the half-open [x0, x_max) of Embree and
         # of the heightfield kernel) is not nudged inside, and one on the near border (inside:
         # vertical rays there missed in the plain scene on some grid sizes) is retried
+        # (a mesh has no such border: its box is grown on every side)
         pad = 1e-4 * ext
+        far = np.array([-pad, pad, -pad]) if heights is not None else pad
         self._local_lo = (lo - self.center - pad).astype(np.float32)
-        self._local_hi = (hi - self.center + np.array([-pad, pad, -pad])).astype(np.float32)
+        self._local_hi = (hi - self.center + far).astype(np.float32)
         self._nudge = 2e-6 * ext                         # retry offset (see embree_retry_prep)
         # where an Embree hit may lie (see _K.embree_post): a grid's half-open x / z extent in
         # the traced frame, at the float32 border coordinates Embree sees; anywhere for a mesh
@@ -227,8 +229,9 @@ class Terrain:
         samples, all finite.  ``spacing`` is one number or ``(spacing_x, spacing_z)``, > 0.
         ``backend="auto"`` uses the njit heightfield path; ``"embree"`` traces its mesh.
         Heights spanning more than float32 holds around their mid-height (~6.8e38), or a grid
-        that wide, a spacing below 1e-30 or slopes (height step / spacing) beyond 1e15 are a
-        ``ValueError``.
+        that wide, a spacing below 1e-150 or slopes (height step / spacing) beyond 1e150 are a
+        ``ValueError``; the Embree backend also needs a spacing >= 1e-18 and slopes <= 1e15
+        (a ``ValueError`` naming ``backend`` at its first raycast).
         """
         h = _float_array("heights", heights, "(nx, nz)", 2)
         if h.shape[0] < 2 or h.shape[1] < 2:
@@ -255,21 +258,21 @@ class Terrain:
         if 0.5 * max(h.shape[0] - 1, h.shape[1] - 1) * float(sp.max()) > _F32_MAX:
             raise ValueError(f"spacing: the grid spans more than float32 (which Embree traces in) holds "
                              f"around its centre (~6.8e38); use a smaller spacing, got {sp.tolist()}")
-        if float(sp.min()) < 1e-30:
-            raise ValueError(f"spacing: below 1e-30, where the float32 vertex coordinates and the "
-                             f"normals' products no longer hold; rescale the grid (e.g. to another "
-                             f"unit), got {sp.tolist()}")
+        # the heightfield kernel squares slopes (height step / spacing) in float64: beyond
+        # 1e150 they overflow (spacing 1e-300 gave hits with zero normals); Embree, in float32,
+        # has its own, narrower limits (checked when its scene is built, see _build_scene)
         with np.errstate(over="ignore"):      # (a step beyond float32 is inf: too steep)
             step = max(float(np.abs(np.diff(h32, axis=0)).max()) / sp[0],
                        float(np.abs(np.diff(h32, axis=1)).max()) / sp[1])
-        if step > 1e15:
-            raise ValueError(f"spacing: slopes up to {step:.3g} (height step / spacing), beyond "
-                             f"the 1e15 whose squares the normals need; rescale the heights or "
-                             f"the spacing, got {sp.tolist()}")
+        if float(sp.min()) < 1e-150 or not step <= 1e150:
+            raise ValueError(f"spacing: slopes up to {step:.3g} (height step / spacing) with a "
+                             f"spacing of {float(sp.min()):.3g}: beyond the 1e150 / 1e-150 whose "
+                             f"squares float64 holds; rescale the heights or the spacing")
         o = o.copy()
         o[1] += shift
         t = cls(heights=h32, spacing=sp, origin=o, backend=backend)
         t._height_shift = shift
+        t._max_slope = step
         return t
 
     @classmethod
@@ -300,10 +303,12 @@ class Terrain:
             raise ValueError("vertices: the mesh spans more than float32 (which Embree traces in) holds "
                              "around its centre (~6.8e38); rescale it (e.g. to another unit)")
         f = f.astype(np.int32)
-        cr = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+        e1, e2 = v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]
+        cr = np.cross(e1, e2)
         area2 = np.linalg.norm(cr, axis=1)
-        scale = float(np.ptp(v, axis=0).max()) or 1.0
-        keep = area2 > 1e-12 * scale * scale
+        # degenerate: no area beyond the rounding of the cross product, relative to the
+        # triangle's own edges (not to the mesh: a 1 cm triangle on a 10 km mesh is real)
+        keep = area2 > 1e-10 * np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1)
         if not keep.any():
             raise ValueError("faces: every triangle is degenerate (zero area); nothing to hit")
         if backend == "heightfield":
@@ -374,18 +379,25 @@ class Terrain:
     def _embree(self):
         """The Embree scene for the main pass, built on first use (also after unpickling).
 
-        Not a robust scene: robust traversal costs ~25% more per ray (121 vs 97 ns for 1M
-        downward rays), and the few rays a plain scene lets through at shared edges and
-        vertices are misses, which the retry traces in a robust scene (``_embree_robust``).
+        On a grid not a robust scene: robust traversal costs ~25% more per ray (121 vs 97 ns
+        for 1M downward rays), and what a plain scene lets through at shared edges and
+        vertices of a single-valued surface is a miss or a suspect hit (see ``raycast``),
+        which the retry traces in a robust scene (``_embree_robust``).  A general mesh has no
+        such tell (a ray let through at a vertex meets the next layer from above, or the far
+        wall of a closed mesh: 1 in 6 rays aimed at the vertices of a platform over a floor,
+        1 in 12 on an icosphere), so it is traced in a robust scene from the start.
         """
         if self._scene is None:
             with self._lock:
                 if self._scene is None:
-                    self._scene = self._build_scene(robust=False)
+                    self._scene = self._build_scene(robust=self._heights is None)
         return self._scene
 
     def _embree_robust(self):
-        """The robust Embree scene for retried misses, built the first time a batch has one."""
+        """The robust Embree scene for retried misses, built the first time a batch has one
+        (a mesh's main scene)."""
+        if self._heights is None:
+            return self._embree()
         if self._robust_scene is None:
             self._embree()                          # local vertices and planes first
             with self._lock:
@@ -394,6 +406,14 @@ class Terrain:
         return self._robust_scene
 
     def _build_scene(self, robust):
+        if self._heights is not None:
+            # Embree's float32 intersection: on a grid of spacing below 1e-18 (products of
+            # two coordinates underflow) or slopes beyond 1e15 every ray missed
+            sp, slope = float(self._spacing.min()), getattr(self, "_max_slope", 0.0)
+            if sp < 1e-18 or slope > 1e15:
+                raise ValueError(f"backend: Embree cannot trace this grid (spacing {sp:.3g}, "
+                                 f"slopes up to {slope:.3g}; it needs spacing >= 1e-18 and "
+                                 f"slopes <= 1e15); use backend='heightfield'")
         EmbreeScene, TriangleMesh = _import_embree()
         scene = EmbreeScene(robust=robust)
         if self._local_vertices is None:
@@ -421,6 +441,9 @@ class Terrain:
     def __setstate__(self, state):
         self.__dict__.update(state)
         self._lock = threading.Lock()
+        if "_grid_lines" not in state:      # (pickled before the grid-line retry)
+            self._grid_lines = (np.empty(0) if self._heights is None else np.array(
+                [self._hit_box[0], self._hit_box[2], self._spacing[0], self._spacing[1]]))
 
     def __repr__(self):
         if self._heights is not None:
@@ -514,18 +537,20 @@ class Terrain:
         # retried below with the misses, for a nearer hit.  None on a grid under rays
         # straight down (faces wound up: no hit from below; vertical rays: no plane test)
         sus_sel = _NO_IDX
-        if not (self._heights is not None and d32.shape[0] == 1 and d32[0, 1] < 0
-                and d32[0, 0] == 0 and d32[0, 2] == 0):
+        grid = self._heights is not None
+        if grid and not (d32.shape[0] == 1 and d32[0, 1] < 0 and d32[0, 0] == 0
+                         and d32[0, 2] == 0):
             args = (valid, prim, o32, d32, tf, self.face_normals, self._plane_d, self._grid_lines)
             m = _K.embree_suspect_hits(*args, _NO_IDX, _NO_KEEP)
             if m:
-                sus_sel, sus_keep = np.empty(m, np.int64), np.empty((m, 3), np.float64)
+                sus_sel, sus_keep = np.empty(m, np.int64), np.empty((m, 4), np.float64)
                 _K.embree_suspect_hits(*args, sus_sel, sus_keep)
-        # misses over the terrain get a second look in the robust scene (the plain one lets
-        # rays through at shared edges and vertices), then, for what is still missed there,
+        # misses over the terrain get a second look in the robust scene (a grid's plain one
+        # lets rays through at shared edges and vertices; a mesh's main scene is the robust
+        # one, so it goes straight to the nudges), then, for what is still missed there,
         # nudged to one side and to the other (robust Embree, too, leaks at shared vertices:
         # 2 of 325,000 rays aimed at the vertices and edges of rough ground, one side alone)
-        for nudge in (0.0, self._nudge, -self._nudge):
+        for nudge in ((0.0,) if grid else ()) + (self._nudge, -self._nudge):
             args = (valid, prim, o32, d32, tf, self._local_lo, self._local_hi, nudge)
             m = _K.embree_retry_prep(*args, _NO_IDX, _NO_ROWS)
             if not m:
@@ -544,7 +569,7 @@ class Terrain:
                                        self.faces, prim, tf)
             if sus_sel.shape[0]:
                 _K.embree_suspect_recheck(sus_sel, sus_keep, prim, tf, o32, d32,
-                                          self.face_normals, self._plane_d)
+                                          self.face_normals, self._plane_d, nudge == 0.0)
         if sus_sel.shape[0]:
             _K.embree_suspect_restore(sus_sel, sus_keep, prim, tf)
         _K.embree_post(origins, o32, d32, valid, tf, prim, self.face_normals, self._plane_d,

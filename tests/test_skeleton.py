@@ -537,7 +537,8 @@ def test_rest_local_axes_refuses_a_zero_world_axis():
 
 def test_chain_parents_and_rest_axes_arguments_are_checked_by_name():
     """Found by a review: chain(-1, 2) wrapped round to the last bone, a uint64 parent of
-    2**64 - 1 wrapped to -1 (a root), rest_local_axes("abc") failed inside float()."""
+    2**64 - 1 wrapped to -1 (a root: unsigned parents, which cannot hold -1, are now a
+    TypeError), rest_local_axes("abc") failed inside float()."""
     h = humanoid_skeleton()
     with pytest.raises(ValueError, match="bone: expected an int >= 0"):
         h.chain(-1, 2)
@@ -548,7 +549,10 @@ def test_chain_parents_and_rest_axes_arguments_are_checked_by_name():
     parents = np.array([2 ** 64 - 1, 0, 1], np.uint64)
     lp = np.zeros((3, 3), np.float32)
     lr = np.tile(np.array([0, 0, 0, 1], np.float32), (3, 1))
-    with pytest.raises(ValueError, match="parents: bone 0 has parent 18446744073709551615"):
+    with pytest.raises(TypeError, match="parents: unsigned ints"):
         forward_kinematics(parents, lp, lr)
     with pytest.raises(TypeError, match="world_axis: expected 3 numbers"):
         h.rest_local_axes("abc")
+    h.rest_local_axes((0.0, 1.0, 0.0))             # cached: a (1, 3) axis is still refused
+    with pytest.raises(ValueError, match="world_axis"):
+        h.rest_local_axes([[0.0, 1.0, 0.0]])

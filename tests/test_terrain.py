@@ -392,18 +392,25 @@ def test_bad_construction_rules():
         Terrain.from_heightfield(np.zeros((2, 2), F), (1.0, -1.0))
     with pytest.raises(ValueError, match="origin"):
         Terrain.from_heightfield(np.zeros((2, 2), F), 1.0, origin=(0, 0))
-    # spacings float32 coordinates or the normals' products cannot hold (found by a review:
-    # 1e-300 gave zero normals, 1e-45 collapsed the Embree mesh): an error, not bad hits
+    # spacings and slopes whose squares float64 cannot hold (found by a review: spacing
+    # 1e-300 gave hits with zero normals): an error, not bad hits
     hills = np.array([[0.0, 1.0], [0.2, 0.4]], F)
-    for sp in (1e-300, 1e-45, (1.0, 1e-31)):
-        with pytest.raises(ValueError, match="spacing: below 1e-30"):
+    for sp in (1e-300, (1.0, 1e-151)):
+        with pytest.raises(ValueError, match="spacing: slopes up to"):
             Terrain.from_heightfield(hills, sp)
-    with pytest.raises(ValueError, match="spacing: slopes up to 1e\\+16"):
-        Terrain.from_heightfield(hills, 1e-16)
-    tiny = Terrain.from_heightfield(hills, 1e-12)            # slopes 1e12: still fine
-    o = np.array([[0.5e-12, 5.0, 0.25e-12]])
+    # what the heightfield kernel holds but Embree's float32 does not (spacing 1e-20: every
+    # ray missed; 1e-45: the mesh collapsed; slopes 1e16+): Embree names itself
+    o = np.array([[0.5, 5.0, 0.25]])
+    down = np.array([[0.0, -1.0, 0.0]])
+    for sp, h in ((1e-20, hills * 1e-20), (1e-45, hills), (1.0, hills * 1e17)):
+        t = Terrain.from_heightfield(h, sp)
+        r = t.raycast(o * [sp, h.max() + 1.0, sp], down, backend="heightfield")
+        assert r.hit[0] and abs(np.linalg.norm(r.normal[0]) - 1.0) < 1e-6, sp
+        with pytest.raises(ValueError, match="backend: Embree cannot trace this grid"):
+            t.raycast(o * [sp, h.max() + 1.0, sp], down, backend="embree")
+    tiny = Terrain.from_heightfield(hills * 1e-17, 1e-17)     # both backends still fine
     for be in ("heightfield", "embree"):
-        r = tiny.raycast(o, np.array([[0.0, -1.0, 0.0]]), backend=be)
+        r = tiny.raycast(o * [1e-17, 1.0, 1e-17], down, backend=be)
         assert r.hit[0] and abs(np.linalg.norm(r.normal[0]) - 1.0) < 1e-6, be
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 0, 1]], float)
     with pytest.raises(ValueError, match="faces: the mesh is empty"):
@@ -614,9 +621,10 @@ def test_no_leaks_at_vertices_and_edges_of_rough_ground():
         # grid line or diagonal, from above after leaking out again (found by a review: 1,000
         # of these 65,000 rays at [0, -1, 1]; a float64 brute force says the heightfield
         # kernel is right on every ray that clearly crosses the ground).  Where the two
-        # differ, the ray must not lie clearly under the ground between the two distances
-        # (that is a leak); a ray that touches a peak exactly at a vertex or grazes the
-        # ground (within 1e-5) may count the touch or not (a few thousand rays here).
+        # differ, the ray must nowhere lie clearly under the ground between the two distances
+        # (the farther one skipped a crossing: a leak); a ray that touches a peak exactly at
+        # a vertex or grazes the ground (within 1e-5) may count the touch or not (a few
+        # thousand rays here).
         a, b = got["embree"], got["heightfield"]
         both = a.hit & b.hit
         apart = np.flatnonzero(inner & both & (np.abs(a.distance - b.distance) > 1e-3))
@@ -626,7 +634,7 @@ def test_no_leaks_at_vertices_and_edges_of_rough_ground():
         ts = t0 + 1e-4 + (t1 - t0 - 2e-4) * s
         p = o[apart, None].astype(np.float64) + ts[..., None] * d[apart, None].astype(np.float64)
         below = p[..., 1] - _surface(h, 0.5, p[..., 0], p[..., 2])
-        leaked = below.max(axis=1) < -1e-5
+        leaked = below.min(axis=1) < -1e-5
         assert not leaked.any(), (dvec, np.count_nonzero(leaked), a.distance[apart][leaked][:5],
                                   b.distance[apart][leaked][:5])
         assert (a.hit == b.hit)[inner].all()
@@ -668,7 +676,7 @@ def test_vertical_rays_on_the_near_border_hit(shape):
 def test_rays_from_below_the_ground_keep_their_hit():
     """A ray that starts under the ground and goes up hits the surface from below: the
     retry of hits from below (for rays let through the ground) finds nothing nearer and
-    gives back the very same hit, on a grid and on a mesh."""
+    gives the hit back, at the surface (distance 0.5), on a grid and on a mesh."""
     rng = np.random.default_rng(4)
     t = wavy(n=32, spacing=1.0)
     m = 4000
@@ -683,6 +691,76 @@ def test_rays_from_below_the_ground_keep_their_hit():
         assert r.hit.all()
         np.testing.assert_allclose(r.distance, 0.5, atol=1e-4)
         assert (np.einsum("ij,ij->i", r.normal, d) < 0).all()      # facing the ray
+
+
+def _square_grid_mesh(n, y0, xz0, step):
+    i, k = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    v = np.column_stack([xz0 + i.ravel() * step, np.full(n * n, y0), xz0 + k.ravel() * step])
+    a = (np.arange(n - 1)[:, None] * n + np.arange(n - 1)[None, :]).ravel()
+    f = np.concatenate([np.stack([a, a + 1, a + n + 1], 1), np.stack([a, a + n + 1, a + n], 1)])
+    return v, f
+
+
+def test_mesh_rays_at_the_vertices_of_an_upper_layer_hit_it():
+    """A general mesh: a platform 3 m over a floor.  Slanted rays aimed at the platform's
+    vertices went through it in the plain Embree scene and met the floor from above (no tell:
+    681 of 4,050; found by a review).  A mesh is traced in the robust scene: every ray hits
+    the platform, at distance 2."""
+    vg, fg = _square_grid_mesh(11, 0.0, 0.0, 2.0)
+    vd, fd = _square_grid_mesh(11, 3.0, 5.0, 1.0)
+    t = Terrain.from_mesh(np.vstack([vg, vd]), np.vstack([fg, fd + len(vg)]))
+    tg = np.array([p for j, p in enumerate(vd) if 0 < j // 11 < 10 and 0 < j % 11 < 10])
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        a = np.radians(rng.uniform(5, 60, len(tg)))
+        az = rng.uniform(0, 2 * np.pi, len(tg))
+        d = np.column_stack([np.sin(a) * np.cos(az), -np.cos(a), np.sin(a) * np.sin(az)])
+        r = t.raycast(tg - 2.0 * d, d)
+        assert r.hit.all()
+        np.testing.assert_allclose(r.distance, 2.0, atol=1e-5)
+
+
+def test_mesh_rays_near_its_far_side_are_retried_like_the_near_side():
+    """The retry box was shrunk on the far x / z sides for meshes too (a grid's half-open
+    rule): rays the plain scene let through near a mesh's max-x side were never retried
+    (446 of 3,800 aimed at vertices 1 mm inside it missed; found by a review)."""
+    xs = np.array([0.0, 0.001, 5.0, 10.0, 15.0, 19.999, 20.0])
+    zs = np.linspace(0.0, 20.0, 21)
+    X, Z = np.meshgrid(xs, zs, indexing="ij")
+    v = np.column_stack([X.ravel(), np.zeros(X.size), Z.ravel()])
+    nz = len(zs)
+    a = (np.arange(len(xs) - 1)[:, None] * nz + np.arange(nz - 1)[None, :]).ravel()
+    f = np.concatenate([np.stack([a, a + 1, a + nz + 1], 1), np.stack([a, a + nz + 1, a + nz], 1)])
+    t = Terrain.from_mesh(v, f)
+    rng = np.random.default_rng(1)
+    for x in (0.001, 19.999):
+        tg = np.column_stack([np.full(19, x), np.zeros(19), zs[1:-1]])
+        for _ in range(40):
+            a_ = np.radians(rng.uniform(5, 60, 19))
+            az = rng.uniform(0, 2 * np.pi, 19)
+            d = np.column_stack([np.sin(a_) * np.cos(az), -np.cos(a_), np.sin(a_) * np.sin(az)])
+            r = t.raycast(tg - 2.0 * d, d)
+            assert r.hit.all(), (x, np.count_nonzero(~r.hit))
+
+
+def test_small_real_triangles_of_a_large_mesh_are_kept():
+    """Degenerate means no area for the triangle's own size: a 1 cm cube over a 10 km
+    ground used to be dropped (the threshold was relative to the whole mesh; found by a
+    review), and the ray met the ground."""
+    trimesh = pytest.importorskip("trimesh")
+    ground_v = np.array([[-5e3, 0, -5e3], [5e3, 0, -5e3], [5e3, 0, 5e3], [-5e3, 0, 5e3]], float)
+    ground_f = np.array([[0, 2, 1], [0, 3, 2]])
+    box = trimesh.creation.box(extents=(0.01, 0.01, 0.01))
+    v = np.vstack([ground_v, np.asarray(box.vertices) + [0.0, 1.0, 0.0]])
+    f = np.vstack([ground_f, np.asarray(box.faces) + 4])
+    t = Terrain.from_mesh(v, f)
+    assert t.faces.shape[0] == 14
+    r = t.raycast(np.array([[0.0, 2.0, 0.0]]), np.array([[0.0, -1.0, 0.0]]))
+    assert r.hit[0] and abs(r.distance[0] - 0.995) < 1e-5
+    # a sliver whose area is rounding is still dropped
+    m = Terrain.from_mesh(np.array([[0, 0, 0], [1, 0, 0], [2, 1e-17, 0], [0, 0, 1]], float),
+                          np.array([[0, 1, 2], [0, 3, 1]]))
+    assert m.faces.shape[0] == 1
 
 
 def test_rays_grazing_the_outer_border_agree():

@@ -149,7 +149,7 @@ def test_unreachable_target_extends_limb_toward_it():
 @pytest.mark.parametrize("times", [1.01, 2.5])
 def test_eps_beyond_the_shorter_bone_gives_a_distance_the_bones_span(seed, times):
     """An eps above the shorter bone empties [||ab|-|bc|| + eps, |ab|+|bc| - eps]: the target
-    distance is then |ab|+|bc| - eps, or the folded ||ab|-|bc|| where that is shorter, with
+    distance is then |ab|+|bc| - eps, but never below the folded ||ab|-|bc||, with
     unit rotations (beyond twice the shorter bone it used to be a distance no triangle has:
     frames that were not orthonormal, NaN for eps 1e20 on bones of 5e18 and 1; found by a
     review).  Single, batch and reference agree."""

@@ -431,28 +431,35 @@ def constrain_dir(dx, dy, dz, rx, ry, rz, cone, hx, hy, hz):
         dx, dy, dz = v_normalize(dx - k * hx, dy - k * hy, dz - k * hz, rx, ry, rz)
     if cone < math.pi:
         hinged = hx * hx + hy * hy + hz * hz > 0.0
-        if not hinged:       # (r comes from float32 rows: unit only to ~1e-7; see below)
-            rx, ry, rz = v_normalize(rx, ry, rz, rx, ry, rz)
         cosang = v_dot(dx, dy, dz, rx, ry, rz)
         cmax = math.cos(cone)
         if cosang < cmax:
+            near = False
+            if cosang < -0.5:
+                # d (nearly) opposite r: d - (d . r) r is then mostly rounding, partly along r
+                # (and r, from float32 rows, is unit only to ~1e-7): r renormalised, the part
+                # across r projected out once more, and within 1e-6 rad of -r (any side is as
+                # good) the fallback f, so that r cos + q sin stays unit (it was not: bones
+                # 35-70% long for targets behind the root; found by a review).  Only here, so
+                # every other clamped bone keeps its bits.
+                if not hinged:
+                    rx, ry, rz = v_normalize(rx, ry, rz, rx, ry, rz)
+                    cosang = v_dot(dx, dy, dz, rx, ry, rz)
+                qx, qy, qz = dx - cosang * rx, dy - cosang * ry, dz - cosang * rz
+                k = v_dot(qx, qy, qz, rx, ry, rz)
+                qx, qy, qz = qx - k * rx, qy - k * ry, qz - k * rz
+                near = qx * qx + qy * qy + qz * qz <= 1e-12
+            else:
+                qx, qy, qz = dx - cosang * rx, dy - cosang * ry, dz - cosang * rz
             if hinged:
                 # in the hinge plane the only way to turn is about h
                 fx, fy, fz = hy * rz - hz * ry, hz * rx - hx * rz, hx * ry - hy * rx
             else:
                 fx, fy, fz = v_any_perpendicular(rx, ry, rz)
-            # q: the unit part of d across r.  For d (nearly) opposite r, d - (d . r) r is
-            # mostly rounding, partly along r: projected out once more, and below 1e-6 (d
-            # within 1e-6 rad of -r, where any side is as good) the fallback f, so that
-            # r cos + q sin stays unit (it was not: bones 35-70% long for targets behind the
-            # root, found by a review)
-            qx, qy, qz = dx - cosang * rx, dy - cosang * ry, dz - cosang * rz
-            k = v_dot(qx, qy, qz, rx, ry, rz)
-            qx, qy, qz = qx - k * rx, qy - k * ry, qz - k * rz
-            if qx * qx + qy * qy + qz * qz > 1e-12:
-                qx, qy, qz = v_normalize(qx, qy, qz, fx, fy, fz)
-            else:
+            if near:
                 qx, qy, qz = fx, fy, fz
+            else:
+                qx, qy, qz = v_normalize(qx, qy, qz, fx, fy, fz)
             smax = math.sin(cone)
             dx, dy, dz = rx * cmax + qx * smax, ry * cmax + qy * smax, rz * cmax + qz * smax
     return dx, dy, dz

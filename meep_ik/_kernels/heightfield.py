@@ -290,7 +290,9 @@ def embree_suspect_hits(valid, prim, o32, d32, tfar, face_normals, plane_d, grid
     of a grid line or cell diagonal (every crossing there is on an edge: ~1 in 300 such rays
     aimed at vertices of rough ground).  Suspects are (1), and on a grid (``grid`` = local
     ``x_lo, z_lo, dx, dz``; empty for a mesh) every slanted ray within 1e-4 cell of such a
-    plane.  A ray that starts under the ground hits from below too, rightly: the retry then
+    plane.  For grids: on a general mesh (traced in a robust scene from the start, see
+    ``Terrain._embree``) a leak meets the next layer from above, and (1) flags half the hits
+    on any closed mesh.  A ray that starts under the ground hits from below too, rightly: the retry then
     finds nothing nearer and ``embree_suspect_restore`` puts its hit back.  Per suspect ray i:
     ``sel[j] = i``, ``keep[j] = (prim[i], tfar[i])``, then ``prim[i] = -1`` and ``tfar[i]`` =
     the hit's plane distance (float64, clamped to ``[0, tfar]``, as ``embree_post`` computes
@@ -332,6 +334,7 @@ def embree_suspect_hits(valid, prim, o32, d32, tfar, face_normals, plane_d, grid
             keep[m, 1] = np.float64(tfar[i])
             t = np.float32(min(max(select(den != 0.0, h / den, 0.0), 0.0), np.float64(tfar[i])))
             keep[m, 2] = t
+            keep[m, 3] = select(den * ny > 0.0, 1.0, 0.0)
             tfar[i] = t
             prim[i] = -1
         m += 1
@@ -339,18 +342,28 @@ def embree_suspect_hits(valid, prim, o32, d32, tfar, face_normals, plane_d, grid
 
 
 @jit
-def embree_suspect_recheck(sel, keep, prim, tfar, o32, d32, face_normals, plane_d):
+def embree_suspect_recheck(sel, keep, prim, tfar, o32, d32, face_normals, plane_d, first):
     """After a retry pass, per suspect ray (``embree_suspect_hits``) with a hit ``p`` at ``t``:
     nearer than its best hit so far (by more than 8 float32 ulps of the ray's scale) and
     from above: kept.  Nearer and from below: that becomes the best hit (``keep``), and the
     ray looks again before it (``prim = -1``, ``tfar = t``: the robust scene, too, can leak
-    at a vertex).  Not nearer (the same exit, met on the neighbouring triangle): it looks
-    again."""
+    at a vertex).  Not nearer (the same exit, met on the neighbouring triangle): after the
+    ``first`` (robust, un-nudged) pass a best hit from above is settled there (restored: the
+    robust scene found nothing before it; rays along grid lines then cost one robust trace,
+    not three; ``keep[j, 3] = 2`` marks it), one from below looks again in the nudged
+    passes.  A hit kept as nearer and from above is final too (``prim >= 0``: the later
+    passes retry only ``prim < 0``), but is checked again after them: still nearer."""
     one_dir = d32.shape[0] == 1
     for j in range(sel.shape[0]):
         i = sel[j]
         p = prim[i]
+        if keep[j, 3] == 2.0:                    # settled
+            continue
         if p < 0:
+            if first and keep[j, 3] == 0.0:      # nothing at all before it: settled too
+                prim[i] = np.int64(keep[j, 0])
+                tfar[i] = np.float32(keep[j, 1])
+                keep[j, 3] = 2.0
             continue
         kd = select(one_dir, 0, i)
         ox = np.float64(o32[i, 0])
@@ -367,8 +380,13 @@ def embree_suspect_recheck(sel, keep, prim, tfar, o32, d32, face_normals, plane_
             if den * ny > 0.0:
                 keep[j, 0] = p
                 keep[j, 2] = np.float32(t)
+                keep[j, 3] = 1.0
                 tfar[i] = np.float32(t)
                 prim[i] = -1
+        elif first and keep[j, 3] == 0.0:
+            prim[i] = np.int64(keep[j, 0])
+            tfar[i] = np.float32(keep[j, 1])
+            keep[j, 3] = 2.0
         else:
             prim[i] = -1
 

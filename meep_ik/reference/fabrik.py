@@ -25,20 +25,26 @@ def _constrain(d, r, cone, h):
         k = _dot(d, h)
         d = _unit(_add_scaled(d, h, -k), r)
     if cone < math.pi:
-        if not hinge:
-            r = _unit(r, r)
         c = _dot(d, r)
         cmax = math.cos(cone)
         if c < cmax:
+            q = _add_scaled(d, r, -c)
+            near = False
+            if c < -0.5:
+                # d (nearly) opposite r: the part of d across r is mostly rounding; r
+                # renormalised, that part projected twice, and within 1e-6 rad of -r (any
+                # side is as good) the fallback
+                if not hinge:
+                    r = _unit(r, r)
+                    c = _dot(d, r)
+                q = _add_scaled(d, r, -c)
+                q = _add_scaled(q, r, -_dot(q, r))
+                near = _dot(q, q) <= 1e-12
             if hinge:
                 f = (h[1] * r[2] - h[2] * r[1], h[2] * r[0] - h[0] * r[2], h[0] * r[1] - h[1] * r[0])
             else:
                 f = _perpendicular(r)
-            # the part of d across r, projected twice (for d nearly opposite r it is mostly
-            # rounding); within 1e-6 rad of -r, where any side is as good, the fallback f
-            q = _add_scaled(d, r, -c)
-            q = _add_scaled(q, r, -_dot(q, r))
-            q = _unit(q, f) if _dot(q, q) > 1e-12 else f
+            q = f if near else _unit(q, f)
             s = math.sin(cone)
             d = (r[0] * cmax + q[0] * s, r[1] * cmax + q[1] * s, r[2] * cmax + q[2] * s)
     return d

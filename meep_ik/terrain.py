@@ -37,7 +37,8 @@ one step per grid cell it crosses inside the terrain's height band (~55-65 ns fo
 contact step's short rays, ~115 ns for 1.5 m rays at 30 degrees on 0.5 m cells).  Misses
 over the terrain get more Embree calls (see below), usually empty.
 
-The main pass traces a plain Embree scene (a robust one costs ~25% more per ray).  A plain
+On a grid the main pass traces a plain Embree scene (a robust one costs ~25% more per
+ray); a general mesh is traced in a robust scene from the start (see below).  A plain
 scene can let rays through where they meet shared triangle edges or vertices exactly, so a
 valid ray that misses although it crosses the terrain's box is traced again in a robust
 scene (built the first time a batch needs it), and so is a ray whose hit may lie past such
@@ -45,9 +46,11 @@ a leak, up to that hit: one that meets its triangle from below (a ray let throug
 ground hits the ground behind from below) and, on a grid, a slanted ray in the vertical
 plane of a grid line or cell diagonal (where every crossing is on an edge, a ray can leak
 out again and hit from above); the retry keeps a hit only if it is nearer, so a ray that
-really starts under the ground keeps its hit (the check costs ~6-10 ns per ray, and up to
-3 robust traces per ray that starts under the ground; none for rays straight down on a
-grid).  Even a robust scene leaks at shared vertices now and then (seen here: 1 in ~4,000
+really starts under the ground keeps its hit (the check costs ~6-10 ns per ray, one
+robust trace per ray in such a plane, up to 3 per ray that starts under the ground; none
+for rays straight down).  A general mesh has no such tell (a ray let through at a vertex
+meets the next layer from above, or a closed mesh's far wall), hence its robust main pass;
+about 1 in 700 rays aimed exactly at a vertex of a closed mesh still reach the far side.  Even a robust scene leaks at shared vertices now and then (seen here: 1 in ~4,000
 rays aimed at grid vertices at 45 degrees), so what is still missed is traced once more with the origin nudged sideways by 2e-6 x the terrain size,
 then once more nudged to the other side; a nudged hit counts only where the original ray
 itself meets that triangle (checked in float64 to one float32 ulp, its distance taken from

@@ -14,7 +14,7 @@ import sys
 import numpy as np
 from matplotlib import cbook
 
-from meep_ik.demo import legs_on_terrain
+from meep_ik.demo import legs_ok, legs_on_terrain
 
 
 def main(characters=2000):
@@ -24,4 +24,7 @@ def main(characters=2000):
 
 
 if __name__ == "__main__":
-    main(int(sys.argv[1]) if len(sys.argv) > 1 else 2000)
+    n = int(sys.argv[1]) if len(sys.argv) > 1 else 2000
+    err, tilt, _, _ = main(n)
+    if not legs_ok(err, tilt, 2 * n):
+        sys.exit("CHECK FAILED: ankles off their contacts or feet off the ground normal")

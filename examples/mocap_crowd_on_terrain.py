@@ -20,6 +20,7 @@ from matplotlib import cbook
 from meep_ik import Terrain
 from meep_ik.bvh import read_bvh
 from meep_ik.ecs import IKConstraint, InverseKinematics, InverseKinematicsSystem, Mesh, Pose, World
+from meep_ik.two_bone import MISSED
 
 CMU_BVH = "/usr/share/assimp/models/BVH/01_01.bvh"
 CMU_UNIT = 0.0564            # metres per BVH unit in the CMU clips
@@ -87,7 +88,7 @@ def main(characters=50, frames=60, out=print):
         # independent check: forward kinematics of each output pose (float64)
         world_poses = {id(m): m.world_pose(dtype=np.float64) for m in meshes}
         r2, r1 = system.frame.reports["2BIK"], system.frame.reports["1BSA"]
-        ok = r2.written & (r2.weight > 0.999) & ((r2.status & 1) == 0) & ~r2.clamped
+        ok = r2.written & (r2.weight > 0.999) & ((r2.status & MISSED) == 0) & ~r2.clamped
         reached += int(r2.written.sum())
         placed_counts.append(int(ok.sum()))
         for i, p in enumerate(system.queues["2BIK"]):
@@ -120,4 +121,6 @@ def main(characters=50, frames=60, out=print):
 
 
 if __name__ == "__main__":
-    main(*(int(a) for a in sys.argv[1:3]))
+    errs, tilts = main(*(int(a) for a in sys.argv[1:3]))
+    if not (len(errs) and len(tilts) and errs.max() < 1e-4 * 0.9 and tilts.max() < np.degrees(1e-3)):
+        sys.exit("CHECK FAILED: no placed feet, ankles off their contacts or feet off the normal")

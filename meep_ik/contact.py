@@ -92,9 +92,21 @@ def terrain_contacts(terrain, parent_positions, bone_positions, limb_lengths, of
     world up axis (any length): ground faces it (a hit whose normal points away from it is no
     contact), a zero parent -> bone vector casts ray 1 straight down it, and an item without
     contact gets it as normal; with a heightfield terrain it needs a +y component (ValueError
-    otherwise).
+    otherwise).  A bone under the ground (up to a limb length) is found by ray 1 from its
+    parent, so the parent must be above the ground: with it under the surface too, ray 1
+    meets nothing and the item gets no contact (influence 0).
     Returns :class:`Contacts`.  Cost: two ``Terrain.raycast`` calls plus ~10 ns per item.
     """
+    return _contacts(terrain, parent_positions, bone_positions, limb_lengths, offset, distance,
+                     out, backend, up, "out")
+
+
+def _contacts(terrain, parent_positions, bone_positions, limb_lengths, offset, distance, out,
+              backend, up, out_name):
+    """:func:`terrain_contacts`, its ``out`` named ``out_name`` in errors."""
+    from .terrain import Terrain          # (terrain imports nothing from here; lazily all the same)
+    if not isinstance(terrain, Terrain):
+        raise TypeError(f"terrain: expected a meep_ik.Terrain, got {type(terrain).__name__}")
     dt, n = V.point_pair("parent_positions", parent_positions, "bone_positions", bone_positions)
     ux, uy, uz = _up_axis(up, terrain)
     for name, a in (("parent_positions", parent_positions), ("bone_positions", bone_positions)):
@@ -114,14 +126,15 @@ def terrain_contacts(terrain, parent_positions, bone_positions, limb_lengths, of
                        np.empty(n, dt))
     else:
         if not isinstance(out, tuple) or len(out) != 4:
-            raise TypeError("out: expected a tuple (point, normal, hit, influence) of arrays")
+            raise TypeError(f"{out_name}: expected a tuple (point, normal, hit, influence) of "
+                            "arrays")
         out = Contacts(*out)
-        V.array("out.point", out.point, (n, 3), dt, writable=True)
-        V.array("out.normal", out.normal, (n, 3), dt, writable=True)
-        V.array("out.hit", out.hit, (n,), np.bool_, writable=True)
-        V.array("out.influence", out.influence, (n,), dt, writable=True)
-        V.no_alias([("out.point", out.point), ("out.normal", out.normal), ("out.hit", out.hit),
-                    ("out.influence", out.influence)],
+        names = [f"{out_name}.{f}" for f in Contacts._fields]
+        V.array(names[0], out.point, (n, 3), dt, writable=True)
+        V.array(names[1], out.normal, (n, 3), dt, writable=True)
+        V.array(names[2], out.hit, (n,), np.bool_, writable=True)
+        V.array(names[3], out.influence, (n,), dt, writable=True)
+        V.no_alias(list(zip(names, out)),
                    [("parent_positions", parent_positions), ("bone_positions", bone_positions),
                     ("limb_lengths", limb), ("offset", off), ("distance[0]", dmin),
                     ("distance[1]", dmax)])

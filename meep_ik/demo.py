@@ -35,7 +35,9 @@ def _arm_demo(out):
     for j, (p0, p1, q) in enumerate(zip(before, positions, rotations)):
         out(f"  joint {j}: {_r(p0)} -> {_r(p1)}  rotation {_r(q)}")
     kept = np.linalg.norm(np.diff(positions, axis=0), axis=1)
-    out(f"  bone lengths after: {_r(kept, 5)} (kept: {bool(np.allclose(kept, lengths, rtol=1e-5))})")
+    ok = bool(np.allclose(kept, lengths, rtol=1e-5))
+    out(f"  bone lengths after: {_r(kept, 5)} (kept: {ok})")
+    return ok and np.sqrt(res.distance_sq) < 5e-4
 
 
 def _crowd_demo(out):
@@ -63,8 +65,10 @@ def _crowd_demo(out):
         f"({dt / m * 1e9:.0f} ns per chain)")
     out(f"  reachable targets: {int(reachable.sum())}, median tip error {np.median(err[reachable]) * 1000:.4f} mm, "
         f"mean passes {res.iterations[reachable].mean():.2f}")
+    straight = bool((res.iterations[~reachable] == 0).all())
     out(f"  unreachable targets: {int((~reachable).sum())}, chains laid straight toward them "
-        f"(0 passes: {bool((res.iterations[~reachable] == 0).all())})")
+        f"(0 passes: {straight})")
+    return straight and np.median(err[reachable]) < 1e-3
 
 
 def legs_on_terrain(heights, spacing, characters, out=print, label="procedural ground"):
@@ -79,6 +83,7 @@ def legs_on_terrain(heights, spacing, characters, out=print, label="procedural g
     foot tilts in degrees of the placed legs, contacts, foot rotations).
     """
     from meep_ik import Terrain, align_bones, terrain_contacts, two_bone_ik_batch
+    from meep_ik.two_bone import MISSED
     from meep_ik.quat import q_conj, q_mul, q_rotate
 
     f32 = np.float32
@@ -124,7 +129,7 @@ def legs_on_terrain(heights, spacing, characters, out=print, label="procedural g
     B2 = A + q_rotate(A_w, q_rotate(q_conj(a_gr), B - A))
     C2 = B2 + q_rotate(B_w, q_rotate(q_conj(b_gr), C - B))
     placed = contacts.hit & (contacts.influence > 0.999)
-    reached = placed & ((status & 1) == 0)
+    reached = placed & ((status & MISSED) == 0)
     err = np.linalg.norm(C2 - contacts.point, axis=1)
     foot_up = q_rotate(feet.astype(float), np.broadcast_to(up, (n, 3)).astype(float))
     nrm = contacts.normal.astype(float)                 # angle by atan2 in float64
@@ -146,10 +151,12 @@ def ecs_crowd(heights, spacing, characters, out=print):
     """One ECS frame: ``characters`` humanoids (``humanoid_skeleton``), each with 2BIK and
     1BSA on both feet, on the ground ``heights``; ``InverseKinematicsSystem.update`` solves all
     of them in one batch per solver.  Checks each placed ankle against its contact point by
-    forward kinematics of the output pose.  Returns the ankle errors (m)."""
+    forward kinematics of the output pose.  Returns the ankle errors (m) of the placed feet
+    (full weight, reached) and the number of feet written."""
     from meep_ik import Terrain
     from meep_ik.ecs import IKConstraint, InverseKinematics, InverseKinematicsSystem, Mesh, World
     from meep_ik.skeleton import humanoid_skeleton
+    from meep_ik.two_bone import MISSED
 
     world = World(terrain=Terrain.from_heightfield(heights, spacing=spacing))
     system = world.add_system(InverseKinematicsSystem())
@@ -175,13 +182,13 @@ def ecs_crowd(heights, spacing, characters, out=print):
     feet = [rig.bone_by_type(f"foot-{s}") for s in ("left", "right")]
     ankles = np.array([m.world_pose(dtype=np.float64)[0][feet] for m in meshes]).reshape(-1, 3)
     # problems are queued entity by entity in constraint order: left, then right foot
-    placed = rep.written & (rep.weight > 0.999) & ((rep.status & 1) == 0)
+    placed = rep.written & (rep.weight > 0.999) & ((rep.status & MISSED) == 0)
     err = np.linalg.norm(ankles - rep.contacts.point, axis=1)[placed]
     out(f"ECS crowd: {characters} humanoids x 4 constraints (2BIK + 1BSA per foot), one "
         f"InverseKinematicsSystem.update in {dt * 1e3:.1f} ms ({dt / characters * 1e6:.1f} us per entity)")
     out(f"  feet placed: {int(rep.written.sum())} of {2 * characters}; ankle-to-contact error by "
         f"forward kinematics of the output pose: max {err.max() * 1e3:.4f} mm")
-    return err
+    return err, int(rep.written.sum())
 
 
 def procedural_heights(nx=240, nz=240, spacing=0.5):
@@ -192,9 +199,24 @@ def procedural_heights(nx=240, nz=240, spacing=0.5):
     return h.astype(np.float32)
 
 
+def legs_ok(err, tilt, n_legs, limb=0.9):
+    """The checks of a ``legs_on_terrain`` frame: at least 30% of the legs reach their contact
+    (the rest hover or cannot reach), every reaching ankle on its contact within 1e-4 of the
+    limb, every placed foot within 1e-4 rad of the ground normal."""
+    return (len(err) >= 0.3 * n_legs and float(err.max()) < 1e-4 * limb
+            and float(tilt.max()) < np.degrees(1e-4))
+
+
 def main(argv=None, out=print):
-    _arm_demo(out)
-    _crowd_demo(out)
-    legs_on_terrain(procedural_heights(), 0.5, 1000, out)
-    ecs_crowd(procedural_heights(120, 120), 0.5, 200, out)
-    return 0
+    """Run the four parts; returns 0, or 1 (and says which) when a check by forward
+    kinematics fails.  ``argv``: no options (ignored)."""
+    checks = {"FABRIK arm": _arm_demo(out), "FABRIK crowd": _crowd_demo(out)}
+    err, tilt, _, _ = legs_on_terrain(procedural_heights(), 0.5, 1000, out)
+    checks["feet on procedural ground"] = legs_ok(err, tilt, 2000)
+    err, written = ecs_crowd(procedural_heights(120, 120), 0.5, 200, out)
+    checks["ECS crowd"] = (written >= 0.9 * 400 and len(err) >= 0.3 * 400
+                           and float(err.max()) < 1e-4 * 0.9)
+    failed = [k for k, ok in checks.items() if not ok]
+    for k in failed:
+        out(f"CHECK FAILED: {k}")
+    return 1 if failed else 0

@@ -51,7 +51,7 @@ import numpy as np
 from . import _validate as V
 from ._kernels import heightfield as _HK
 from ._kernels import one_bone as _K
-from .contact import Contacts, terrain_contacts
+from .contact import Contacts, _contacts
 
 __all__ = ["align_bones", "align_bones_to_terrain", "warmup"]
 
@@ -192,11 +192,14 @@ def align_bones_to_terrain(terrain, rotations, axes, parent_positions, bone_posi
     st, _, lim, out, inplace = _check_align(rotations, axes, np.zeros((n, 3), np.float32),
                                             strength, None, limit, parent_rotations, out)
     if isinstance(contacts, tuple) and all(isinstance(a, np.ndarray) for a in contacts):
+        # (the contact step writes these before the alignment reads its own inputs)
         V.no_alias([(f"contacts.{f}", a) for f, a in zip(Contacts._fields, contacts)],
                    [("rotations", rotations), ("out", out), ("axes", axes),
-                    ("parent_rotations", parent_rotations)])
-    c = terrain_contacts(terrain, parent_positions, bone_positions, limb_lengths, offset=offset,
-                         distance=distance, out=contacts, backend=backend, up=up)
+                    ("parent_rotations", parent_rotations)]
+                   + [(k, a) for k, a in (("strength", st), ("limit", lim))
+                      if isinstance(a, np.ndarray)])
+    c = _contacts(terrain, parent_positions, bone_positions, limb_lengths, offset, distance,
+                  contacts, backend, up, "contacts")
     normals = c.normal if c.normal.dtype == np.float32 else c.normal.astype(np.float32)
     infl = c.influence if c.influence.dtype == np.float32 else c.influence.astype(np.float32)
     if n > 0:

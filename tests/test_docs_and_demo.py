@@ -37,6 +37,21 @@ def test_main_job_reports_reach_and_kept_lengths():
     assert ecs and int(ecs.group(1)) > 0.9 * int(ecs.group(2)) and float(ecs.group(3)) < 0.09
 
 
+def test_main_job_fails_when_a_solver_is_broken(monkeypatch):
+    """``python -m meep_ik`` returned 0 whatever its checks printed (found by a review: a
+    no-op two-bone solve still exited 0); now 1, naming the failed part."""
+    import meep_ik
+    from meep_ik.demo import main
+
+    def no_op(a, b, c, t, eps, a_gr, b_gr, a_lr, b_lr, **kw):
+        return np.zeros(a.shape[0], np.uint8)          # "reached", nothing written
+
+    monkeypatch.setattr(meep_ik, "two_bone_ik_batch", no_op)
+    lines = []
+    assert main([], out=lines.append) == 1
+    assert "CHECK FAILED: feet on procedural ground" in lines
+
+
 def test_warmup_loads_the_batch_kernels_for_the_given_chain_lengths():
     import meep_ik
     from meep_ik._kernels import fabrik as K

@@ -16,6 +16,7 @@ from meep_ik.ecs import (
     Mesh,
     OneBoneSurfaceAlignmentSolver,
     Pose,
+    SolveReport,
     SolverRegistry,
     TwoBoneInverseKinematicsSolver,
     World,
@@ -1406,3 +1407,70 @@ def test_system_and_constraint_arguments_are_checked_by_name():
     # a finite direction whose norm overflows float64 is still a direction
     c = IKConstraint("foot-left", "1BSA", axis=(1e300, 1e300, 0.0))
     np.testing.assert_allclose(c.axis, [math.sqrt(0.5), math.sqrt(0.5), 0.0], rtol=1e-7)
+
+
+def test_a_replacement_solver_that_compares_equal_still_replaces_the_old_one():
+    """The plan compared the registry's solvers with ==: a dataclass solver replaced by an
+    equal new instance kept running the old one, and one with an array field made update()
+    raise inside the comparison (found by a review).  Solvers are compared by identity."""
+    import dataclasses
+
+    @dataclasses.dataclass(eq=True)
+    class Gain(IKSolver):
+        gain: np.ndarray
+        chain_length: int = 1
+        calls: list = dataclasses.field(default_factory=list, compare=False)
+
+        def solve(self, problems, frame):
+            self.calls.append(float(self.gain[0]))
+
+    reg = default_registry.copy()
+    old = reg.register("gain", Gain(np.ones(3)), order=20)
+    world = World(_flat_heightfield())
+    world.add_system(InverseKinematicsSystem(registry=reg))
+    world.create_entity(Mesh(_SK_REVIEW),
+                        InverseKinematics([IKConstraint("hips", "gain", registry=reg)], registry=reg))
+    world.update(1 / 60)
+    new = reg.register("gain", Gain(np.ones(3)), order=20, replace=True)
+    world.update(1 / 60)
+    assert old.calls == [1.0] and new.calls == [1.0]
+
+
+def test_replacing_a_solver_without_an_order_keeps_its_place():
+    """register(key, solver, replace=True) moved the key after every other solver (2BIK then
+    ran after 1BSA: another pose; found by a review); without ``order`` it keeps its place."""
+    reg = default_registry.copy()
+    before = [k for k, _ in reg.ordered()]
+    reg.register("2BIK", TwoBoneInverseKinematicsSolver(parallel=True), replace=True)
+    assert [k for k, _ in reg.ordered()] == before
+    poses = []
+    for registry in (default_registry, reg):
+        mesh = Mesh(_SK_REVIEW, position=(5.0, 0.1, 5.0))
+        _solve_one(_flat_heightfield(), mesh, [IKConstraint("foot-left", "2BIK", distance=(0, 0.5)),
+                                               IKConstraint("foot-left", "1BSA", distance=(0, 0.5))],
+                   registry=registry)
+        poses.append(mesh.pose.local_rotations.copy())
+    np.testing.assert_array_equal(poses[0], poses[1])
+
+
+def test_reports_without_contacts_concatenate_over_dependency_batches():
+    """A custom solver's SolveReport without contacts, on a queue split into batches (foot,
+    then toe of one entity), made update() raise in SolveReport.concatenate (found by a
+    review)."""
+    class Own(IKSolver):
+        chain_length = 1
+
+        def solve(self, problems, frame):
+            n = len(problems)
+            return SolveReport(None, np.ones(n, np.float32), np.zeros(n, bool))
+
+    reg = SolverRegistry()
+    reg.register("own", Own())
+    world = World(_flat_heightfield())
+    system = world.add_system(InverseKinematicsSystem(registry=reg))
+    world.create_entity(Mesh(_SK_REVIEW), InverseKinematics(
+        [IKConstraint("foot-left", "own", registry=reg), IKConstraint("toe-left", "own", registry=reg)],
+        registry=reg))
+    world.update(1 / 60)
+    rep = system.frame.reports["own"]
+    assert rep.contacts is None and rep.weight.shape == (2,)

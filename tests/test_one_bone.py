@@ -941,3 +941,31 @@ def test_contact_step_up_axis():
     for bad, err in (((0, 0, 0), ValueError), ((0, np.nan, 1), ValueError), ("up", TypeError)):
         with pytest.raises(err, match="up"):
             terrain_contacts(ground, A, C, 0.5, up=bad)
+
+
+def test_terrain_flow_checks_terrain_and_names_contacts_buffers_and_their_overlaps():
+    """Found by a review: ``contacts`` buffers sharing memory with a ``strength`` or ``limit``
+    array were not refused (the contact step overwrote the caller's strength, and the
+    alignment read it), their wrong dtype was reported as ``out.point``, and a terrain that
+    is not one raised an AttributeError."""
+    t = Terrain.from_heightfield(np.zeros((8, 8), F), 0.5)
+    n = 3
+    p = np.tile(np.array([1.5, 0.5, 1.5], F), (n, 1))
+    b = np.tile(np.array([1.5, 0.05, 1.5], F), (n, 1))
+    rot = np.tile(np.array([0.1, 0.0, 0.0, 1.0], F) / np.float32(np.sqrt(1.01)), (n, 1))
+    up = np.array([0.0, 1.0, 0.0], F)
+    for name in ("strength", "limit"):
+        shared = np.full(n, 0.5, F)
+        c = (np.empty((n, 3), F), np.empty((n, 3), F), np.empty(n, bool), shared)
+        r0 = rot.copy()
+        with pytest.raises(ValueError, match=f"contacts.influence: shares memory with {name}"):
+            align_bones_to_terrain(t, r0, up, p, b, 0.45, contacts=c, **{name: shared})
+        assert (shared == 0.5).all() and np.array_equal(r0, rot)
+    c64 = (np.empty((n, 3)), np.empty((n, 3)), np.empty(n, bool), np.empty(n))
+    with pytest.raises(TypeError, match="contacts.point: expected float32"):
+        align_bones_to_terrain(t, rot.copy(), up, p, b, 0.45, contacts=c64)
+    for bad in (None, "ground"):
+        with pytest.raises(TypeError, match="terrain: expected a meep_ik.Terrain"):
+            align_bones_to_terrain(bad, rot.copy(), up, p, b, 0.45)
+        with pytest.raises(TypeError, match="terrain: expected a meep_ik.Terrain"):
+            terrain_contacts(bad, p, b, 0.45)

@@ -131,8 +131,8 @@ class SolveReport:
         def cat(field):
             parts = [getattr(r, field) for r in reports]
             return None if any(x is None for x in parts) else np.concatenate(parts)
-        contacts = type(reports[0].contacts)(*(np.concatenate(f) for f in
-                                               zip(*(r.contacts for r in reports))))
+        contacts = None if any(r.contacts is None for r in reports) else type(
+            reports[0].contacts)(*(np.concatenate(f) for f in zip(*(r.contacts for r in reports))))
         return cls(contacts, cat("weight"), cat("written"), cat("status"), cat("clamped"))
 
 
@@ -602,7 +602,8 @@ class SolverRegistry:
 
     def register(self, key, solver, order=None, replace=False):
         """Add ``solver`` (an :class:`IKSolver`) under ``key``; ``order`` (int, default: after
-        every registered solver) fixes when its queue runs."""
+        every registered solver; for a replaced key, its old order and place among ties)
+        fixes when its queue runs."""
         if not isinstance(key, str) or not key:
             raise TypeError(f"key: expected a non-empty str, got {key!r}")
         chain = getattr(solver, "chain_length", None)
@@ -611,6 +612,9 @@ class SolverRegistry:
                             "int chain_length >= 1)")
         if key in self._solvers and not replace:
             raise ValueError(f"key: {key!r} is already registered; pass replace=True to replace it")
+        if order is None and key in self._solvers:
+            self._solvers[key] = solver          # (dict order: its place among ties kept)
+            return solver
         if order is None:
             order = max(self._order.values(), default=-1) + 1
         if isinstance(order, bool) or not isinstance(order, (int, np.integer)):

@@ -30,6 +30,15 @@ _BY_KEY = operator.attrgetter("by_key")
 _BUFFERS = ("local_positions", "local_rotations")
 
 
+def _same_basis(a, b):
+    """Whether two ``(world, registry, [(key, solver, chain_length)], up)`` are the same:
+    objects by identity (a replacement solver that compares equal to the old one is still
+    another solver, and a solver's ``==`` may be elementwise), keys, lengths and up by value."""
+    return (a[0] is b[0] and a[1] is b[1] and a[3] == b[3] and len(a[2]) == len(b[2])
+            and all(k == k2 and s is s2 and c == c2
+                    for (k, s, c), (k2, s2, c2) in zip(a[2], b[2])))
+
+
 class _NotAList(tuple):
     """An empty stand-in for a ``constraints`` that is not iterable (``got``: what it was):
     equal to nothing, so the entity is checked again, and ``_resolve`` names it (a hidden
@@ -283,7 +292,7 @@ class InverseKinematicsSystem:
         """
         basis = (world, registry, solvers, self.up)
         prev = self._last
-        if prev is not None and prev.basis != basis:
+        if prev is not None and not _same_basis(prev.basis, basis):
             prev = None                   # other solvers or another up: every block is redone
         same_world = (prev is not None and prev.world_at == EPOCH.world
                       and type(world) is World)
@@ -591,7 +600,7 @@ class _Plan:
         return (self.view_at == EPOCH.view and self.buffers_at == EPOCH.buffers
                 and self.fields_at == EPOCH.fields and self.world_at == EPOCH.world
                 and type(world) is World
-                and self.basis == (world, registry, solvers, up)
+                and _same_basis(self.basis, (world, registry, solvers, up))
                 # a plain list, changed without notice: compared element by element (identity)
                 and self._same_constraints())
 

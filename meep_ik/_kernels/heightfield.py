@@ -272,6 +272,18 @@ def embree_retry_prep(valid, prim, o32, d32, tfar, lo, hi, eps, idx, o_out):
 
 
 @jit_inline
+def _plane_crossing(face_normals, plane_d, p, ox, oy, oz, dx, dy, dz):
+    """Triangle ``p``'s normal ``n``, ``d . n`` and the origin's signed height over its plane
+    ``plane_d[p] - n . o`` (float64; the ray meets the plane at height / (d . n)), as
+    ``embree_post`` computes them."""
+    nx = np.float64(face_normals[p, 0])
+    ny = np.float64(face_normals[p, 1])
+    nz = np.float64(face_normals[p, 2])
+    return (nx, ny, nz, nx * dx + ny * dy + nz * dz,
+            plane_d[p] - (nx * ox + ny * oy + nz * oz))
+
+
+@jit_inline
 def _near_line(v):
     """Whether ``v`` (in cells) lies within 1e-4 cell of a whole number (a grid line)."""
     return abs(v - math.floor(v + 0.5)) <= 1e-4
@@ -311,10 +323,9 @@ def embree_suspect_hits(valid, prim, o32, d32, tfar, face_normals, plane_d, grid
         dx = np.float64(d32[kd, 0])
         dy = np.float64(d32[kd, 1])
         dz = np.float64(d32[kd, 2])
-        nx = np.float64(face_normals[p, 0])
-        ny = np.float64(face_normals[p, 1])
-        nz = np.float64(face_normals[p, 2])
-        den = nx * dx + ny * dy + nz * dz
+        nx, ny, nz, den, h = _plane_crossing(face_normals, plane_d, p, np.float64(o32[i, 0]),
+                                             np.float64(o32[i, 1]), np.float64(o32[i, 2]),
+                                             dx, dy, dz)
         suspect = den * ny > 0.0
         if not suspect and on_grid and dx * dx + dz * dz > 1e-12:
             u = (np.float64(o32[i, 0]) - grid[0]) / grid[2]     # the origin, in cells
@@ -327,8 +338,6 @@ def embree_suspect_hits(valid, prim, o32, d32, tfar, face_normals, plane_d, grid
         if not suspect:
             continue
         if fill:
-            h = plane_d[p] - (nx * np.float64(o32[i, 0]) + ny * np.float64(o32[i, 1])
-                              + nz * np.float64(o32[i, 2]))
             sel[m] = i
             keep[m, 0] = p
             keep[m, 1] = np.float64(tfar[i])
@@ -369,12 +378,10 @@ def embree_suspect_recheck(sel, keep, prim, tfar, o32, d32, face_normals, plane_
         ox = np.float64(o32[i, 0])
         oy = np.float64(o32[i, 1])
         oz = np.float64(o32[i, 2])
-        nx = np.float64(face_normals[p, 0])
-        ny = np.float64(face_normals[p, 1])
-        nz = np.float64(face_normals[p, 2])
-        den = nx * np.float64(d32[kd, 0]) + ny * np.float64(d32[kd, 1]) + nz * np.float64(d32[kd, 2])
-        t = min(max(select(den != 0.0, (plane_d[p] - (nx * ox + ny * oy + nz * oz)) / den, 0.0),
-                    0.0), np.float64(tfar[i]))
+        _, ny, _, den, h = _plane_crossing(face_normals, plane_d, p, ox, oy, oz,
+                                           np.float64(d32[kd, 0]), np.float64(d32[kd, 1]),
+                                           np.float64(d32[kd, 2]))
+        t = min(max(select(den != 0.0, h / den, 0.0), 0.0), np.float64(tfar[i]))
         tol = (max(abs(ox), abs(oy), abs(oz)) + keep[j, 2]) * (2.0 ** -20)
         if t < keep[j, 2] - tol:
             if den * ny > 0.0:

@@ -50,11 +50,13 @@ really starts under the ground keeps its hit (the check costs ~6-10 ns per ray, 
 robust trace per ray in such a plane, up to 3 per ray that starts under the ground; none
 for rays straight down).  A general mesh has no such tell (a ray let through at a vertex
 meets the next layer from above, or a closed mesh's far wall), hence its robust main pass;
-about 1 in 700 rays aimed exactly at a vertex of a closed mesh still reach the far side.  Even a robust scene leaks at shared vertices now and then (seen here: 1 in ~4,000
-rays aimed at grid vertices at 45 degrees), so what is still missed is traced once more with the origin nudged sideways by 2e-6 x the terrain size,
-then once more nudged to the other side; a nudged hit counts only where the original ray
-itself meets that triangle (checked in float64 to one float32 ulp, its distance taken from
-the original ray), so the nudge never invents a hit near an edge.  Tests prove both (rays
+about 1 in 700 rays aimed exactly at a vertex of a closed mesh still reach the far side.
+Even a robust scene leaks at shared vertices now and then (seen here: 1 in ~4,000 rays
+aimed at grid vertices at 45 degrees), so what is still missed is traced once more with the
+origin nudged sideways by 2e-6 x the terrain size, then once more nudged to the other side;
+a nudged hit counts only where the original ray itself meets that triangle (checked in
+float64 to one float32 ulp, its distance taken from the original ray), so the nudge never
+invents a hit near an edge.  Tests prove both (rays
 through every vertex and edge midpoint of rough ground, at several slants: no misses,
 and where the backends differ the ray only touches or grazes the ground in between).
 Both backends treat the far border of a grid as outside (Embree's edge tie-breaking there),

@@ -627,7 +627,8 @@ def test_no_leaks_at_vertices_and_edges_of_rough_ground():
         # thousand rays here).
         a, b = got["embree"], got["heightfield"]
         both = a.hit & b.hit
-        apart = np.flatnonzero(inner & both & (np.abs(a.distance - b.distance) > 1e-3))
+        apart = np.flatnonzero(inner & both)          # (misses have distance inf)
+        apart = apart[np.abs(a.distance[apart] - b.distance[apart]) > 1e-3]
         s = np.linspace(0.0, 1.0, 201)[1:-1]
         t0 = np.minimum(a.distance[apart], b.distance[apart])[:, None]
         t1 = np.maximum(a.distance[apart], b.distance[apart])[:, None]

@@ -30,6 +30,7 @@ import numpy as np
 
 from . import _validate as V
 from ._kernels import one_bone as _K
+from .terrain import Terrain
 
 __all__ = ["Contacts", "terrain_contacts"]
 
@@ -104,7 +105,6 @@ def terrain_contacts(terrain, parent_positions, bone_positions, limb_lengths, of
 def _contacts(terrain, parent_positions, bone_positions, limb_lengths, offset, distance, out,
               backend, up, out_name):
     """:func:`terrain_contacts`, its ``out`` named ``out_name`` in errors."""
-    from .terrain import Terrain          # (terrain imports nothing from here; lazily all the same)
     if not isinstance(terrain, Terrain):
         raise TypeError(f"terrain: expected a meep_ik.Terrain, got {type(terrain).__name__}")
     dt, n = V.point_pair("parent_positions", parent_positions, "bone_positions", bone_positions)

@@ -196,8 +196,11 @@ def _check_limits(cone_limits, hinge_axes, n):
     else:
         V.array("hinge_axes", hinge_axes, (n - 1, 3))
         V.finite("hinge_axes", hinge_axes)
-        norms = np.linalg.norm(hinge_axes, axis=1)
-        if ((norms > 0) & (np.abs(norms - 1) > 1e-3)).any():
+        # float64: a float32 norm rounds rows below ~2.6e-23 to 0 (they passed as "no hinge",
+        # and the kernel took them as a hinge of that length: bones shrank; found by a review)
+        zero = ~hinge_axes.any(axis=1)
+        norms = np.linalg.norm(hinge_axes.astype(np.float64), axis=1)
+        if (~zero & (np.abs(norms - 1) > 1e-3)).any():
             raise ValueError("hinge_axes: each row must be a unit axis, or zeros for no hinge; normalise the rows")
         hinge = hinge_axes
     return True, cone, hinge
@@ -441,7 +444,10 @@ def fabrik_solve_ragged(positions, lengths, offsets, origins, targets, max_itera
 def warmup(chain_lengths=()):
     """Compile (or load from the disk cache) every FABRIK kernel on a tiny chain, and the
     unconstrained batch kernels (serial and parallel) for each joint count in
-    ``chain_lengths``: those are compiled per chain length."""
+    ``chain_lengths`` (an iterable of ints): those are compiled per chain length."""
+    if isinstance(chain_lengths, (str, bytes)) or not hasattr(chain_lengths, "__iter__"):
+        raise TypeError(f"chain_lengths: expected an iterable of ints (e.g. (8,)), got "
+                        f"{type(chain_lengths).__name__}")
     for n in chain_lengths:
         n = V.integer("chain_lengths", n, minimum=1)
         p = np.zeros((1, n, 3), np.float32)

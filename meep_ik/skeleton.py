@@ -178,8 +178,9 @@ class BoneMapping:
 
     @classmethod
     def from_names(cls, names: Iterable[str], overrides=None) -> "BoneMapping":
-        """Recognise the humanoid bones among ``names`` (rig order; see the class doc)."""
-        names = list(names)
+        """Recognise the humanoid bones among ``names`` (rig order; see the class doc);
+        ``overrides``: a dict of bone name -> type that wins over what is recognised."""
+        names = _names_list(names)
         for n in names:
             if not isinstance(n, str):
                 raise TypeError(f"names: expected str bone names, got {type(n).__name__}")
@@ -209,8 +210,14 @@ class BoneMapping:
             if t is not None:
                 found.setdefault(HumanoidBoneType(t), name)   # the first in rig order wins
         by_name = {name: t for t, name in found.items()}
+        if overrides is not None and not isinstance(overrides, Mapping):
+            raise TypeError(f"overrides: expected a dict of bone name -> HumanoidBoneType, got "
+                            f"{type(overrides).__name__}")
         if overrides:
-            over = cls(overrides)._by_name
+            try:
+                over = cls(overrides)._by_name
+            except (TypeError, ValueError) as err:
+                raise type(err)(str(err).replace("mapping", "overrides", 1)) from None
             taken = set(over.values())
             by_name = {n: t for n, t in by_name.items() if t not in taken and n not in over}
             by_name.update(over)
@@ -450,6 +457,18 @@ def _root(name, x, lead, k):
 
 # ---------------------------------------------------------------- skeleton
 
+def _names_list(names):
+    """``names`` as a list, for an iterable of bone names (a bare str is one name, not a
+    list of its characters: a TypeError)."""
+    if isinstance(names, str):
+        raise TypeError(f"names: expected a list of bone names, got the str {names!r}; wrap it "
+                        "in a list")
+    try:
+        return list(names)
+    except TypeError:
+        raise TypeError(f"names: expected a list of bone names, got {type(names).__name__}") from None
+
+
 def _readonly(a):
     a.setflags(write=False)
     return a
@@ -474,7 +493,7 @@ class Skeleton:
     """
 
     def __init__(self, names, parents, local_positions, local_rotations=None, mapping=None):
-        names = tuple(names)
+        names = tuple(_names_list(names))
         for nm in names:
             if not isinstance(nm, str):
                 raise TypeError(f"names: expected str bone names, got {type(nm).__name__}")
@@ -642,7 +661,7 @@ def humanoid_skeleton(hip_height=1.0):
     the ground (about) when ``hip_height`` is 1.0 (scaled with it); feet flat (their rest local up is
     +Y).  Every tag is recognised by :meth:`BoneMapping.from_names`.
     """
-    s = float(V.real("hip_height", hip_height, minimum=1e-6))
+    s = float(V.real("hip_height", hip_height, minimum=1e-6, maximum=1e30))
     bones = [  # name, parent, offset (metres at hip_height 1)
         ("Hips", None, (0, 1.0, 0)),
         ("Spine", "Hips", (0, 0.10, 0)), ("Spine1", "Spine", (0, 0.15, 0)),

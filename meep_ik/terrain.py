@@ -41,14 +41,18 @@ On a grid the main pass traces a plain Embree scene (a robust one costs ~25% mor
 ray); a general mesh is traced in a robust scene from the start (see below).  A plain
 scene can let rays through where they meet shared triangle edges or vertices exactly, so a
 valid ray that misses although it crosses the terrain's box is traced again in a robust
-scene (built the first time a batch needs it), and so is a ray whose hit may lie past such
-a leak, up to that hit: one that meets its triangle from below (a ray let through the
-ground hits the ground behind from below) and, on a grid, a slanted ray in the vertical
-plane of a grid line or cell diagonal (where every crossing is on an edge, a ray can leak
+scene (built the first time a batch needs it; on a mesh, whose main scene is robust, it
+goes straight to the nudges below).  On a grid, so is a ray whose hit may lie past such a
+leak, up to that hit: one that meets its triangle from below (a ray let through the ground
+hits the ground behind from below) and a slanted ray in the vertical plane of a grid line
+or cell diagonal (where every crossing is on an edge, a ray can leak
 out again and hit from above); the retry keeps a hit only if it is nearer, so a ray that
 really starts under the ground keeps its hit (the check costs ~6-10 ns per ray, one
 robust trace per ray in such a plane, up to 3 per ray that starts under the ground; none
-for rays straight down).  A general mesh has no such tell (a ray let through at a vertex
+for rays straight up or down).  A grid hit whose crossing lies just outside the grid (a
+miss, see below) is traced again from just past it (~10 ns per ray for the check): a ray
+grazing a near border edge at ground height can enter under the ground and cross the
+surface a little farther on.  A general mesh has no such tell (a ray let through at a vertex
 meets the next layer from above, or a closed mesh's far wall), hence its robust main pass;
 about 1 in 700 rays aimed exactly at a vertex of a closed mesh still reach the far side.
 Even a robust scene leaks at shared vertices now and then (seen here: 1 in ~4,000 rays
@@ -96,6 +100,7 @@ _NO_IDX = np.empty(0, np.int64)
 _NO_SLOT = np.empty(0, np.int32)
 _NO_ROWS = np.empty((0, 3), np.float32)
 _NO_KEEP = np.empty((0, 4), np.float64)
+_NO_REST = np.empty(0, np.float32)
 _F32_MAX = float(np.finfo(np.float32).max)
 
 
@@ -538,13 +543,14 @@ class Terrain:
         # computes each hit's distance itself
         prim = scene.run(o32, d32, dists=tfar)
         tf = tfar
-        # hits the plain scene may have found past a leak (see _K.embree_suspect_hits):
-        # retried below with the misses, for a nearer hit.  None on a grid under rays
-        # straight down (faces wound up: no hit from below; vertical rays: no plane test)
-        sus_sel = _NO_IDX
         grid = self._heights is not None
-        if grid and not (d32.shape[0] == 1 and d32[0, 1] < 0 and d32[0, 0] == 0
-                         and d32[0, 2] == 0):
+        down = d32.shape[0] == 1 and d32[0, 0] == 0 and d32[0, 2] == 0     # straight up/down
+        tf0 = tf.copy() if grid and not down else None    # the max distances (see below)
+        # hits the plain scene may have found past a leak (see _K.embree_suspect_hits):
+        # retried below with the misses, for a nearer hit.  None for rays straight up or
+        # down: they cross a grid once, so a leak there is a miss
+        sus_sel = _NO_IDX
+        if grid and not down:
             args = (valid, prim, o32, d32, tf, self.face_normals, self._plane_d, self._grid_lines)
             m = _K.embree_suspect_hits(*args, _NO_IDX, _NO_KEEP)
             if m:
@@ -577,6 +583,22 @@ class Terrain:
                                           self.face_normals, self._plane_d, nudge == 0.0)
         if sus_sel.shape[0]:
             _K.embree_suspect_restore(sus_sel, sus_keep, prim, tf)
+        # a grid hit just outside its extent (a miss in embree_post) may hide a crossing a
+        # little farther on: traced again from just past it (see _K.embree_outside_prep); a
+        # ray straight up or down has nothing of the grid behind such a hit
+        if tf0 is not None:
+            args = (valid, prim, o32, d32, tf, self.face_normals, self._plane_d, self._hit_box)
+            m = _K.embree_outside_prep(*args, _NO_IDX, _NO_ROWS, _NO_REST, tf0)
+            if m:
+                idx, o_r, rest = np.empty(m, np.int64), np.empty((m, 3), np.float32), np.empty(m, np.float32)
+                _K.embree_outside_prep(*args, idx, o_r, rest, tf0)
+                r2 = self._embree_robust().run(o_r, d32 if d32.shape[0] == 1 else d32[idx],
+                                               dists=rest, output=1)
+                # kept only where the original ray meets that triangle, within its own max
+                # distance (a retry above may have cut tf to the outside hit)
+                tf[idx] = tf0[idx]
+                _K.embree_retry_accept(idx, r2["primID"], o32, d32, self._local_vertices,
+                                       self.faces, prim, tf)
         _K.embree_post(origins, o32, d32, valid, tf, prim, self.face_normals, self._plane_d,
                        self._hit_box, *out, perm)
         return out

@@ -975,3 +975,26 @@ def test_tolerance_rounded_up_to_float32_skips_a_chain_outside_tolerance():
     r = F.fabrik3d_solve_primitive(q.reshape(-1), L, np.zeros(3, np.float32), t, 4, tol)
     assert ref_it >= 1
     assert r.iterations >= 1 or r.distance_sq <= tol, r
+
+
+def test_tiny_hinge_rows_are_refused_and_a_solved_chain_keeps_its_rotations():
+    """Found by a review: a hinge row of length ~1e-23 passed the check as "zero" (its float32
+    norm rounds to 0) and the kernel used it as a hinge of that length (bones shrank to 40%);
+    a chain solved on entry (0 passes) still had its rotations renormalised."""
+    P = np.array([[0, 2, 0], [0, 0, 0], [0, 2, 0], [0, 2, 0]], f32)
+    H = np.zeros((3, 3), f32)
+    H[:, 0] = 1e-23
+    with pytest.raises(ValueError, match="hinge_axes: each row must be a unit axis"):
+        F.fabrik3d_solve_primitive(P.reshape(-1), np.full(3, 0.5, f32), np.zeros(3, f32),
+                                   np.zeros(3, f32), 1, hinge_axes=H)
+    pos = np.zeros((3, 3), f32)
+    pos[:, 1] = np.arange(3)
+    rot = np.array([[0, 0, 0, 2], [0.6, 0, 0, 0.8], [0, 0, 0, 1]], f32)
+    r0 = rot.copy()
+    res = F.fabrik_solve(pos, rot, np.ones(2, f32), pos[0].copy(), pos[-1].copy())
+    assert res.iterations == 0 and np.array_equal(rot, r0)
+    P3, R3 = pos[None].copy(), rot[None].copy()
+    F.fabrik_solve_batch(P3, np.ones(2, f32), pos[:1].copy(), pos[-1:].copy(), rotations=R3)
+    assert np.array_equal(R3[0], r0)
+    with pytest.raises(TypeError, match="chain_lengths: expected an iterable of ints"):
+        F.warmup(chain_lengths=8)

@@ -556,3 +556,22 @@ def test_chain_parents_and_rest_axes_arguments_are_checked_by_name():
     h.rest_local_axes((0.0, 1.0, 0.0))             # cached: a (1, 3) axis is still refused
     with pytest.raises(ValueError, match="world_axis"):
         h.rest_local_axes([[0.0, 1.0, 0.0]])
+
+
+def test_names_overrides_and_hip_height_errors_name_the_argument():
+    """Found by a review: from_names(None) / Skeleton("abc", ...) took no list (a str became
+    one bone per character), an overrides error said "mapping", a hip height of 1e39 failed
+    inside the rest pose."""
+    names = list(humanoid_skeleton().names)
+    with pytest.raises(TypeError, match="names: expected a list of bone names"):
+        BoneMapping.from_names(None)
+    with pytest.raises(TypeError, match="names: expected a list of bone names, got the str"):
+        BoneMapping.from_names("Hips")
+    with pytest.raises(TypeError, match="names: expected a list of bone names, got the str"):
+        Skeleton("abc", [-1, 0, 1], np.zeros((3, 3), np.float32))
+    with pytest.raises(ValueError, match=r"overrides\['Hips'\]"):
+        BoneMapping.from_names(names, overrides={"Hips": "hed"})
+    with pytest.raises(TypeError, match="overrides: expected a dict"):
+        BoneMapping.from_names(names, overrides=[("Hips", "hips")])
+    with pytest.raises(ValueError, match="hip_height"):
+        humanoid_skeleton(hip_height=1e39)

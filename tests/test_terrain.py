@@ -733,6 +733,12 @@ def test_mesh_rays_near_its_far_side_are_retried_like_the_near_side():
     a = (np.arange(len(xs) - 1)[:, None] * nz + np.arange(nz - 1)[None, :]).ravel()
     f = np.concatenate([np.stack([a, a + 1, a + nz + 1], 1), np.stack([a, a + nz + 1, a + nz], 1)])
     t = Terrain.from_mesh(v, f)
+    # the box itself (a mesh now traced robust would hide a shrunk box from the rays below)
+    lo, hi = t.bounds - t.center
+    assert (t._local_hi[[0, 2]] > hi[[0, 2]]).all() and (t._local_lo[[0, 2]] < lo[[0, 2]]).all()
+    g = Terrain.from_heightfield(np.zeros((21, 21), F), 1.0)           # a grid: far sides shrunk
+    glo, ghi = g.bounds - g.center
+    assert (g._local_hi[[0, 2]] < ghi[[0, 2]]).all() and (g._local_lo[[0, 2]] < glo[[0, 2]]).all()
     rng = np.random.default_rng(1)
     for x in (0.001, 19.999):
         tg = np.column_stack([np.full(19, x), np.zeros(19), zs[1:-1]])
@@ -762,6 +768,25 @@ def test_small_real_triangles_of_a_large_mesh_are_kept():
     m = Terrain.from_mesh(np.array([[0, 0, 0], [1, 0, 0], [2, 1e-17, 0], [0, 0, 1]], float),
                           np.array([[0, 1, 2], [0, 3, 1]]))
     assert m.faces.shape[0] == 1
+
+
+def test_a_ray_grazing_a_near_border_edge_then_crossing_inside_hits():
+    """Rays nearly parallel to a near border that pass its edge just outside, at ground
+    height, enter the grid under the ground and cross the surface a little farther on.
+    Embree's float32 test hit the border edge (outside the grid: a miss in embree_post)
+    and the crossing behind it was lost (found by a review); the ray is now traced again
+    from just past such a hit."""
+    rng = np.random.default_rng(1)
+    x = np.arange(40)
+    h = np.sin(0.3 * x)[:, None] * np.cos(0.2 * x)[None, :] + rng.normal(0, 0.1, (40, 40))
+    t = Terrain.from_heightfield(h, 0.5)
+    thin = Terrain.from_heightfield(np.random.default_rng(7).normal(0, 0.2, (2, 3000)), (1.0, 0.1))
+    for terrain, o, d in ((t, [[-0.05, 0.5, -27.97895381]], [[0.05012048, -0.43465902, 30.0]]),
+                          (thin, [[-2.0, 1.5, -700.0]], [[2.00152787, -1.69538727, 831.18455626]])):
+        a = terrain.raycast(np.array(o), np.array(d), backend="heightfield")
+        b = terrain.raycast(np.array(o), np.array(d), backend="embree")
+        assert a.hit[0] and b.hit[0]
+        assert abs(a.distance[0] - b.distance[0]) < 1e-5 * a.distance[0]
 
 
 def test_rays_grazing_the_outer_border_agree():

@@ -535,8 +535,8 @@ def rotate_bones(before, after, rot):
     """World rotations follow their bones: rot[i] <- arc(before bone i -> after bone i) * rot[i].
 
     ``before``/``after`` (n, 3) joint positions, ``rot`` (n, 4).  float64 math.  The tip joint
-    has no bone and keeps its rotation; a bone of zero length (shorter than 1e-12) before or after
-    keeps its rotation.
+    has no bone and keeps its rotation; so do a bone of zero length (shorter than 1e-12) before or
+    after and one whose vector did not change.
     """
     for i in range(before.shape[0] - 1):
         bx = np.float64(before[i + 1, 0]) - before[i, 0]
@@ -547,7 +547,9 @@ def rotate_bones(before, after, rot):
         az = np.float64(after[i + 1, 2]) - after[i, 2]
         lb = bx * bx + by * by + bz * bz
         la = ax * ax + ay * ay + az * az
-        if lb <= 1e-24 or la <= 1e-24:
+        # (a bone that did not turn keeps its rotation bit for bit: a chain solved on entry
+        # is left untouched, rotations too, not renormalised)
+        if lb <= 1e-24 or la <= 1e-24 or (bx == ax and by == ay and bz == az):
             continue
         ib, ia = 1.0 / math.sqrt(lb), 1.0 / math.sqrt(la)
         qx, qy, qz, qw = q_from_unit_vectors(bx * ib, by * ib, bz * ib, ax * ia, ay * ia, az * ia)

@@ -292,24 +292,27 @@ def _near_line(v):
 @jit
 def embree_suspect_hits(valid, prim, o32, d32, tfar, face_normals, plane_d, grid, sel, keep):
     """Hits the plain scene may have found past a leak, made into misses of the segment up to
-    that hit, for the retry to look for a nearer hit in the robust scene.
+    that hit, for the retry to look for a nearer hit in the robust scene.  Grids only: a
+    general mesh is traced robust from the start (see ``Terrain._embree``), since there a
+    leak meets the next layer from above, and (1) below would flag half the hits on any
+    closed mesh.
 
     The plain scene lets a ray through the ground at a shared edge or vertex now and then
     (see ``embree_retry_prep``).  With more ground behind the crossing the ray hits that,
     instead of missing: (1) from below (``(d . n) n_y > 0``; rays aimed at the vertices and
     edge midpoints of a rough DEM: 136 of 186,659), or (2) from above after it came back out
     of the ground through another shared edge, which happens to rays in the vertical plane
-    of a grid line or cell diagonal (every crossing there is on an edge: ~1 in 300 such rays
-    aimed at vertices of rough ground).  Suspects are (1), and on a grid (``grid`` = local
-    ``x_lo, z_lo, dx, dz``; empty for a mesh) every slanted ray within 1e-4 cell of such a
-    plane.  For grids: on a general mesh (traced in a robust scene from the start, see
-    ``Terrain._embree``) a leak meets the next layer from above, and (1) flags half the hits
-    on any closed mesh.  A ray that starts under the ground hits from below too, rightly: the retry then
-    finds nothing nearer and ``embree_suspect_restore`` puts its hit back.  Per suspect ray i:
-    ``sel[j] = i``, ``keep[j] = (prim[i], tfar[i])``, then ``prim[i] = -1`` and ``tfar[i]`` =
-    the hit's plane distance (float64, clamped to ``[0, tfar]``, as ``embree_post`` computes
-    it).  Returns their number, and only counts when ``sel`` is empty (the caller allocates
-    for the few).
+    of a grid line or cell diagonal (every crossing there is on an edge: ~1 in 65 such rays
+    aimed at vertices of rough ground).  Suspects are (1) and every slanted ray within 1e-4
+    cell of such a plane (``grid`` = local ``x_lo, z_lo, dx, dz``).  A ray that starts under
+    the ground hits from below too, rightly: the retry then finds nothing nearer and its hit
+    is put back (``embree_suspect_recheck`` / ``embree_suspect_restore``).
+
+    Per suspect ray i: ``sel[j] = i`` and ``keep[j] = (prim[i], tfar[i], t, flag)`` with ``t``
+    the hit's plane distance (float64, clamped to ``[0, tfar]`` as ``embree_post`` computes
+    it, then float32) and ``flag`` 0 for a hit from above, 1 from below (2 later marks a ray
+    the recheck settled); then ``prim[i] = -1`` and ``tfar[i] = t``.  Returns their number,
+    and only counts when ``sel`` is empty (the caller allocates for the few).
     """
     fill = sel.shape[0] > 0
     one_dir = d32.shape[0] == 1
@@ -407,6 +410,52 @@ def embree_suspect_restore(sel, keep, prim, tfar):
         if prim[i] < 0:
             prim[i] = np.int64(keep[j, 0])
             tfar[i] = np.float32(keep[j, 1])
+
+
+@jit
+def embree_outside_prep(valid, prim, o32, d32, tfar, face_normals, plane_d, box, idx, o_out,
+                        rest, tmax_all):
+    """Hits whose crossing lies outside a grid's half-open extent ``box`` (which
+    ``embree_post`` makes misses), to be traced again from just past that crossing.
+
+    Embree's float32 edge test accepts a ray that passes an outer edge by about an ulp.  On
+    the way out over the far border nothing lies behind; but a ray that grazes a near border
+    edge just outside it, at ground height, can enter the grid under the ground and cross
+    the surface a little farther on (rays nearly parallel to the border: found by a review,
+    ~5 in 1,500 on a 2 x 3000 grid), and that crossing was lost.  Per such ray: ``idx``,
+    the origin moved along the ray to 8 float32 ulps (of the ray's scale) past the outside
+    crossing, ``rest`` the max distance left from there (of ``tmax_all``, the rays' own max
+    distances: ``tfar`` may have been cut to the hit by a retry).  Returns their number;
+    fills only when ``idx`` is not empty."""
+    fill = idx.shape[0] > 0
+    one_dir = d32.shape[0] == 1
+    m = 0
+    for i in range(prim.shape[0]):
+        p = prim[i]
+        if not valid[i] or p < 0:
+            continue
+        kd = select(one_dir, 0, i)
+        ox = np.float64(o32[i, 0])
+        oy = np.float64(o32[i, 1])
+        oz = np.float64(o32[i, 2])
+        dx = np.float64(d32[kd, 0])
+        dy = np.float64(d32[kd, 1])
+        dz = np.float64(d32[kd, 2])
+        _, _, _, den, h = _plane_crossing(face_normals, plane_d, p, ox, oy, oz, dx, dy, dz)
+        t = min(max(select(den != 0.0, h / den, 0.0), 0.0), np.float64(tfar[i]))   # as post
+        cx = ox + t * dx
+        cz = oz + t * dz
+        if cx >= box[0] and cx < box[1] and cz >= box[2] and cz < box[3]:
+            continue
+        if fill:
+            t1 = t + (max(abs(ox), abs(oy), abs(oz)) + t) * (2.0 ** -20)
+            idx[m] = i
+            o_out[m, 0] = np.float32(ox + t1 * dx)
+            o_out[m, 1] = np.float32(oy + t1 * dy)
+            o_out[m, 2] = np.float32(oz + t1 * dz)
+            rest[m] = np.float32(max(np.float64(tmax_all[i]) - t1, 0.0))
+        m += 1
+    return m
 
 
 @jit

@@ -133,14 +133,14 @@ def _from_unit_vectors(u, v):
 def fabrik_rotations_reference(before, after, rotations):
     """World rotations after a solve: bone i gets the shortest arc before->after times its rotation.
 
-    The tip joint and zero-length bones (shorter than 1e-12) keep their rotation; a zero
-    rotation counts as identity.  Returns a new list.
+    The tip joint, zero-length bones (shorter than 1e-12) and bones whose vector did not
+    change keep their rotation; a zero rotation counts as identity.  Returns a new list.
     """
     out = [tuple(float(c) for c in r) for r in rotations]
     for i in range(len(before) - 1):
         b = _sub(before[i + 1], before[i])
         a = _sub(after[i + 1], after[i])
-        if _dot(b, b) <= 1e-24 or _dot(a, a) <= 1e-24:
+        if _dot(b, b) <= 1e-24 or _dot(a, a) <= 1e-24 or tuple(a) == tuple(b):
             continue
         q = _qmul(_from_unit_vectors(_unit(b, b), _unit(a, a)), out[i])
         nq = math.sqrt(sum(x * x for x in q))

@@ -272,6 +272,15 @@ def embree_retry_prep(valid, prim, o32, d32, tfar, lo, hi, eps, idx, o_out):
 
 
 @jit_inline
+def _ray64(o32, d32, i):
+    """Ray ``i``'s traced origin and direction as float64 (row 0 of ``d32`` when the rays
+    share one direction)."""
+    kd = select(d32.shape[0] == 1, 0, i)
+    return (np.float64(o32[i, 0]), np.float64(o32[i, 1]), np.float64(o32[i, 2]),
+            np.float64(d32[kd, 0]), np.float64(d32[kd, 1]), np.float64(d32[kd, 2]))
+
+
+@jit_inline
 def _plane_crossing(face_normals, plane_d, p, ox, oy, oz, dx, dy, dz):
     """Triangle ``p``'s normal ``n``, ``d . n`` and the origin's signed height over its plane
     ``plane_d[p] - n . o`` (float64; the ray meets the plane at height / (d . n)), as
@@ -315,24 +324,18 @@ def embree_suspect_hits(valid, prim, o32, d32, tfar, face_normals, plane_d, grid
     and only counts when ``sel`` is empty (the caller allocates for the few).
     """
     fill = sel.shape[0] > 0
-    one_dir = d32.shape[0] == 1
     on_grid = grid.shape[0] == 4
     m = 0
     for i in range(prim.shape[0]):
         p = prim[i]
         if not valid[i] or p < 0:
             continue
-        kd = select(one_dir, 0, i)
-        dx = np.float64(d32[kd, 0])
-        dy = np.float64(d32[kd, 1])
-        dz = np.float64(d32[kd, 2])
-        nx, ny, nz, den, h = _plane_crossing(face_normals, plane_d, p, np.float64(o32[i, 0]),
-                                             np.float64(o32[i, 1]), np.float64(o32[i, 2]),
-                                             dx, dy, dz)
+        ox, oy, oz, dx, dy, dz = _ray64(o32, d32, i)
+        nx, ny, nz, den, h = _plane_crossing(face_normals, plane_d, p, ox, oy, oz, dx, dy, dz)
         suspect = den * ny > 0.0
         if not suspect and on_grid and dx * dx + dz * dz > 1e-12:
-            u = (np.float64(o32[i, 0]) - grid[0]) / grid[2]     # the origin, in cells
-            w = (np.float64(o32[i, 2]) - grid[1]) / grid[3]
+            u = (ox - grid[0]) / grid[2]     # the origin, in cells
+            w = (oz - grid[1]) / grid[3]
             hu = dx / grid[2]                                   # the direction, in cells
             hw = dz / grid[3]
             tol = 1e-7 * (abs(hu) + abs(hw))
@@ -365,7 +368,6 @@ def embree_suspect_recheck(sel, keep, prim, tfar, o32, d32, face_normals, plane_
     not three; ``keep[j, 3] = 2`` marks it), one from below looks again in the nudged
     passes.  A hit kept as nearer and from above is final too (``prim >= 0``: the later
     passes retry only ``prim < 0``), but is checked again after them: still nearer."""
-    one_dir = d32.shape[0] == 1
     for j in range(sel.shape[0]):
         i = sel[j]
         p = prim[i]
@@ -377,13 +379,8 @@ def embree_suspect_recheck(sel, keep, prim, tfar, o32, d32, face_normals, plane_
                 tfar[i] = np.float32(keep[j, 1])
                 keep[j, 3] = 2.0
             continue
-        kd = select(one_dir, 0, i)
-        ox = np.float64(o32[i, 0])
-        oy = np.float64(o32[i, 1])
-        oz = np.float64(o32[i, 2])
-        _, ny, _, den, h = _plane_crossing(face_normals, plane_d, p, ox, oy, oz,
-                                           np.float64(d32[kd, 0]), np.float64(d32[kd, 1]),
-                                           np.float64(d32[kd, 2]))
+        ox, oy, oz, dx, dy, dz = _ray64(o32, d32, i)
+        _, ny, _, den, h = _plane_crossing(face_normals, plane_d, p, ox, oy, oz, dx, dy, dz)
         t = min(max(select(den != 0.0, h / den, 0.0), 0.0), np.float64(tfar[i]))
         tol = (max(abs(ox), abs(oy), abs(oz)) + keep[j, 2]) * (2.0 ** -20)
         if t < keep[j, 2] - tol:
@@ -428,19 +425,12 @@ def embree_outside_prep(valid, prim, o32, d32, tfar, face_normals, plane_d, box,
     distances: ``tfar`` may have been cut to the hit by a retry).  Returns their number;
     fills only when ``idx`` is not empty."""
     fill = idx.shape[0] > 0
-    one_dir = d32.shape[0] == 1
     m = 0
     for i in range(prim.shape[0]):
         p = prim[i]
         if not valid[i] or p < 0:
             continue
-        kd = select(one_dir, 0, i)
-        ox = np.float64(o32[i, 0])
-        oy = np.float64(o32[i, 1])
-        oz = np.float64(o32[i, 2])
-        dx = np.float64(d32[kd, 0])
-        dy = np.float64(d32[kd, 1])
-        dz = np.float64(d32[kd, 2])
+        ox, oy, oz, dx, dy, dz = _ray64(o32, d32, i)
         _, _, _, den, h = _plane_crossing(face_normals, plane_d, p, ox, oy, oz, dx, dy, dz)
         t = min(max(select(den != 0.0, h / den, 0.0), 0.0), np.float64(tfar[i]))   # as post
         cx = ox + t * dx

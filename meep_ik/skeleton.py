@@ -375,7 +375,6 @@ def _check_parents(parents, n=None):
                         "use np.asarray(parents, dtype=np.int32)")
     if parents.ndim != 1:
         raise ValueError("parents: expected a 1-D int array (n,), one parent index per bone")
-    raw = parents
     parents = parents.astype(np.int64)
     if n is not None and parents.shape[0] != n:
         raise ValueError(f"parents: has {parents.shape[0]} bones but the pose has {n}")
@@ -383,7 +382,7 @@ def _check_parents(parents, n=None):
     bad = (parents < -1) | (parents >= idx)
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
-        raise ValueError(f"parents: bone {i} has parent {int(raw[i])}; each parent must come "
+        raise ValueError(f"parents: bone {i} has parent {int(parents[i])}; each parent must come "
                          "before its child (parents[i] < i) and roots use -1")
     return parents
 

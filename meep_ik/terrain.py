@@ -241,7 +241,8 @@ class Terrain:
         Heights spanning more than float32 holds around their mid-height (~6.8e38), or a grid
         that wide, a spacing below 1e-150 or slopes (height step / spacing) beyond 1e150 are a
         ``ValueError``; the Embree backend also needs a spacing >= 1e-18 and slopes <= 1e15
-        (a ``ValueError`` naming ``backend`` at its first raycast).
+        (a ``ValueError`` naming ``backend``: here with ``backend="embree"``, else at the first
+        Embree raycast).
         """
         h = _float_array("heights", heights, "(nx, nz)", 2)
         if h.shape[0] < 2 or h.shape[1] < 2:
@@ -283,6 +284,8 @@ class Terrain:
         t = cls(heights=h32, spacing=sp, origin=o, backend=backend)
         t._height_shift = shift
         t._max_slope = step
+        if backend == "embree":
+            t._check_embree_grid()          # asked for by name: refused here, not at a raycast
         return t
 
     @classmethod
@@ -415,15 +418,19 @@ class Terrain:
                     self._robust_scene = self._build_scene(robust=True)
         return self._robust_scene
 
+    def _check_embree_grid(self):
+        """Embree's float32 intersection: on a grid of spacing below 1e-18 (products of two
+        coordinates underflow) or slopes beyond 1e15 every ray missed."""
+        if self._heights is None:
+            return
+        sp, slope = float(self._spacing.min()), getattr(self, "_max_slope", 0.0)
+        if sp < 1e-18 or slope > 1e15:
+            raise ValueError(f"backend: Embree cannot trace this grid (spacing {sp:.3g}, "
+                             f"slopes up to {slope:.3g}; it needs spacing >= 1e-18 and "
+                             f"slopes <= 1e15); use backend='heightfield'")
+
     def _build_scene(self, robust):
-        if self._heights is not None:
-            # Embree's float32 intersection: on a grid of spacing below 1e-18 (products of
-            # two coordinates underflow) or slopes beyond 1e15 every ray missed
-            sp, slope = float(self._spacing.min()), getattr(self, "_max_slope", 0.0)
-            if sp < 1e-18 or slope > 1e15:
-                raise ValueError(f"backend: Embree cannot trace this grid (spacing {sp:.3g}, "
-                                 f"slopes up to {slope:.3g}; it needs spacing >= 1e-18 and "
-                                 f"slopes <= 1e15); use backend='heightfield'")
+        self._check_embree_grid()
         EmbreeScene, TriangleMesh = _import_embree()
         scene = EmbreeScene(robust=robust)
         if self._local_vertices is None:

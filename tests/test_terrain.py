@@ -408,6 +408,8 @@ def test_bad_construction_rules():
         assert r.hit[0] and abs(np.linalg.norm(r.normal[0]) - 1.0) < 1e-6, sp
         with pytest.raises(ValueError, match="backend: Embree cannot trace this grid"):
             t.raycast(o * [sp, h.max() + 1.0, sp], down, backend="embree")
+        with pytest.raises(ValueError, match="backend: Embree cannot trace this grid"):
+            Terrain.from_heightfield(h, sp, backend="embree")     # asked for: refused up front
     tiny = Terrain.from_heightfield(hills * 1e-17, 1e-17)     # both backends still fine
     for be in ("heightfield", "embree"):
         r = tiny.raycast(o * [1e-17, 1.0, 1e-17], down, backend=be)

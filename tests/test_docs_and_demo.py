@@ -96,3 +96,13 @@ def test_mocap_crowd_example_places_and_aligns_feet():
     assert len(err) > 20 and len(tilt) > 20, lines
     assert err.max() < 1e-4 * 0.9                # placed ankles on their contact points
     assert tilt.max() < np.degrees(1e-3)         # aligned feet on the ground normal
+
+
+def test_crowd_in_processes_example_gives_the_same_poses_in_workers():
+    import subprocess
+    import sys
+
+    p = subprocess.run([sys.executable, str(ROOT / "examples" / "crowd_in_processes.py"), "60", "2", "4"],
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stdout + p.stderr[-3000:]
+    assert "final poses the same bits as in one process: True" in p.stdout

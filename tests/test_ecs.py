@@ -1474,3 +1474,124 @@ def test_reports_without_contacts_concatenate_over_dependency_batches():
     world.update(1 / 60)
     rep = system.frame.reports["own"]
     assert rep.contacts is None and rep.weight.shape == (2,)
+
+
+# ------------------------------------------------------------------ shards and processes
+
+def _crowd(idx, n=300, terrain=None):
+    """World of the crowd members ``idx`` (of ``n``, each with its own seeded pose, place and
+    lift above the ground), on ``terrain``."""
+    rng = np.random.default_rng(3)
+    xz = rng.uniform(1.0, 10.0, (n, 2))
+    lift = rng.uniform(-0.15, 0.2, n)
+    jitter = rng.normal(scale=0.15, size=(n, len(SK), 4)) * [1, 1, 1, 0]
+    g = terrain.raycast(np.column_stack([xz[:, 0], np.full(n, 20.0), xz[:, 1]]),
+                        np.tile([0.0, -1.0, 0.0], (n, 1)))
+    rest = Pose.rest(SK)
+    w = World(terrain=terrain)
+    w.add_system(InverseKinematicsSystem())
+    for i in idx:
+        q = rest.local_rotations.astype(np.float64) + jitter[i]
+        q = (q / np.linalg.norm(q, axis=1, keepdims=True)).astype(F)
+        ik = InverseKinematics([IKConstraint(f"foot-{s}", so, offset=ANKLE, distance=(0.0, 0.3))
+                                for s in ("left", "right") for so in ("2BIK", "1BSA")])
+        w.create_entity(Mesh(SK, Pose(rest.local_positions.copy(), q),
+                             position=(xz[i, 0], g.point[i, 1] + lift[i], xz[i, 1])), ik)
+    return w
+
+
+def _poses(world):
+    return [np.concatenate([m.pose.local_positions.ravel(), m.pose.local_rotations.ravel()])
+            for _, m in world.query(Mesh)]
+
+
+def test_crowd_in_shards_is_the_crowd_in_one_world():
+    """Batch == loop of singles at the ECS level: a crowd split over several worlds (one of a
+    single entity) gets the same bits as in one world, so a crowd can be spread over
+    processes or machines without changing a pose."""
+    t = hills()
+    whole = _crowd(range(300), terrain=t)
+    whole.update(1 / 60)
+    rep = whole.systems[0].frame.reports
+    assert 150 < rep["2BIK"].written.sum() < 600 and rep["1BSA"].written.sum() > 100
+    parts = []
+    for r in (range(0, 120), range(120, 121), range(121, 300)):
+        w = _crowd(r, terrain=t)
+        w.update(1 / 60)
+        parts += _poses(w)
+    assert all(map(np.array_equal, _poses(whole), parts))
+
+
+_CHILD_WORLD = r"""
+import pickle, sys
+import numpy as np
+from meep_ik.ecs import Mesh, register_solver, default_registry
+from meep_ik.ecs._epoch import EPOCH
+world, counters = pickle.loads(sys.stdin.buffer.read())
+# the change counters are per process: another process's history can bring them to any
+# value, here to those the pickled world's last plan was made at, less the one step below
+EPOCH.world, EPOCH.view, EPOCH.buffers, EPOCH.fields, EPOCH.params = counters
+EPOCH.buffers -= 1
+mesh = world.query(Mesh)[0][1]
+mesh.pose = mesh.pose.copy()                 # a new output pose: the counter steps back up
+mesh.pose.local_rotations[:] = 0.5
+# the unpickled system uses this process's global registry (a solver registered here runs)
+calls = []
+inner = default_registry.get("1BSA")
+class Counting(type(inner)):
+    def solve(self, problems, frame):
+        calls.append(len(problems))
+        return inner.solve(problems, frame)
+register_solver("1BSA", Counting(), replace=True)
+world.update(1 / 60)
+poses = [np.concatenate([m.pose.local_positions.ravel(), m.pose.local_rotations.ravel()])
+         for _, m in world.query(Mesh)]
+sys.stdout.buffer.write(pickle.dumps((poses, calls)))
+"""
+
+
+def test_world_pickled_after_an_update_solves_in_another_process():
+    """A World (its terrain, entities and system) pickles into another process and solves
+    there to the same bits.  The system's caches do not travel (found by a review: a world
+    pickled after an update, in a process whose change counters met the plan's values,
+    ignored a Pose assigned there and wrote the old one), and it uses that process's solver
+    registry."""
+    import pickle
+    import subprocess
+    import sys
+
+    from meep_ik.ecs._epoch import EPOCH
+
+    t = hills()
+    world = _crowd(range(40), terrain=t)
+    world.update(1 / 60)
+    mesh = world.query(Mesh)[0][1]
+    mesh.pose = mesh.pose.copy()                 # the plan of the next update: counters moved
+    world.update(1 / 60)
+    want = _poses(world)
+    counters = (EPOCH.world, EPOCH.view, EPOCH.buffers, EPOCH.fields, EPOCH.params)
+    blob = pickle.dumps((world, counters))
+    p = subprocess.run([sys.executable, "-c", _CHILD_WORLD], input=blob, capture_output=True,
+                       timeout=300)
+    assert p.returncode == 0, p.stderr.decode()[-3000:]
+    got, calls = pickle.loads(p.stdout)
+    assert all(map(np.array_equal, want, got))   # entity 0's new pose written, all the same
+    assert calls == [80]                         # 40 entities x 2 feet, through the child's solver
+    # in this process: a copy is one more world, solving alike, sharing the global registry
+    twin = pickle.loads(pickle.dumps(world))
+    assert twin.systems[0].registry is default_registry
+    assert twin.query(InverseKinematics)[0][1].constraints[0]._registry is default_registry
+    twin.update(1 / 60)
+    assert all(map(np.array_equal, want, _poses(twin)))
+
+
+def test_constraint_pickles_with_every_field():
+    import copy
+    import pickle
+    c = IKConstraint("foot-left", "1BSA", offset=0.1, distance=(0.05, 0.2), strength=0.5,
+                     limit=1.0, axis=(0.0, 0.0, 2.0))
+    for c2 in (pickle.loads(pickle.dumps(c)), copy.deepcopy(c)):
+        assert repr(c2) == repr(c) and c2._row == c._row
+        c2.offset = 0.3                          # a working constraint: setters still check
+        with pytest.raises(ValueError, match="strength"):
+            c2.strength = 2.0

@@ -92,6 +92,11 @@ class IKConstraint:
         self._row = self._packed()
         self._gen = 0               # the fields counter at its last effector / solver / axis change
 
+    def __getstate__(self):
+        state = {k: getattr(self, k) for k in self.__slots__}
+        state["_gen"] = 0           # a change counter of this process (see _epoch): not there
+        return (None, state)
+
     def _packed(self):
         # the solver reads these five per problem: one tuple, no attribute walk
         return (self._offset, self._distance[0], self._distance[1], self._strength, self._limit)

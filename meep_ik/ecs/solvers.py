@@ -648,6 +648,14 @@ class SolverRegistry:
         """``[(key, solver), ...]`` in run order."""
         return [(k, self._solvers[k]) for k in self.keys()]
 
+    def __reduce_ex__(self, protocol):
+        # the global registry pickles by name, like a module-level function: another process
+        # uses its own (with the solvers registered there) instead of a detached copy, and
+        # copy.deepcopy keeps it; any other registry pickles by value
+        if self is default_registry:
+            return "default_registry"
+        return super().__reduce_ex__(protocol)
+
     def copy(self):
         r = SolverRegistry()
         for k in self.keys():

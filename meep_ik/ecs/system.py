@@ -146,6 +146,14 @@ class InverseKinematicsSystem:
         self._topology_key = None
         self._topology = None
 
+    def __getstate__(self):
+        # the caches are current while this process's change counters (_epoch) and object
+        # ids say so; in another process they could pass as current for a world changed
+        # since (a new Pose ignored): a pickled or copied system plans again on its next update
+        state = self.__dict__.copy()
+        state.update(_state=None, _last=None, _topology_key=None, _topology=None)
+        return state
+
     # ------------------------------------------------------------------ helpers
     def _chain(self, skeleton, constraint, solver, entity, index):
         """The chain's local bone indices for a constraint, cached on the skeleton."""

@@ -13,7 +13,12 @@ otherwise backward + forward passes repeat until the squared tip-to-target dista
 ``<= distance_tolerance`` or ``max_iterations`` passes ran.  Coincident joints, zero-length
 bones and ``target == origin`` are handled: finite input never gives NaN (a joint with no
 direction to its neighbour steps along the origin-to-target direction, or +Y when target ==
-origin).  A chain already solved on entry (root exactly on ``origin``, tip within tolerance,
+origin).  A chain lying on the line through origin and target (a straight pose aimed
+through the target, all joints on the origin), which no pass can bend off that line, is first
+bent into a shallow bow toward a fixed perpendicular of the line (interior joint j moved 0.1 x
+the shorter of the chain lengths before and after it; joints within 1e-6 rad of the line
+count as on it), so a reachable target is reached there too; not with joint limits, which a
+bend might break.  A chain already solved on entry (root exactly on ``origin``, tip within tolerance,
 every bone at its length to rtol 1e-5) is left untouched with 0 passes.  Optional joint limits
 (cones and hinges) are off by default and cost nothing then.
 

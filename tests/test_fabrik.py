@@ -998,3 +998,57 @@ def test_tiny_hinge_rows_are_refused_and_a_solved_chain_keeps_its_rotations():
     assert np.array_equal(R3[0], r0)
     with pytest.raises(TypeError, match="chain_lengths: expected an iterable of ints"):
         F.warmup(chain_lengths=8)
+
+
+def _on_line_chains(n, rng):
+    """Chains lying on the line through their origin and target (found by a review: no pass
+    bends them off it, so a reachable target stayed missed by its distance from the nearest
+    on-line pose): straight poses aimed through the target, in front of the tip, between
+    the joints, behind the root, along an axis and a float32-rounded diagonal, every joint
+    on the origin, every joint on the target.  Returns positions, lengths, origins, targets."""
+    lengths = rng.uniform(0.5, 1.5, n - 1).astype(f32)
+    reach = float(lengths.sum())
+    P, O, T = [], [], []
+    for axis in ([0.0, 1.0, 0.0], [1.0, 2.0, -3.0]):
+        u = np.array(axis) / np.linalg.norm(axis)
+        o = np.array([0.3, -2.0, 5.0])
+        straight = o + np.concatenate([[0.0], np.cumsum(lengths)])[:, None] * u
+        for frac in (0.4, 0.75, 0.9, -0.3):
+            P.append(straight), O.append(o), T.append(o + frac * reach * u)
+        P.append(np.tile(o, (n, 1))), O.append(o), T.append(o + 0.6 * reach * u)
+        P.append(np.tile(o + 0.6 * reach * u, (n, 1))), O.append(o), T.append(o + 0.6 * reach * u)
+    return np.array(P, f32), lengths, np.array(O, f32), np.array(T, f32)
+
+
+@pytest.mark.parametrize("n", [3, 8, 70])
+def test_chain_on_its_target_line_is_bent_and_reaches(n):
+    rng = np.random.default_rng(n)
+    P, L, O, T = _on_line_chains(n, rng)
+    m = len(P)
+    for k in range(m):
+        p = P[k].copy()
+        res = F.fabrik3d_solve_primitive(p.reshape(-1), L, O[k], T[k], 300)
+        assert res.distance_sq <= 1e-7, (k, res)                 # reached (tolerance 1e-7)
+        assert np.array_equal(p[0], O[k])
+        np.testing.assert_allclose(bone_lengths(p), L, rtol=1e-5, atol=1e-6)
+        ref, it, e = fabrik_reference(P[k].tolist(), L.tolist(), O[k].tolist(), T[k].tolist(), 300)
+        assert e <= 1e-7 and abs(it - res.iterations) <= 2, (k, it, res)
+        np.testing.assert_allclose(p, ref, atol=2e-3 * float(L.sum()))
+    if n > 8:
+        return
+    # in a batch, among ordinary chains: the same bits as one by one, and parallel as serial
+    Q, L2, O2, T2 = make_batch(rng, 300 - m, n, per_chain_lengths=True)
+    PB, LB = np.concatenate([P, Q]), np.concatenate([np.tile(L, (m, 1)), L2])
+    OB, TB = np.concatenate([O, O2]), np.concatenate([T, T2])
+    R0 = np.tile(random_rotations(rng, n), (len(PB), 1, 1))
+    Pb, Rb = PB.copy(), R0.copy()
+    res = F.fabrik_solve_batch(Pb, LB, OB, TB, 300, rotations=Rb)
+    Pp, Rp = PB.copy(), R0.copy()
+    F.fabrik_solve_batch(Pp, LB, OB, TB, 300, rotations=Rp, parallel=True)
+    assert np.array_equal(Pb, Pp) and np.array_equal(Rb, Rp)
+    assert (res.distance_sq[:m] <= 1e-7).all()
+    for k in range(len(PB)):
+        p, r = PB[k].copy(), R0[k].copy()
+        one = F.fabrik_solve(p, r, LB[k], OB[k], TB[k], 300)
+        assert np.array_equal(p, Pb[k]) and np.array_equal(r, Rb[k]), k
+        assert one.iterations == res.iterations[k]

@@ -59,6 +59,15 @@ BLOCK = 256  # chains per workspace block: a block's workspace stays in L1/L2 ov
 # apart, every fourth row shared its address bits 0-11 with the others, and loads stalled on
 # unrelated stores (4K aliasing); 16 floats of padding made the whole 10k x 8 solve 5% faster.
 S = BLOCK + 16
+# A chain whose joints all lie on the line through its origin and target (a straight rest
+# pose aimed through the target, coincident joints on the origin) stays on that line in
+# every pass, so FABRIK cannot bend it: a reachable target was missed by up to its distance
+# from the reach sphere whatever the passes.  Such a chain (each joint within sqrt(LINE2) =
+# 1e-6 rad of the line, seen from the origin) is first bent into a shallow bow: interior
+# joint j moves BOW * min(length to j, length past j) toward a fixed perpendicular of the
+# line.  Chains 1e-7 rad off the line already converge, so the bow only meets stuck ones.
+LINE2 = np.float32(1e-12)
+BOW = np.float32(0.1)
 
 
 @jit
@@ -199,6 +208,42 @@ def bones_kept(W, n, k):
 
 
 @jit
+def bow_if_on_line(X, Y, Z, Ls, ox, oy, oz, ux, uy, uz):
+    """Bend a chain (joints ``X[j], Y[j], Z[j]``, bones ``Ls``) that lies on the line from
+    the origin along the unit ``u`` into a bow (see ``LINE2``); returns whether it did.  One
+    helper for the lock-step and the single-chain paths: the same bits in both."""
+    n = X.shape[0]
+    for j in range(n - 1, -1, -1):          # the tip first: the chains that pass are rare
+        vx, vy, vz = X[j] - ox, Y[j] - oy, Z[j] - oz
+        cx = vy * uz - vz * uy
+        cy = vz * ux - vx * uz
+        cz = vx * uy - vy * ux
+        if cx * cx + cy * cy + cz * cz > LINE2 * (vx * vx + vy * vy + vz * vz):
+            return False
+    px, py, pz = v_any_perpendicular(ux, uy, uz)
+    px, py, pz = np.float32(px), np.float32(py), np.float32(pz)
+    total = F0
+    for j in range(n - 1):
+        total += Ls[j]
+    a = F0
+    for j in range(1, n - 1):
+        a += Ls[j - 1]
+        s = BOW * min(a, total - a)
+        X[j] = X[j] + px * s
+        Y[j] = Y[j] + py * s
+        Z[j] = Z[j] + pz * s
+    return True
+
+
+@jit
+def bow_column(W, n, k):
+    """``bow_if_on_line`` on chain k of the workspace."""
+    B = 4 * n - 1
+    return bow_if_on_line(W[0:n, k], W[n:2 * n, k], W[2 * n:3 * n, k], W[3 * n:4 * n - 1, k],
+                          W[B, k], W[B + 1, k], W[B + 2, k], W[B + 6, k], W[B + 7, k], W[B + 8, k])
+
+
+@jit
 def straighten(W, n, k):
     """Lay chain k in a straight line from its origin along its fallback direction."""
     B = 4 * n - 1
@@ -218,12 +263,16 @@ def prepare(W, n, cnt, tol, allow_straight, done, dcol):
     Done before any pass: an unreachable target (when ``allow_straight``) or a chain whose root
     already sits on the origin with its tip within tolerance and every bone at its length
     (``bones_kept``).  Returns the count to iterate.  One vectorised loop finds the
-    candidates; only they go through the per-chain work.
+    candidates; only they go through the per-chain work.  Without joint limits
+    (``allow_straight``) a chain to iterate that lies on its target line is bent first
+    (``bow_if_on_line``; candidates: the tip on that line, the test's last step).
     """
     B = 4 * n - 1
     OX, OY, OZ, TX, TY, TZ = W[B], W[B + 1], W[B + 2], W[B + 3], W[B + 4], W[B + 5]
     X0, Y0, Z0, XT, YT, ZT = W[0], W[n], W[2 * n], W[n - 1], W[2 * n - 1], W[3 * n - 1]
+    UX, UY, UZ = W[B + 6], W[B + 7], W[B + 8]
     TOT, FL = W[B + 13], W[B + 9]
+    bow = allow_straight and n >= 3          # (a bow might break joint limits: not there)
     special = 0
     for k in range(cnt):
         dx, dy, dz = TX[k] - OX[k], TY[k] - OY[k], TZ[k] - OZ[k]
@@ -231,13 +280,24 @@ def prepare(W, n, cnt, tol, allow_straight, done, dcol):
         pinned = (X0[k] == OX[k]) & (Y0[k] == OY[k]) & (Z0[k] == OZ[k])
         ex, ey, ez = XT[k] - TX[k], YT[k] - TY[k], ZT[k] - TZ[k]     # as tip_distance_sq
         near = ex * ex + ey * ey + ez * ez <= tol
+        vx, vy, vz = XT[k] - OX[k], YT[k] - OY[k], ZT[k] - OZ[k]     # as bow_if_on_line
+        cx = vy * UZ[k] - vz * UY[k]
+        cy = vz * UX[k] - vx * UZ[k]
+        cz = vx * UY[k] - vy * UX[k]
+        line = (cx * cx + cy * cy + cz * cz <= LINE2 * (vx * vx + vy * vy + vz * vz)) & bow
         cand = far | (pinned & near)
-        FL[k] = select(cand, F0, F1)
-        special += select(cand, 1, 0)
+        FL[k] = select(cand, F0, select(line, F2, F1))
+        special += select(cand | line, 1, 0)
     nact = cnt - special
     if special:
         for k in range(cnt):
-            if FL[k] != F0:
+            f = FL[k]
+            if f == F1:
+                continue
+            if f == F2:                      # tip on the target line: maybe the whole chain
+                bow_column(W, n, k)
+                FL[k] = F1
+                nact += 1
                 continue
             dx, dy, dz = TX[k] - OX[k], TY[k] - OY[k], TZ[k] - OZ[k]
             if allow_straight and np.sqrt(dx * dx + dy * dy + dz * dz) > TOT[k]:
@@ -246,6 +306,8 @@ def prepare(W, n, cnt, tol, allow_straight, done, dcol):
             elif bones_kept(W, n, k):
                 keep_done(W, n, k, done, dcol)
             else:
+                if bow:
+                    bow_column(W, n, k)
                 FL[k] = F1
                 nact += 1
     return nact
@@ -732,6 +794,8 @@ def _solve_chain(pos, lengths, origin, target, max_iter, tol):
     if (pos[0, 0] == ox and pos[0, 1] == oy and pos[0, 2] == oz and _tip_err(pos, tx, ty, tz) <= tol
             and _bones_kept(pos, lengths)):
         return 0, _tip_err(pos, tx, ty, tz)
+    if n >= 3:
+        bow_if_on_line(pos[:, 0], pos[:, 1], pos[:, 2], lengths, ox, oy, oz, ux, uy, uz)
     it = 0
     while it < max_iter:
         # The previous joint stays in registers: each step waits on the last (a latency chain).

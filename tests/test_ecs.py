@@ -1097,6 +1097,59 @@ def test_cache_follows_registry_and_up(cached_crowd):
     assert_matches_fresh(world, system, before)
 
 
+def test_cache_with_an_array_up_and_an_array_in_a_constraint_list(cached_crowd):
+    """Found by a review: after an update, ``system.up = np.array(...)`` made the next update
+    raise inside the plan's comparison, and an array put in place of a constraint gave
+    numpy's ambiguous-truth error instead of the documented TypeError."""
+    world, system, _ = cached_crowd
+    before = outputs(world)
+    system.up = np.array([0.0, 2.0, 0.2])
+    assert isinstance(system.up, tuple) and abs(np.linalg.norm(system.up) - 1) < 1e-12
+    world.update(1 / 60)
+    assert_matches_fresh(world, system, before)
+    with pytest.raises(TypeError, match="up: expected 3 numbers"):
+        system.up = "up"
+    with pytest.raises(TypeError, match="registry: expected a SolverRegistry or None"):
+        system.registry = {"2BIK": None}
+    ik = iks_of(world)[1]
+    keep = ik.constraints[0]
+    ik.constraints[0] = np.zeros(3)
+    with pytest.raises(TypeError, match="entity 1, constraint 0: expected an IKConstraint, got ndarray"):
+        world.update(1 / 60)
+    ik.constraints[0] = keep
+    world.update(1 / 60)
+    assert_matches_fresh(world, system)
+
+
+def test_a_system_serves_one_world(hill_terrain):
+    """Found by a review: adding a system to a second world left it in the first one's
+    systems, whose updates then solved the second world's entities."""
+    system = InverseKinematicsSystem()
+    first, second = World(terrain=hill_terrain), World(terrain=hill_terrain)
+    first.add_system(system)
+    with pytest.raises(ValueError, match="system: already added to another World"):
+        second.add_system(system)
+    assert system.world is first and not second.systems
+    first.systems.remove(system)                  # taken out of the first: it may move
+    assert second.add_system(system) is system and system.world is second
+
+
+def test_constraint_subclass_may_not_define_eq():
+    """Constraints are tracked by identity; a subclass equal by value to another constraint
+    passed for it and kept the problems on the old object (found by a review)."""
+    with pytest.raises(TypeError, match="may not define __eq__"):
+        class ByValue(IKConstraint):
+            def __eq__(self, other):
+                return isinstance(other, IKConstraint) and self.as_dict() == other.as_dict()
+
+    class Tagged(IKConstraint):
+        __slots__ = ("tag",)
+
+    c = Tagged("foot-left", "1BSA")
+    c.tag = "left sole"
+    assert c != Tagged("foot-left", "1BSA") and c == c
+
+
 def test_cache_keeps_no_errors(cached_crowd):
     """A bad state raises on every update while it lasts, and the fix is seen."""
     world, system, meshes = cached_crowd

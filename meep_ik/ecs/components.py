@@ -92,6 +92,15 @@ class IKConstraint:
         self._row = self._packed()
         self._gen = 0               # the fields counter at its last effector / solver / axis change
 
+    def __init_subclass__(cls, **kw):
+        # the IK system tracks each constraint object (a list compared by identity, problems
+        # bound to the objects): one equal by value to another would pass for it and leave
+        # the problems on the old object (found by a review: a later edit was ignored)
+        super().__init_subclass__(**kw)
+        if "__eq__" in cls.__dict__:
+            raise TypeError(f"{cls.__name__}: an IKConstraint subclass may not define __eq__; "
+                            "constraints compare by identity (the IK system tracks each object)")
+
     def __getstate__(self):
         state = {k: getattr(self, k) for k in self.__slots__}
         state["_gen"] = 0           # a change counter of this process (see _epoch): not there
@@ -344,7 +353,8 @@ class Mesh:
     (checked by the next update): the IK system sees both.  ``position`` (3,) / ``rotation``
     (4,, x, y, z, w): the model-to-world transform of the skeleton's roots (float64, read-only
     arrays; assign new values).  ``in_view``: Meep's ``MeshFlags.InView``; the IK system
-    skips a mesh that is not in view and leaves both its poses untouched.
+    skips a mesh that is not in view and leaves both its poses untouched (unless
+    its arrays are also a visible mesh's: those are written for that mesh).
     """
 
     __slots__ = ("_skeleton", "_animated", "_pose", "_position", "_rotation", "_in_view")

@@ -73,6 +73,13 @@ def _constraint_lists(iks):
         return out
 
 
+def _same_objects(a, b):
+    """Whether two constraint tuples hold the same objects, by identity (never equal to a
+    :class:`_NotAList` or None)."""
+    return (type(a) is tuple and type(b) is tuple and len(a) == len(b)
+            and all(map(operator.is_, a, b)))
+
+
 def _pick(items, idx):
     """``[items[i] for i in idx]`` as one C-level loop."""
     return list(map(items.__getitem__, idx))
@@ -127,17 +134,8 @@ class InverseKinematicsSystem:
     """
 
     def __init__(self, registry=None, up=(0.0, 1.0, 0.0)):
-        if registry is not None and not isinstance(registry, SolverRegistry):
-            raise TypeError(f"registry: expected a SolverRegistry or None, got "
-                            f"{type(registry).__name__}")
-        self.registry = default_registry if registry is None else registry
-        try:
-            u = np.array(up, np.float64)
-        except (TypeError, ValueError):
-            raise TypeError(f"up: expected 3 numbers, got {up!r}") from None
-        if u.shape != (3,) or not np.isfinite(u).all() or np.linalg.norm(u) < 1e-9:
-            raise ValueError(f"up: expected a finite non-zero 3-vector, got {up!r}")
-        self.up = tuple(float(x) for x in u / np.linalg.norm(u))
+        self.registry = registry
+        self.up = up
         self.world = None
         self.queues = {}
         self.frame = None
@@ -146,6 +144,36 @@ class InverseKinematicsSystem:
         self._topology_key = None
         self._topology = None
 
+    @property
+    def registry(self):
+        """The :class:`~meep_ik.ecs.SolverRegistry` it runs (assign another, or None for the
+        global one)."""
+        return self._registry
+
+    @registry.setter
+    def registry(self, registry):
+        if registry is not None and not isinstance(registry, SolverRegistry):
+            raise TypeError(f"registry: expected a SolverRegistry or None, got "
+                            f"{type(registry).__name__}")
+        self._registry = default_registry if registry is None else registry
+
+    @property
+    def up(self):
+        """The world up axis, a unit 3-tuple of floats (assign any non-zero 3-vector)."""
+        return self._up
+
+    @up.setter
+    def up(self, up):
+        # stored as a tuple: the plan compares it by value (an array's == is elementwise;
+        # found by a review, an array assigned here made the next update raise)
+        try:
+            u = np.array(up, np.float64)
+        except (TypeError, ValueError):
+            raise TypeError(f"up: expected 3 numbers, got {up!r}") from None
+        if u.shape != (3,) or not np.isfinite(u).all() or np.linalg.norm(u) < 1e-9:
+            raise ValueError(f"up: expected a finite non-zero 3-vector, got {up!r}")
+        self._up = tuple(float(x) for x in u / np.linalg.norm(u))
+
     def __getstate__(self):
         # the caches are current while this process's change counters (_epoch) and object
         # ids say so; in another process they could pass as current for a world changed
@@ -153,6 +181,12 @@ class InverseKinematicsSystem:
         state = self.__dict__.copy()
         state.update(_state=None, _last=None, _topology_key=None, _topology=None)
         return state
+
+    def __setstate__(self, state):
+        for old in ("registry", "up"):       # pickles made before these were properties
+            if old in state:
+                state["_" + old] = state.pop(old)
+        self.__dict__.update(state)
 
     # ------------------------------------------------------------------ helpers
     def _chain(self, skeleton, constraint, solver, entity, index):
@@ -335,7 +369,7 @@ class InverseKinematicsSystem:
                 old_blocks = [None if k is None else prev.blocks[k] for k in where]
                 old_cols = [[None if k is None else c[k] for k in where] for c in prev.cols]
                 old_cons = [None if k is None else prev.all_cons[k] for k in where]
-            same = list(map(operator.eq, cons, old_cons))
+            same = list(map(_same_objects, cons, old_cons))
             if cols is not old_cols:
                 for new, old in zip(cols, old_cols):
                     same = list(map(operator.and_, same, map(operator.is_, new, old)))
@@ -613,10 +647,12 @@ class _Plan:
                 and self._same_constraints())
 
     def _same_constraints(self):
+        # == on tuples is identity for constraints (IKConstraint has no __eq__, nor may its
+        # subclasses): the C-level compare, twice as fast as an explicit identity walk
         try:
             return list(map(tuple, map(_CONSTRAINTS, self.iks))) == self.cons
-        except TypeError:            # not a list any more: the new plan's checks name it
-            return False
+        except Exception:            # not a list any more, or an item whose == raises (an
+            return False             # array's): the new plan's checks name it
 
     def refresh_params(self):
         """(5, N) parameter arrays of every batch from its constraints (after one was set):

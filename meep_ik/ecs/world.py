@@ -89,9 +89,18 @@ class World:
         return out
 
     def add_system(self, system):
-        """Add ``system`` (anything with ``update(dt)``); sets ``system.world``; returns it."""
+        """Add ``system`` (anything with ``update(dt)``); sets ``system.world``; returns it.
+        A system serves one world: one still in another world's ``systems`` is a
+        ``ValueError`` (make one system per world)."""
         if not callable(getattr(system, "update", None)):
             raise TypeError("system: expected an object with an update(dt) method")
+        other = getattr(system, "world", None)
+        # (found by a review: the old world's update then solved the new world's entities)
+        if (isinstance(other, World) and other is not self
+                and any(s is system for s in other.systems)):
+            raise ValueError("system: already added to another World (it solves the world it "
+                             "was added to last); make one system per world, or remove it from "
+                             "the other world's systems first")
         system.world = self
         self.systems.append(system)
         return system

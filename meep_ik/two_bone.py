@@ -23,8 +23,9 @@ Status codes are bit flags (combine with ``|``, test with ``&``); ``reached`` is
 ``PARTIAL_WEIGHT``     64    ``weight < 1``: blended short of the solution
 ``NON_FINITE``         128   NaN/inf in the limb's input (batch only: the single call raises),
                              or finite values whose squared lengths / norms overflow the float
-                             type, or bones so short (~1e-10 in float32) that its products
-                             underflow: rotations left exactly as they were
+                             type (or, a guard, frames that collapse to zero in rounding; none
+                             known for bones above the 1e-15 taken for zero): rotations left
+                             exactly as they were
 =====================  ====  ==========================================================
 
 A target directly behind the root is not degenerate here: the limb swings round in its bend

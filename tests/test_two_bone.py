@@ -700,11 +700,11 @@ def test_float32_reach_with_long_upper_and_short_lower_bone():
     assert miss <= 1e-4 * 1000.5, miss
 
 
-def test_float32_tiny_limb_is_not_reported_reached_when_rotations_collapse_to_identity():
-    """Bones of 1e-10 m in float32 (squared 1e-20, above the 1e-30 taken for zero): the
-    plane and frame products underflow; the rotations were reset to identity with status OK
-    (found by a review).  Now NON_FINITE, rotations exactly as they were."""
-    s = 1e-10
+@pytest.mark.parametrize("s", [1e-10, 1e-12, 1e-14])
+def test_float32_tiny_limb_reaches(s):
+    """Bones of 1e-10 .. 1e-14 m in float32 (squared above the 1e-30 taken for zero): the
+    rotations were once reset to identity with status OK, then (a first fix) refused as
+    NON_FINITE; with the bend plane taken from the unit bones they solve (found by reviews)."""
     a = np.zeros(3, np.float32)
     b = np.array([0, -s, 0], np.float32)
     c = (b + np.array([np.sin(np.pi / 6), -np.cos(np.pi / 6), 0]) * s).astype(np.float32)
@@ -713,8 +713,45 @@ def test_float32_tiny_limb_is_not_reported_reached_when_rotations_collapse_to_id
     al, bl = _QI.copy(), _QI.copy()
     st = tb.two_joint_ik(a, b, c, t, 0.0, _QI, _QI, al, bl, return_status=True)
     miss = np.linalg.norm(_fk_effector(a, b, c, al, bl) - t) / (2 * s)
-    assert st & tb.MISSED or miss <= 1e-4, (tb.status_names(st), miss, al, bl)
-    assert st == tb.NON_FINITE and np.array_equal(al, _QI) and np.array_equal(bl, _QI)
+    assert st == tb.OK and miss <= 1e-4, (tb.status_names(st), miss, al, bl)
+
+
+@pytest.mark.parametrize("s", [1e-6, 1e-8, 1e-10])
+def test_float32_small_nearly_straight_limbs_reach_targets_near_the_plane_normal(s):
+    """Small limbs bent 1e-5 .. 1e-3 rad (just past "straight"), targets near the bend-plane
+    normal: the normal from ab x bc (|n|^2 ~ 1e-34 at 1e-6 m) made |m|^2 a float32
+    subnormal, so the frames were not orthonormal: the target missed by 5e-3 of the limb
+    with status OK, or NON_FINITE (46 in 8,000 at 1e-6 m, ~half the batch at 1e-8 and 1e-10;
+    found by a review).  Every one reached now, batch and single call alike."""
+    rng = np.random.default_rng(int(-np.log10(s)))
+    n = 400
+    e1 = rng.normal(size=(n, 3))
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    side = np.cross(e1, rng.normal(size=(n, 3)))
+    side /= np.linalg.norm(side, axis=1, keepdims=True)
+    bend = 10 ** rng.uniform(-5, -3, n)
+    e2 = e1 * np.cos(bend)[:, None] + side * np.sin(bend)[:, None]
+    l1, l2 = rng.uniform(1.0, 1.4, n) * s, rng.uniform(1.0, 1.4, n) * s
+    a = rng.normal(size=(n, 3)) * s
+    b = a + e1 * l1[:, None]
+    c = b + e2 * l2[:, None]
+    normal = np.cross(e1, e2)
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    u = normal + rng.normal(size=(n, 3)) * 10 ** rng.uniform(-7, -3, (n, 1))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    t = a + u * rng.uniform(np.abs(l1 - l2) + 0.2 * s, l1 + l2 - 0.2 * s)[:, None]
+    A, B, C, T = (x.astype(np.float32) for x in (a, b, c, t))
+    q = np.tile(_QI, (n, 1))
+    al, bl = q.copy(), q.copy()
+    st = tb.two_bone_ik_batch(A, B, C, T, 0.0, q, q, al, bl)
+    assert not (st & tb.NON_FINITE).any() and not (st & tb.MISSED).any(), np.unique(st)
+    for i in range(n):
+        miss = np.linalg.norm(_fk_effector(A[i], B[i], C[i], al[i], bl[i]) - T[i]) / (l1[i] + l2[i])
+        assert miss <= 1e-4, (i, miss)
+    for i in range(0, n, 40):                    # the single call: the same bits
+        a1, b1 = _QI.copy(), _QI.copy()
+        tb.two_joint_ik(A[i], B[i], C[i], T[i], 0.0, _QI, _QI, a1, b1)
+        assert np.array_equal(a1, al[i]) and np.array_equal(b1, bl[i])
 
 
 @pytest.mark.parametrize("long_first", [True, False])

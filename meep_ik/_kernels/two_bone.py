@@ -286,9 +286,12 @@ def solve_limb(a, b, c, t, p, has_pole, eps, soften, w, a_gr, b_gr, a_lr, b_lr):
     u2z = select(has_dir, atz * idt, eabz)
 
     # ---- current bend plane normal n (knee direction = u x n) ----
-    nx, ny, nz = v_cross(abx, aby, abz, bcx, bcy, bcz)
+    # from the unit bones: |n| = sin(bend), so its square and m's below stay far from the
+    # float32 subnormals (from ab x bc, micrometre bones bent 1e-5 rad gave |m|^2 ~ 1e-44:
+    # frames not orthonormal, the target missed with status OK; found by a review)
+    nx, ny, nz = v_cross(eabx, eaby, eabz, ebcx, ebcy, ebcz)
     nn2 = v_dot(nx, ny, nz, nx, ny, nz)
-    straight = nn2 <= _PAR2 * lab2s * lbc2s
+    straight = nn2 <= _PAR2
     # straight limb: knee toward bone B's local -Z (world space): n = k x e_ab
     kx = -_2 * (bgx * bgz + bgy * bgw)
     ky = -_2 * (bgy * bgz - bgx * bgw)
@@ -435,9 +438,10 @@ def solve_limb(a, b, c, t, p, has_pole, eps, soften, w, a_gr, b_gr, a_lr, b_lr):
     obz = select(ob_ok, obz * ib, _Z)
     obw = select(ob_ok, obw * ib, _1)
 
-    # bones so short (~1e-10 in float32) that the plane and frame products underflow: the
-    # normalisations above divided by 0, and the outputs were reset to identity with an OK
-    # status; counted as non-finite (rotations kept, NON_FINITE), like overflow
+    # a guard: frames whose products underflow (before the bend plane came from the unit
+    # bones, bones of ~1e-10 in float32 did: the normalisations above divided by 0 and the
+    # outputs were reset to identity with an OK status) count as non-finite (rotations
+    # kept, NON_FINITE), like overflow
     collapsed = not ((r4 < _INF) & (r3 < _INF) & oa_ok & ob_ok)
     finite = finite & (not (collapsed & bones_ok & (w > _Z)))
     # ---- zero-length bone, zero weight or non-finite input: rotations exactly as they were ----

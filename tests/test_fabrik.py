@@ -484,6 +484,14 @@ def test_rotation_reference_takes_a_zero_rotation_as_identity_like_the_kernel():
     want = fabrik_rotations_reference(before.tolist(), P.astype(float).tolist(), rots.tolist())
     np.testing.assert_allclose(Rt, np.array(want), atol=1e-6)
     assert np.isfinite(Rt).all()
+    # identity times the arc, as with an identity rotation given (both gave identity, the
+    # turn of the bone lost: found by a later review)
+    Pi, Ri = before.copy(), np.tile(np.array([0, 0, 0, 1], f32), (3, 1))
+    F.fabrik_solve(Pi, Ri, np.ones(2, f32), np.zeros(3, f32), np.array([1.5, 0, 0], f32), 20)
+    assert np.array_equal(Rt, Ri) and abs(Rt[0, 3]) < 0.99
+    want_i = fabrik_rotations_reference(before.tolist(), P.astype(float).tolist(),
+                                        np.tile([0.0, 0.0, 0.0, 1.0], (3, 1)).tolist())
+    np.testing.assert_allclose(np.array(want), np.array(want_i), atol=1e-12)
 
 
 def test_hinge_keeps_bones_in_plane_and_still_reaches():

@@ -598,7 +598,8 @@ def rotate_bones(before, after, rot):
 
     ``before``/``after`` (n, 3) joint positions, ``rot`` (n, 4).  float64 math.  The tip joint
     has no bone and keeps its rotation; so do a bone of zero length (shorter than 1e-12) before or
-    after and one whose vector did not change.
+    after and one whose vector did not change.  A zero rotation (squared norm <= 1e-30) counts
+    as identity.
     """
     for i in range(before.shape[0] - 1):
         bx = np.float64(before[i + 1, 0]) - before[i, 0]
@@ -615,8 +616,13 @@ def rotate_bones(before, after, rot):
             continue
         ib, ia = 1.0 / math.sqrt(lb), 1.0 / math.sqrt(la)
         qx, qy, qz, qw = q_from_unit_vectors(bx * ib, by * ib, bz * ib, ax * ia, ay * ia, az * ia)
-        rx, ry, rz, rw = q_normalize(*q_mul(qx, qy, qz, qw, np.float64(rot[i, 0]), np.float64(rot[i, 1]),
-                                            np.float64(rot[i, 2]), np.float64(rot[i, 3])))
+        # a zero rotation counts as identity before the product too (delta * 0 normalised
+        # was identity, not delta: the bone's rotation ignored its turn; found by a review)
+        px, py, pz, pw = (np.float64(rot[i, 0]), np.float64(rot[i, 1]), np.float64(rot[i, 2]),
+                          np.float64(rot[i, 3]))
+        if px * px + py * py + pz * pz + pw * pw <= 1e-30:
+            px, py, pz, pw = 0.0, 0.0, 0.0, 1.0
+        rx, ry, rz, rw = q_normalize(*q_mul(qx, qy, qz, qw, px, py, pz, pw))
         rot[i, 0], rot[i, 1], rot[i, 2], rot[i, 3] = rx, ry, rz, rw
 
 

@@ -152,7 +152,8 @@ def fabrik_rotations_reference(before, after, rotations):
         a = _sub(after[i + 1], after[i])
         if _dot(b, b) <= 1e-24 or _dot(a, a) <= 1e-24 or tuple(a) == tuple(b):
             continue
-        q = _qmul(_from_unit_vectors(_unit(b, b), _unit(a, a)), out[i])
+        r = out[i] if sum(x * x for x in out[i]) > 1e-30 else (0.0, 0.0, 0.0, 1.0)
+        q = _qmul(_from_unit_vectors(_unit(b, b), _unit(a, a)), r)
         nq = math.sqrt(sum(x * x for x in q))
         out[i] = tuple(x / nq for x in q) if nq > 0.0 else (0.0, 0.0, 0.0, 1.0)
     return out

@@ -43,15 +43,19 @@ def warmup(chain_lengths=()):
     """Compile or load from numba's disk cache every kernel, ahead of the first frame.
 
     The first jitted call in a process also pays numba's own start-up (a few hundred ms);
-    after ``warmup()`` every solver's first call costs what later calls cost.  The
-    unconstrained FABRIK batch kernels are compiled per chain length (joints per chain):
+    after ``warmup()`` the first call of each solver's common argument kinds, a raycast of
+    either backend and an ``InverseKinematicsSystem`` frame cost what later calls cost.
+    Rarer kinds compile on first use, then load from the disk cache: 1BSA with a shared x or
+    z axis (``meep_ik.one_bone.warmup`` lists its kinds), and the unconstrained FABRIK batch
+    kernels, compiled per chain length (joints per chain):
     pass the lengths your batches use in ``chain_lengths`` (e.g. ``(8,)``) to load those too;
     a length never seen before compiles in ~3 s once, then loads from the disk cache.
     """
-    from . import fabrik, one_bone, skeleton, terrain, two_bone
+    from . import ecs, fabrik, one_bone, skeleton, terrain, two_bone
 
     fabrik.warmup(chain_lengths)
     two_bone.warmup()
     terrain.warmup()
     one_bone.warmup()
     skeleton.warmup()
+    ecs.warmup()

@@ -380,7 +380,8 @@ class Terrain:
 
     @property
     def heights(self):
-        """(nx, nz) heights as given, relative to the ``origin[1]`` passed in, read-only (the
+        """(nx, nz) heights as given (to float32 rounding), relative to the ``origin[1]``
+        passed in, read-only (the
         terrain caches its bounds and height band: build a new Terrain for new heights): a
         view of the stored float32 array, or, for heights far from 0 (stored relative to
         their rounded mid-height for precision), a new float64 array."""
@@ -482,10 +483,12 @@ class Terrain:
         ``out``: optional ``(hit, point, normal, distance)`` buffers -- bool ``(n,)``, ``(n, 3)``,
         ``(n, 3)``, ``(n,)`` in the rays' dtype -- written in place and returned; otherwise new
         arrays are returned.  ``backend``: override the terrain's default for this call.
-        Non-finite origins, directions or max distances raise ``ValueError`` before any write,
-        as do (Embree) origins beyond float32 range of the terrain's centre.
+        Non-finite origins or directions, NaN or negative max distances raise ``ValueError``
+        before any write, as do (Embree) origins beyond float32 range of the terrain's centre.
         """
         dt, n = V.point_pair("origins", origins, "directions", directions)
+        if isinstance(max_distance, np.ndarray) and max_distance.ndim == 0:
+            max_distance = max_distance.item()      # a 0-d array is one number
         if isinstance(max_distance, np.ndarray):
             maxd = V.array("max_distance", max_distance, (n,), dt)
             if not bool((maxd >= 0).all()):
@@ -615,9 +618,10 @@ def warmup():
     """Compile (or load from the disk cache) every raycast kernel on tiny inputs."""
     t = Terrain.from_heightfield(np.zeros((2, 2), np.float32), 1.0)
     for dt in (np.float32, np.float64):
-        o = np.array([[0.5, 1.0, 0.5]], dt)
-        d = np.array([[0.0, -1.0, 0.0]], dt)
+        # straight down, slanted (Embree's retry checks on a grid) and a miss
+        o = np.array([[0.5, 1.0, 0.5], [0.2, 1.0, 0.3], [5.0, 1.0, 5.0]], dt)
+        d = np.array([[0.0, -1.0, 0.0], [0.3, -1.0, 0.2], [0.0, -1.0, 0.0]], dt)
         t.raycast(o, d, backend="heightfield")
-        t.raycast(o, d, max_distance=np.ones(1, dt), backend="heightfield")
+        t.raycast(o, d, max_distance=np.ones(3, dt), backend="heightfield")
         t.raycast(o, d, backend="embree")
-        t.raycast(o, d, max_distance=np.ones(1, dt), backend="embree")
+        t.raycast(o, d, max_distance=np.ones(3, dt), backend="embree")

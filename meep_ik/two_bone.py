@@ -19,7 +19,7 @@ Status codes are bit flags (combine with ``|``, test with ``&``); ``reached`` is
                              a fallback plane is used, the target is still reached
 ``NON_UNIT_QUATERNION`` 32   an input quaternion was not unit length; it is used normalised
                              (one of squared norm <= 1e-30, a zero one among them, counts as
-                             identity) and the outputs are unit
+                             identity) and the outputs are unit (at weight 0: unchanged)
 ``PARTIAL_WEIGHT``     64    ``weight < 1``: blended short of the solution
 ``NON_FINITE``         128   NaN/inf in the limb's input (batch only: the single call raises),
                              or finite values whose squared lengths / norms overflow the float
@@ -110,7 +110,8 @@ def two_joint_ik(a, b, c, t, eps, a_gr, b_gr, a_lr, b_lr, pole=None, weight=1.0,
         distance is clamped to ``[||ab|-|bc|| + eps, |ab|+|bc| - eps]`` (an eps above the
         shorter bone empties it: ``|ab|+|bc| - eps`` then, but never below ``||ab|-|bc||``).
     a_gr, b_gr : (4,) current world rotations of bones A and B (x, y, z, w).
-    a_lr, b_lr : (4,) local rotations of A and B, written in place (unit length on output).
+    a_lr, b_lr : (4,) local rotations of A and B, written in place (unit length on output,
+        except at ``weight`` 0, which leaves them exactly as they were).
     weight : float, 0 = unchanged, 1 = full solve; a shortest-path normalised blend between.
     soften : float in [0, 1], soft IK: fraction of the reach over which the effector eases
         toward full extension instead of snapping straight (0 = off).
@@ -224,6 +225,8 @@ def warmup():
     for par in (False, True):
         # the variants a frame uses: one weight or per-limb weights, with or without reached
         two_bone_ik_batch(p, p2, p3, p3 * 0.5, 0.01, q, q.copy(), q.copy(), q.copy(), parallel=par)
+        two_bone_ik_batch(p, p2, p3, p3 * 0.5, 0.01, q, q.copy(), q.copy(), q.copy(), reached=r,
+                          parallel=par)
         two_bone_ik_batch(p, p2, p3, p3 * 0.5, 0.01, q, q.copy(), q.copy(), q.copy(), weight=w,
                           reached=r, parallel=par)
         two_bone_ik_batch(p, p2, p3, p3 * 0.5, 0.01, q, q.copy(), q.copy(), q.copy(), weight=w,

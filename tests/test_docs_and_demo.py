@@ -68,6 +68,56 @@ def test_warmup_loads_the_batch_kernels_for_the_given_chain_lengths():
         meep_ik.warmup(chain_lengths=(0,))
 
 
+_AFTER_WARMUP = r"""
+import sys
+import numpy as np
+import meep_ik
+from numba.core.registry import CPUDispatcher
+
+def signatures():
+    return {(m.__name__, k): set(map(str, v.signatures)) for m in list(sys.modules.values())
+            if getattr(m, "__name__", "").startswith("meep_ik")
+            for k, v in vars(m).items() if isinstance(v, CPUDispatcher)}
+
+meep_ik.warmup()
+before = signatures()
+from meep_ik import Terrain, two_bone_ik_batch
+from meep_ik.ecs import IKConstraint, InverseKinematics, InverseKinematicsSystem, Mesh, World
+from meep_ik.skeleton import humanoid_skeleton
+f = np.float32
+world = World(terrain=Terrain.from_heightfield([[0.1 * i] * 16 for i in range(16)], spacing=0.5))
+world.add_system(InverseKinematicsSystem())
+ik = InverseKinematics([IKConstraint(f"foot-{s}", k, offset=0.06, distance=(0, 0.3))
+                        for s in ("left", "right") for k in ("2BIK", "1BSA")])
+world.create_entity(Mesh(humanoid_skeleton(), position=(4.0, 0.8, 4.0)), ik)
+world.update(1 / 60)
+ground = Terrain.from_heightfield(np.random.default_rng(0).uniform(0, 1, (8, 8)), 0.5)
+o = np.array([[1, 3, 1], [100, 3, 100]], f)
+d = np.array([[0.3, -1, 0.2], [0, -1, 0]], f)
+for backend in ("heightfield", "embree"):
+    ground.raycast(o, d, backend=backend)
+q = np.tile(np.array([0, 0, 0, 1], f), (2, 1))
+p = np.tile(np.array([0, -1, 0.1], f), (2, 1))
+two_bone_ik_batch(0 * p, p, 2 * p, p, 0.01, q, q, q.copy(), q.copy(), reached=np.empty(2, bool))
+after = signatures()
+print(sorted(k for k in after if after[k] - before.get(k, set())))
+"""
+
+
+def test_warmup_covers_an_ecs_frame_slanted_raycasts_and_the_batch_variants():
+    """After ``meep_ik.warmup()`` (a fresh process, the disk cache as the suite left it), an
+    ECS frame, slanted rays and misses on both backends and a two-bone batch with a scalar
+    weight and ``reached`` load nothing new (found by a review: the frame compiled four
+    kernels, the rays two, the batch one: up to 11 s each on a cold cache)."""
+    import subprocess
+    import sys
+
+    p = subprocess.run([sys.executable, "-c", _AFTER_WARMUP], capture_output=True, text=True,
+                       timeout=900)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert p.stdout.strip().splitlines()[-1] == "[]", p.stdout[-3000:]
+
+
 def test_crowd_on_terrain_example_places_feet():
     import importlib.util
 

@@ -1460,6 +1460,18 @@ def test_system_and_constraint_arguments_are_checked_by_name():
     # a finite direction whose norm overflows float64 is still a direction
     c = IKConstraint("foot-left", "1BSA", axis=(1e300, 1e300, 0.0))
     np.testing.assert_allclose(c.axis, [math.sqrt(0.5), math.sqrt(0.5), 0.0], rtol=1e-7)
+    # ... also when the norm itself does not fit (1.5e308 twice: refused, and an up axis of
+    # 1e308 twice stored as zeros; found by a review), and a tiny one (1e-300) too
+    for v in ((1.5e308, 1.5e308, 0.0), (1e-300, 1e-300, 0.0)):
+        c = IKConstraint("foot-left", "1BSA", axis=v)
+        np.testing.assert_allclose(c.axis, [math.sqrt(0.5), math.sqrt(0.5), 0.0], rtol=1e-7)
+        np.testing.assert_allclose(InverseKinematicsSystem(up=v).up,
+                                   [math.sqrt(0.5), math.sqrt(0.5), 0.0], rtol=1e-12)
+    for bad in ((0.0, 0.0, 0.0), (math.inf, 1.0, 0.0), (math.nan, 1.0, 0.0)):
+        with pytest.raises(ValueError, match="up: expected a finite non-zero 3-vector"):
+            InverseKinematicsSystem(up=bad)
+        with pytest.raises(ValueError, match="axis: expected a finite non-zero direction"):
+            IKConstraint("foot-left", "1BSA", axis=bad)
 
 
 def test_a_replacement_solver_that_compares_equal_still_replaces_the_old_one():

@@ -332,6 +332,20 @@ def test_from_mesh_accepts_trimesh_and_matches_heightfield():
     np.testing.assert_allclose(r.distance, [1, 4], atol=1e-6)
 
 
+def test_max_distance_as_a_0d_array_is_one_number():
+    """Documented as "one number"; a 0-d array was refused naming shape (2,) (review)."""
+    t = Terrain.from_heightfield(np.zeros((4, 4), F), 1.0)
+    o = np.array([[1.0, 1.0, 1.0], [2.0, 3.0, 2.0]], F)
+    d = np.tile(np.array([0.0, -1.0, 0.0], F), (2, 1))
+    for be in ("heightfield", "embree"):
+        a = t.raycast(o, d, max_distance=np.array(2.0), backend=be)
+        b = t.raycast(o, d, max_distance=2.0, backend=be)
+        assert a.hit.tolist() == b.hit.tolist() == [True, False]
+        assert np.array_equal(a.distance, b.distance)
+    with pytest.raises(ValueError, match="max_distance: expected a number >= 0"):
+        t.raycast(o, d, max_distance=np.array(-1.0))
+
+
 def test_out_buffers_written_in_place():
     t = wavy(n=8)
     o, d = random_rays(t, 100, down_bias=2.0)

@@ -48,10 +48,12 @@ def _axis(a):
     if v.shape != (3,):
         raise ValueError(f"axis: expected 3 numbers (x, y, z), got shape {v.shape}")
     big = float(np.abs(v).max())
-    n = big * float(np.linalg.norm(v / big)) if 0.0 < big < math.inf else big
-    if not math.isfinite(n) or n < 1e-9:    # (the norm of scaled v: no overflow for 1e300)
+    # a direction: scaled by its largest component first, so neither a norm beyond float64
+    # (1.5e308 twice: it was refused) nor a tiny one matters; only zero has no direction
+    if not (0.0 < big < math.inf):
         raise ValueError(f"axis: expected a finite non-zero direction, got {v.tolist()}")
-    out = (v / big / (n / big)).astype(np.float32)
+    u = v / big
+    out = (u / np.linalg.norm(u)).astype(np.float32)
     out.setflags(write=False)
     return out
 

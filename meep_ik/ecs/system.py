@@ -2,6 +2,7 @@
 constraints, all entities of a frame in one batch per solver."""
 from __future__ import annotations
 
+import math
 import operator
 from collections import deque
 from itertools import chain, repeat
@@ -170,8 +171,10 @@ class InverseKinematicsSystem:
             u = np.array(up, np.float64)
         except (TypeError, ValueError):
             raise TypeError(f"up: expected 3 numbers, got {up!r}") from None
-        if u.shape != (3,) or not np.isfinite(u).all() or np.linalg.norm(u) < 1e-9:
+        big = float(np.abs(u).max()) if u.shape == (3,) else 0.0
+        if u.shape != (3,) or not (0.0 < big < math.inf):
             raise ValueError(f"up: expected a finite non-zero 3-vector, got {up!r}")
+        u = u / big              # (its norm may overflow float64: 1e308 twice gave zeros)
         self._up = tuple(float(x) for x in u / np.linalg.norm(u))
 
     def __getstate__(self):

@@ -1650,13 +1650,31 @@ def test_world_pickled_after_an_update_solves_in_another_process():
     assert all(map(np.array_equal, want, _poses(twin)))
 
 
+class _TaggedConstraint(IKConstraint):
+    __slots__ = ("tag",)
+
+
+class _NotedConstraint(IKConstraint):           # no __slots__: a __dict__ of its own
+    pass
+
+
 def test_constraint_pickles_with_every_field():
+    """Also a subclass's: its own __slots__ name only its new fields, and one without
+    __slots__ keeps the rest in a __dict__ (every protocol, copy, deepcopy)."""
     import copy
     import pickle
-    c = IKConstraint("foot-left", "1BSA", offset=0.1, distance=(0.05, 0.2), strength=0.5,
-                     limit=1.0, axis=(0.0, 0.0, 2.0))
-    for c2 in (pickle.loads(pickle.dumps(c)), copy.deepcopy(c)):
-        assert repr(c2) == repr(c) and c2._row == c._row
-        c2.offset = 0.3                          # a working constraint: setters still check
-        with pytest.raises(ValueError, match="strength"):
-            c2.strength = 2.0
+    kw = dict(offset=0.1, distance=(0.05, 0.2), strength=0.5, limit=1.0, axis=(0.0, 0.0, 2.0))
+    c = IKConstraint("foot-left", "1BSA", **kw)
+    t = _TaggedConstraint("foot-left", "1BSA", **kw)
+    t.tag = "sole"
+    d = _NotedConstraint("foot-left", "1BSA", **kw)
+    d.note = 3
+    for one in (c, t, d):
+        copies = [pickle.loads(pickle.dumps(one, protocol=p)) for p in range(6)]
+        for c2 in copies + [copy.deepcopy(one), copy.copy(one)]:
+            assert type(c2) is type(one) and repr(c2) == repr(c) and c2._row == c._row
+            assert getattr(c2, "tag", None) == getattr(one, "tag", None)
+            assert getattr(c2, "note", None) == getattr(one, "note", None)
+            c2.offset = 0.3                      # a working constraint: setters still check
+            with pytest.raises(ValueError, match="strength"):
+                c2.strength = 2.0

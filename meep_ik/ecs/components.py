@@ -104,9 +104,13 @@ class IKConstraint:
                             "constraints compare by identity (the IK system tracks each object)")
 
     def __getstate__(self):
-        state = {k: getattr(self, k) for k in self.__slots__}
+        # every class's slots (a subclass's own __slots__ names only its new ones), and the
+        # __dict__ of a subclass without __slots__
+        names = [k for c in type(self).__mro__ for k in c.__dict__.get("__slots__", ())
+                 if k not in ("__dict__", "__weakref__") and hasattr(self, k)]
+        state = {k: getattr(self, k) for k in names}
         state["_gen"] = 0           # a change counter of this process (see _epoch): not there
-        return (None, state)
+        return (getattr(self, "__dict__", None) or None, state)
 
     def _packed(self):
         # the solver reads these five per problem: one tuple, no attribute walk

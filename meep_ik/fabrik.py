@@ -15,10 +15,11 @@ bones and ``target == origin`` are handled: finite input never gives NaN (a join
 direction to its neighbour steps along the origin-to-target direction, or +Y when target ==
 origin).  A chain lying on the line through origin and target (a straight pose aimed
 through the target, all joints on the origin), which no pass can bend off that line, is first
-bent into a shallow bow toward a fixed perpendicular of the line (interior joint j moved 0.1 x
-the shorter of the chain lengths before and after it; joints within 1e-6 rad of the line
-count as on it), so a reachable target is reached there too; not with joint limits, which a
-bend might break.  A chain already solved on entry (root exactly on ``origin``, tip within tolerance,
+bent into a shallow bow toward a fixed perpendicular of the line (interior joint j moved
+c x the shorter of the chain lengths before and after it, c = min(0.1, sqrt(1 - (D / total)^2))
+for a target at distance D: no bow at full reach; joints within 1e-6 rad of the line count as
+on it), so a reachable target is reached there too; not with joint limits, which a bend might
+break.  (Chains near the line, or targets near full reach, converge slowly, as FABRIK does.)  A chain already solved on entry (root exactly on ``origin``, tip within tolerance,
 every bone at its length to rtol 1e-5) is left untouched with 0 passes.  Optional joint limits
 (cones and hinges) are off by default and cost nothing then.
 

@@ -1134,6 +1134,37 @@ def test_a_system_serves_one_world(hill_terrain):
     assert second.add_system(system) is system and system.world is second
 
 
+class _SameEffector:                            # a mixin comparing constraints by value
+    def __eq__(self, other):
+        return getattr(other, "effector", None) == self.effector
+
+    __hash__ = object.__hash__
+
+
+class _TunedSystem(InverseKinematicsSystem):
+    __slots__ = ("budget",)
+
+
+def test_system_pickles_with_a_subclass_slots_and_drops_caches_of_old_pickles(hill_terrain):
+    import copy
+    import pickle
+    s = _TunedSystem(up=(0.0, 0.0, 2.0))
+    s.budget = 42
+    for s2 in (copy.copy(s), copy.deepcopy(s), pickle.loads(pickle.dumps(s))):
+        assert s2.budget == 42 and s2.up == (0.0, 0.0, 1.0)
+    # a pickle made before the caches were left out (and registry / up were plain
+    # attributes): loaded now, the caches are dropped all the same
+    world = World(terrain=hill_terrain)
+    system = world.add_system(InverseKinematicsSystem())
+    old = dict(vars(system))
+    old["registry"], old["up"] = old.pop("_registry"), old.pop("_up")
+    old["_state"] = old["_last"] = "a plan of another process"
+    loaded = InverseKinematicsSystem.__new__(InverseKinematicsSystem)
+    loaded.__setstate__(old)
+    assert loaded._state is None and loaded._last is None
+    assert loaded.registry is default_registry and loaded.up == (0.0, 1.0, 0.0)
+
+
 def test_constraint_subclass_may_not_define_eq():
     """Constraints are tracked by identity; a subclass equal by value to another constraint
     passed for it and kept the problems on the old object (found by a review)."""
@@ -1142,12 +1173,34 @@ def test_constraint_subclass_may_not_define_eq():
             def __eq__(self, other):
                 return isinstance(other, IKConstraint) and self.as_dict() == other.as_dict()
 
+    with pytest.raises(TypeError, match="may not define __eq__"):
+        class Mixed(_SameEffector, IKConstraint):   # inherited: refused alike (a review)
+            __slots__ = ()
+
     class Tagged(IKConstraint):
         __slots__ = ("tag",)
 
     c = Tagged("foot-left", "1BSA")
     c.tag = "left sole"
     assert c != Tagged("foot-left", "1BSA") and c == c
+
+
+def test_a_constraint_class_given_eq_after_it_was_made_is_refused_by_the_system(hill_terrain):
+    """@dataclass adds __eq__ after the class exists (past IKConstraint's own check): the
+    system refuses such a constraint, naming it, before anything is written."""
+    class Later(IKConstraint):
+        __slots__ = ()
+
+    Later.__eq__ = lambda self, other: True          # what @dataclass(eq=True) does
+    Later.__hash__ = object.__hash__
+    world = World(terrain=hill_terrain)
+    world.add_system(InverseKinematicsSystem())
+    mesh = Mesh(SK, position=(4.0, 1.0, 4.0))
+    before = mesh.pose.local_rotations.copy()
+    world.create_entity(mesh, InverseKinematics([Later("foot-left", offset=ANKLE)]))
+    with pytest.raises(TypeError, match="entity 0, constraint 0: Later defines __eq__"):
+        world.update(1 / 60)
+    assert np.array_equal(mesh.pose.local_rotations, before)
 
 
 def test_cache_keeps_no_errors(cached_crowd):

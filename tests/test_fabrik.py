@@ -367,6 +367,58 @@ def test_ragged_equals_singles(parallel, rotations, monkeypatch):
         assert np.array_equal(R2, rot)
 
 
+_RAGGED_ALLOCATIONS = r"""
+import sys
+import numpy as np
+from numba.core.runtime import rtsys
+import meep_ik.fabrik as F
+
+parallel = sys.argv[1] == "1"
+rng = np.random.default_rng(5)
+
+
+def batch(m):
+    sizes = rng.integers(3, 9, m)
+    pos = np.concatenate([np.cumsum(rng.normal(size=(k, 3)), axis=0) for k in sizes]).astype(np.float32)
+    off = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    L = np.concatenate([np.linalg.norm(np.diff(pos[off[i]:off[i + 1]], axis=0), axis=1)
+                        for i in range(m)]).astype(np.float32)
+    O = pos[off[:-1]].copy()
+    T = (O + rng.normal(size=(m, 3))).astype(np.float32)
+    q = rng.normal(size=(len(pos), 4))
+    return pos, L, off, O, T, (q / np.linalg.norm(q, axis=1, keepdims=True)).astype(np.float32)
+
+
+def allocations(args):
+    pos, L, off, O, T, rot = args
+    F.fabrik_solve_ragged(pos.copy(), L, off, O, T, 4, rotations=rot.copy(), parallel=parallel)
+    a = rtsys.get_allocation_stats().alloc
+    F.fabrik_solve_ragged(pos.copy(), L, off, O, T, 4, rotations=rot.copy(), parallel=parallel)
+    return rtsys.get_allocation_stats().alloc - a
+
+
+print(allocations(batch(10)), allocations(batch(40)))
+"""
+
+
+@pytest.mark.parametrize("parallel", [False, True])
+def test_ragged_with_rotations_allocates_per_call_not_per_chain(parallel):
+    """Scattered chains with rotations allocated a scratch for every chain on every call (19
+    allocations for 10 chains, 49 for 40: found by a review); now one per call (per 64
+    chains in parallel): the count does not grow with the chains.  (numba counts
+    allocations only when NUMBA_NRT_STATS is set at start-up: a fresh process.)"""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, NUMBA_NRT_STATS="1")
+    p = subprocess.run([sys.executable, "-c", _RAGGED_ALLOCATIONS, "1" if parallel else "0"],
+                       capture_output=True, text=True, timeout=600, env=env)
+    assert p.returncode == 0, p.stderr[-3000:]
+    few, many = map(int, p.stdout.split())
+    assert few == many, (few, many)
+
+
 def test_long_chain_beyond_scratch_matches_reference():
     rng = np.random.default_rng(2)
     pos, lengths = random_chain(rng, 100, scale=0.1)
@@ -1026,6 +1078,26 @@ def _on_line_chains(n, rng):
         P.append(np.tile(o, (n, 1))), O.append(o), T.append(o + 0.6 * reach * u)
         P.append(np.tile(o + 0.6 * reach * u, (n, 1))), O.append(o), T.append(o + 0.6 * reach * u)
     return np.array(P, f32), lengths, np.array(O, f32), np.array(T, f32)
+
+
+@pytest.mark.parametrize("slack, start, passes", [(0.0, 0.01, 4), (1e-4, 0.01, 4), (1e-5, 0.0, 4),
+                                                  (1e-3, 0.0, 60)])
+def test_straight_chain_with_its_target_near_full_reach_is_bent_as_little(slack, start, passes):
+    """A straight chain on its target line with the target at or just inside full reach
+    (last frame's straightened pose, the target moved in along the line): the bow is as
+    deep as the reach needs, so it converges as a bent chain there does (slowly so near
+    full reach: FABRIK's own pace; with the root a little off the origin, in one pass) (a fixed 0.1
+    bow left it 8.8e-5 squared off after 4 passes, where one pass had reached it before,
+    and 7.8e-6 after 100 with the target 1e-3 inside; found by a review)."""
+    L = np.ones(3, f32)
+    o = np.zeros(3, f32)
+    P = np.array([[0, start + j, 0] for j in range(4)], f32)
+    t = np.array([0, 3.0 - slack, 0], f32)
+    p = P.copy()
+    res = F.fabrik3d_solve_primitive(p.reshape(-1), L, o, t, passes)  # tolerance 1e-7
+    assert res.distance_sq <= 1e-7, res
+    ref, it, e = fabrik_reference(P.tolist(), L.tolist(), o.tolist(), t.tolist(), passes)
+    assert e <= 1e-7 and it == res.iterations, (it, e, res)
 
 
 @pytest.mark.parametrize("n", [3, 8, 70])

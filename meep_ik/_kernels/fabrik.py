@@ -64,8 +64,12 @@ S = BLOCK + 16
 # every pass, so FABRIK cannot bend it: a reachable target was missed by up to its distance
 # from the reach sphere whatever the passes.  Such a chain (each joint within sqrt(LINE2) =
 # 1e-6 rad of the line, seen from the origin) is first bent into a shallow bow: interior
-# joint j moves BOW * min(length to j, length past j) toward a fixed perpendicular of the
-# line.  Chains 1e-7 rad off the line already converge, so the bow only meets stuck ones.
+# joint j moves c * min(length to j, length past j) toward a fixed perpendicular of the
+# line, c = min(BOW, sqrt(1 - (D / total)^2)) for a target D from the origin: the bow a
+# chain spanning D needs, so a straight chain with its target at (or just inside) full
+# reach is bent by as little (a fixed 0.1 bow took it from 1 pass to 4+ there; review).
+# Chains farther off the line are not stuck, only slow near it (FABRIK's own behaviour:
+# tens of passes at 1e-6 .. 1e-4 rad).
 LINE2 = np.float32(1e-12)
 BOW = np.float32(0.1)
 
@@ -208,7 +212,7 @@ def bones_kept(W, n, k):
 
 
 @jit
-def bow_if_on_line(X, Y, Z, Ls, ox, oy, oz, ux, uy, uz):
+def bow_if_on_line(X, Y, Z, Ls, ox, oy, oz, ux, uy, uz, tx, ty, tz):
     """Bend a chain (joints ``X[j], Y[j], Z[j]``, bones ``Ls``) that lies on the line from
     the origin along the unit ``u`` into a bow (see ``LINE2``); returns whether it did.  One
     helper for the lock-step and the single-chain paths: the same bits in both."""
@@ -225,10 +229,13 @@ def bow_if_on_line(X, Y, Z, Ls, ox, oy, oz, ux, uy, uz):
     total = F0
     for j in range(n - 1):
         total += Ls[j]
+    dx, dy, dz = tx - ox, ty - oy, tz - oz
+    f = np.sqrt(dx * dx + dy * dy + dz * dz) / select(total > F0, total, F1)
+    c = min(BOW, np.sqrt(max(F1 - f * f, F0)))
     a = F0
     for j in range(1, n - 1):
         a += Ls[j - 1]
-        s = BOW * min(a, total - a)
+        s = c * min(a, total - a)
         X[j] = X[j] + px * s
         Y[j] = Y[j] + py * s
         Z[j] = Z[j] + pz * s
@@ -240,7 +247,8 @@ def bow_column(W, n, k):
     """``bow_if_on_line`` on chain k of the workspace."""
     B = 4 * n - 1
     return bow_if_on_line(W[0:n, k], W[n:2 * n, k], W[2 * n:3 * n, k], W[3 * n:4 * n - 1, k],
-                          W[B, k], W[B + 1, k], W[B + 2, k], W[B + 6, k], W[B + 7, k], W[B + 8, k])
+                          W[B, k], W[B + 1, k], W[B + 2, k], W[B + 6, k], W[B + 7, k], W[B + 8, k],
+                          W[B + 3, k], W[B + 4, k], W[B + 5, k])
 
 
 @jit
@@ -801,7 +809,7 @@ def _solve_chain(pos, lengths, origin, target, max_iter, tol):
             and _bones_kept(pos, lengths)):
         return 0, _tip_err(pos, tx, ty, tz)
     if n >= 3:
-        bow_if_on_line(pos[:, 0], pos[:, 1], pos[:, 2], lengths, ox, oy, oz, ux, uy, uz)
+        bow_if_on_line(pos[:, 0], pos[:, 1], pos[:, 2], lengths, ox, oy, oz, ux, uy, uz, tx, ty, tz)
     it = 0
     while it < max_iter:
         # The previous joint stays in registers: each step waits on the last (a latency chain).
@@ -992,12 +1000,13 @@ def solve_batch_limited_parallel(pos, lengths, origins, targets, rot, do_rot, ma
 
 
 @jit
-def _solve_ragged_chain(k, pos, lengths, offsets, origins, targets, rot, do_rot, max_iter, tol, iters, dist2):
+def _solve_ragged_chain(k, pos, lengths, offsets, origins, targets, rot, do_rot, max_iter, tol, iters, dist2,
+                        before):
+    """Chain k of a ragged batch; ``before`` (>= its joints, 3) float32 scratch for rotations."""
     s, e = offsets[k], offsets[k + 1]
     ls = s - k
     n = e - s
     if do_rot:
-        before = np.empty((n, 3), np.float32)
         it, d2 = solve_chain_rot(pos[s:e], rot[s:e], lengths[ls:ls + n - 1], origins[k], targets[k],
                                  max_iter, tol, before)
     else:
@@ -1007,20 +1016,40 @@ def _solve_ragged_chain(k, pos, lengths, offsets, origins, targets, rot, do_rot,
 
 
 @jit
+def _ragged_scratch(offsets, ids, g0, g1, do_rot):
+    """One rotations scratch for chains ``ids[g0:g1]``: as many rows as the longest (none
+    without rotations), so a call allocates once, not once per chain."""
+    m = 0
+    if do_rot:
+        for g in range(g0, g1):
+            m = max(m, offsets[ids[g] + 1] - offsets[ids[g]])
+    return np.empty((m, 3), np.float32)
+
+
+RAGGED_CHUNK = 64   # chains per parallel task (one scratch each)
+
+
+@jit
 def solve_ragged(pos, lengths, offsets, ids, origins, targets, rot, do_rot, max_iter, tol, iters, dist2):
     """Chains ``ids`` of mixed lengths packed in ``pos`` (total, 3), one at a time; chain k is
     rows offsets[k]:offsets[k+1]."""
+    before = _ragged_scratch(offsets, ids, 0, ids.shape[0], do_rot)
     for g in range(ids.shape[0]):
         _solve_ragged_chain(ids[g], pos, lengths, offsets, origins, targets, rot, do_rot, max_iter, tol,
-                            iters, dist2)
+                            iters, dist2, before)
 
 
 @jit_parallel
 def solve_ragged_parallel(pos, lengths, offsets, ids, origins, targets, rot, do_rot, max_iter, tol, iters,
                           dist2):
-    for g in prange(ids.shape[0]):
-        _solve_ragged_chain(ids[g], pos, lengths, offsets, origins, targets, rot, do_rot, max_iter, tol,
-                            iters, dist2)
+    m = ids.shape[0]
+    for c in prange((m + RAGGED_CHUNK - 1) // RAGGED_CHUNK):
+        g0 = c * RAGGED_CHUNK
+        g1 = min(g0 + RAGGED_CHUNK, m)
+        before = _ragged_scratch(offsets, ids, g0, g1, do_rot)
+        for g in range(g0, g1):
+            _solve_ragged_chain(ids[g], pos, lengths, offsets, origins, targets, rot, do_rot, max_iter,
+                                tol, iters, dist2, before)
 
 
 @jit

@@ -98,8 +98,10 @@ class IKConstraint:
         # the IK system tracks each constraint object (a list compared by identity, problems
         # bound to the objects): one equal by value to another would pass for it and leave
         # the problems on the old object (found by a review: a later edit was ignored)
+        # (inherited from a mixin too; one added later, as @dataclass does, is refused by
+        # the IK system when it meets the constraint)
         super().__init_subclass__(**kw)
-        if "__eq__" in cls.__dict__:
+        if cls.__eq__ is not object.__eq__:
             raise TypeError(f"{cls.__name__}: an IKConstraint subclass may not define __eq__; "
                             "constraints compare by identity (the IK system tracks each object)")
 

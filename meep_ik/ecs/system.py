@@ -177,19 +177,28 @@ class InverseKinematicsSystem:
         u = u / big              # (its norm may overflow float64: 1e308 twice gave zeros)
         self._up = tuple(float(x) for x in u / np.linalg.norm(u))
 
+    _CACHES = dict(_state=None, _last=None, _topology_key=None, _topology=None)
+
     def __getstate__(self):
         # the caches are current while this process's change counters (_epoch) and object
         # ids say so; in another process they could pass as current for a world changed
-        # since (a new Pose ignored): a pickled or copied system plans again on its next update
-        state = self.__dict__.copy()
-        state.update(_state=None, _last=None, _topology_key=None, _topology=None)
-        return state
+        # since (a new Pose ignored): a pickled or copied system plans again on its next
+        # update.  (object's state: a subclass's slots come along as (dict, slots).)
+        state = super().__getstate__()
+        d, slots = state if isinstance(state, tuple) else (state, None)
+        d = dict(d or {}, **self._CACHES)
+        return d if slots is None else (d, slots)
 
     def __setstate__(self, state):
+        d, slots = state if isinstance(state, tuple) else (state, None)
+        d = dict(d or {})
         for old in ("registry", "up"):       # pickles made before these were properties
-            if old in state:
-                state["_" + old] = state.pop(old)
-        self.__dict__.update(state)
+            if old in d:
+                d["_" + old] = d.pop(old)
+        d.update(self._CACHES)               # (older pickles carried the caches too)
+        self.__dict__.update(d)
+        for k, v in (slots or {}).items():
+            setattr(self, k, v)
 
     # ------------------------------------------------------------------ helpers
     def _chain(self, skeleton, constraint, solver, entity, index):
@@ -243,6 +252,10 @@ class InverseKinematicsSystem:
             if not isinstance(c, IKConstraint):
                 raise TypeError(f"entity {e}, constraint {i}: expected an IKConstraint, got "
                                 f"{type(c).__name__}; ik.add(...) makes one from fields")
+            if type(c).__eq__ is not object.__eq__:
+                # (one added after its class was made, e.g. by @dataclass: see IKConstraint)
+                raise TypeError(f"entity {e}, constraint {i}: {type(c).__name__} defines __eq__; "
+                                "constraints compare by identity (the IK system tracks each object)")
             try:
                 solver = registry.get(c.solver)
             except ValueError as err:

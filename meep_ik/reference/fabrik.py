@@ -88,14 +88,18 @@ def fabrik_reference(joints, lengths, origin, target, max_iterations=4, distance
         return p, 0, err()
     # every joint on the line through origin and target (within 1e-6 rad seen from the
     # origin): no pass can bend the chain off it, so it starts from a shallow bow, interior
-    # joint j moved 0.1 * min(length to j, length past j) along a fixed perpendicular
+    # joint j moved c * min(length to j, length past j) along a fixed perpendicular, with
+    # c = min(0.1, sqrt(1 - (D / total)^2)) for the target's distance D (no bow at full reach)
     if not limited and n >= 3 and max_iterations > 0 and all(
             _dot(c, c) <= 1e-12 * _dot(v, v)
             for v in (_sub(q, o) for q in p)
             for c in [(v[1] * u[2] - v[2] * u[1], v[2] * u[0] - v[0] * u[2], v[0] * u[1] - v[1] * u[0])]):
         side = _perpendicular(u)
+        total = sum(L)
+        f = math.sqrt(_dot(_sub(t, o), _sub(t, o))) / (total if total > 0.0 else 1.0)
+        c = min(0.1, math.sqrt(max(1.0 - f * f, 0.0)))
         for j in range(1, n - 1):
-            p[j] = _add_scaled(p[j], side, 0.1 * min(sum(L[:j]), sum(L[j:])))
+            p[j] = _add_scaled(p[j], side, c * min(sum(L[:j]), sum(L[j:])))
     iterations = 0
     for it in range(max_iterations):
         iterations = it + 1

@@ -1165,6 +1165,35 @@ def test_system_pickles_with_a_subclass_slots_and_drops_caches_of_old_pickles(hi
     assert loaded.registry is default_registry and loaded.up == (0.0, 1.0, 0.0)
 
 
+class _SkinnedMesh(Mesh):
+    __slots__ = ("skin",)
+
+
+def test_a_mesh_subclass_is_the_entitys_mesh(hill_terrain):
+    """Components were looked up by exact class: an entity with a SkinnedMesh(Mesh) was
+    silently left out of the IK system (found by a review).  A subclass of Mesh fills the
+    Mesh slot: solved, found by query(Mesh) and get_component(e, Mesh)."""
+    world = World(terrain=hill_terrain)
+    system = world.add_system(InverseKinematicsSystem())
+    g = hill_terrain.raycast(np.array([[4.0, 50.0, 4.0]]), np.array([[0.0, -1.0, 0.0]]))
+    at = (4.0, float(g.point[0, 1]) + 0.05, 4.0)          # feet 5 cm above the ground
+    skinned = _SkinnedMesh(SK, position=at)
+    plain = Mesh(SK, position=at)
+    cons = lambda: InverseKinematics([IKConstraint(f"foot-{s}", k, offset=ANKLE, distance=(0, 0.3))  # noqa: E731
+                                      for s in ("left", "right") for k in ("2BIK", "1BSA")])
+    e = world.create_entity(skinned, cons())
+    world.create_entity(plain, cons())
+    world.update(1 / 60)
+    assert system.frame.reports["2BIK"].written.all() and len(system.queues["2BIK"]) == 4
+    np.testing.assert_array_equal(skinned.pose.local_rotations, plain.pose.local_rotations)
+    assert world.get_component(e, Mesh) is skinned and world.get_component(e, _SkinnedMesh) is skinned
+    assert [x[0] for x in world.query(_SkinnedMesh)] == [e] and len(world.query(Mesh)) == 2
+    other = Mesh(SK)
+    world.add_component(e, other)               # one Mesh per entity: it replaces the subclass
+    assert world.get_component(e, _SkinnedMesh) is None and world.get_component(e, Mesh) is other
+    assert world.remove_component(e, _SkinnedMesh) is None and world.remove_component(e, Mesh) is other
+
+
 def test_constraint_subclass_may_not_define_eq():
     """Constraints are tracked by identity; a subclass equal by value to another constraint
     passed for it and kept the problems on the old object (found by a review)."""

@@ -71,7 +71,12 @@ class IKConstraint:
       no influence (default ``(0, 0.1)``); 0 <= min <= max.
     * ``strength``: overall influence in [0, 1] (default 1).
     * ``limit``: radians >= 0, the most any bone's rotation may change (default 0.9 pi;
-      pi or more: no limit).
+      pi or more: no limit).  At partial weight the two solvers apply it in their own
+      order: 2BIK clamps each bone's blended change (``min(w * turn, limit)``), 1BSA clamps
+      the arc, then blends (``w * min(arc, limit)``), ``w`` = strength x influence.
+    * Contacts (both solvers): ray 1 runs toward the effector from the top of its chain
+      (2BIK: the thigh's joint A, the hip; 1BSA: the parent's, the knee for a foot), so an effector under the ground
+      is found (up to a limb length down) only while that joint is above the ground.
     * ``axis``: 1BSA only, the bone-local axis to align with the normal (3 numbers, stored as
       a unit float32 vector); ``None`` (default) = the bone's rest-pose up.
     """

@@ -1,6 +1,9 @@
 """A minimal entity container: what the IK system needs from an engine, and no more.
 
-Entities are ints; each holds at most one component per class (looked up by exact class).
+Entities are ints; each holds at most one component per class.  A subclass of
+:class:`~meep_ik.ecs.Mesh` or :class:`~meep_ik.ecs.InverseKinematics` counts as that
+component (it replaces the entity's Mesh, and ``query(Mesh)`` finds it; ``query`` of the
+subclass finds only those); any other component is looked up by its exact class.
 ``World.terrain`` is the scene's ground (a :class:`~meep_ik.terrain.Terrain` or None);
 systems added with :meth:`World.add_system` run in add order on :meth:`World.update`.
 Adding or removing an entity or a component bumps a change counter that the IK system's
@@ -10,6 +13,30 @@ from __future__ import annotations
 
 from ..terrain import Terrain
 from ._epoch import touch_world
+from .components import InverseKinematics, Mesh
+
+_BASES = (Mesh, InverseKinematics)
+
+
+def _key(cls):
+    """The slot a component class fills: Mesh / InverseKinematics for their subclasses (a
+    SkinnedMesh entity was silently left out of the IK system's query(Mesh); found by a
+    review), else the class itself."""
+    k = _KEYS.get(cls)
+    if k is None:
+        k = _KEYS[cls] = next((b for b in _BASES if issubclass(cls, b)), cls)
+    return k
+
+
+_KEYS = {}
+
+
+def _pick(comps, cls):
+    """The component filling ``cls``'s slot if it is a ``cls``; KeyError otherwise."""
+    c = comps[_key(cls)]
+    if not isinstance(c, cls):
+        raise KeyError(cls)
+    return c
 
 __all__ = ["World"]
 
@@ -53,18 +80,28 @@ class World:
         """Attach ``component`` (replacing one of the same class)."""
         if isinstance(component, type):
             raise TypeError("component: pass an instance, not a class")
-        self._get(entity)[type(component)] = component
+        self._get(entity)[_key(type(component))] = component
         touch_world()
         return component
 
     def get_component(self, entity, cls):
-        """The entity's component of class ``cls``, or None."""
-        return self._get(entity).get(cls)
+        """The entity's component of class ``cls`` (or of a subclass, for Mesh /
+        InverseKinematics), or None."""
+        try:
+            return _pick(self._get(entity), cls)
+        except KeyError:
+            return None
 
     def remove_component(self, entity, cls):
+        """Remove and return the entity's component of class ``cls`` (as
+        :meth:`get_component` finds it), or None."""
         comps = self._get(entity)
+        try:
+            _pick(comps, cls)
+        except KeyError:
+            return None
         touch_world()
-        return comps.pop(cls, None)
+        return comps.pop(_key(cls))
 
     def remove_entity(self, entity):
         self._get(entity)
@@ -83,7 +120,7 @@ class World:
         out = []
         for e, comps in self._entities.items():
             try:
-                out.append((e,) + tuple(comps[c] for c in classes))
+                out.append((e,) + tuple(_pick(comps, c) for c in classes))
             except KeyError:
                 continue
         return out

@@ -36,6 +36,7 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
+from . import _threads
 from . import _validate as V
 from ._kernels import fabrik as K
 
@@ -358,6 +359,7 @@ def fabrik_solve_batch(positions, lengths, origins, targets, max_iterations=4, d
     it, tol = _check_common(max_iterations, distance_tolerance)
     limited, cone, hinge = _check_limits(cone_limits, hinge_axes, n)
     iterations, distance_sq = _batch_outputs(m, iterations, distance_sq)
+    parallel = _threads.parallel(parallel)
     V.no_alias([("positions", positions), ("rotations", rotations), ("iterations", iterations),
                 ("distance_sq", distance_sq)],
                [("lengths", lengths), ("origins", origins), ("targets", targets),
@@ -417,6 +419,7 @@ def fabrik_solve_ragged(positions, lengths, offsets, origins, targets, max_itera
         V.finite("rotations", rotations)
     it, tol = _check_common(max_iterations, distance_tolerance)
     iterations, distance_sq = _batch_outputs(m, iterations, distance_sq)
+    parallel = _threads.parallel(parallel)
     V.no_alias([("positions", positions), ("rotations", rotations), ("iterations", iterations),
                 ("distance_sq", distance_sq)],
                [("lengths", lengths), ("offsets", offsets), ("origins", origins), ("targets", targets)])

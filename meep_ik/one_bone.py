@@ -48,6 +48,7 @@ import math
 
 import numpy as np
 
+from . import _threads
 from . import _validate as V
 from ._kernels import heightfield as _HK
 from ._kernels import one_bone as _K
@@ -121,7 +122,7 @@ def align_bones(rotations, axes, normals, strength=1.0, influence=None, limit=ma
     weight = _weight(st, inf)
     if rotations.shape[0] == 0:
         return out
-    kernel, axes = _K.kernel_for(axes, bool(parallel))
+    kernel, axes = _K.kernel_for(axes, _threads.parallel(parallel))
     kernel(rotations, parent_rotations, axes, normals, weight, lim, out, inplace)
     return out
 
@@ -203,7 +204,7 @@ def align_bones_to_terrain(terrain, rotations, axes, parent_positions, bone_posi
     normals = c.normal if c.normal.dtype == np.float32 else c.normal.astype(np.float32)
     infl = c.influence if c.influence.dtype == np.float32 else c.influence.astype(np.float32)
     if n > 0:
-        kernel, axes = _K.kernel_for(axes, bool(parallel))
+        kernel, axes = _K.kernel_for(axes, _threads.parallel(parallel))
         kernel(rotations, parent_rotations, axes, normals, _weight(st, infl), lim, out, inplace)
     return out, Contacts(*c)
 

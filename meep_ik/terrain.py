@@ -80,7 +80,9 @@ from __future__ import annotations
 
 import math
 import numbers
+import os
 import threading
+import weakref
 from typing import NamedTuple
 
 import numpy as np
@@ -91,6 +93,20 @@ from ._kernels import heightfield as _K
 __all__ = ["Terrain", "RayHits", "warmup"]
 
 BACKENDS = ("auto", "embree", "heightfield")
+
+# Every Terrain's scene lock, made anew in a child process after fork: a fork while another
+# thread built a scene left the child's copy of the lock held for good, and its first
+# raycast waited forever (found by a review).
+_TERRAINS = weakref.WeakSet()
+
+
+def _new_locks_after_fork():
+    for t in list(_TERRAINS):
+        t._lock = threading.Lock()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_new_locks_after_fork)
 # Embree batches of at least this many rays are traced in ground order unless they already
 # come that way (a counting sort on a _SORT_CELLS^2 grid; results return in call order).
 # 64 x 64 cells: measured as fast for Embree as 128 or 512, and the cheapest sort.
@@ -184,6 +200,7 @@ class Terrain:
         self._local_vertices = None      # float32 (v, 3) recentred, built with the scene
         self._plane_d = None             # float64 (f,) face planes n . x = d, local frame
         self._lock = threading.Lock()
+        _TERRAINS.add(self)
         if heights is None and backend == "heightfield":
             raise ValueError("backend: 'heightfield' needs a terrain built with Terrain.from_heightfield; "
                              "use backend='embree' for a mesh")
@@ -459,6 +476,7 @@ class Terrain:
     def __setstate__(self, state):
         self.__dict__.update(state)
         self._lock = threading.Lock()
+        _TERRAINS.add(self)
         if "_grid_lines" not in state:      # (pickled before the grid-line retry)
             self._grid_lines = (np.empty(0) if self._heights is None else np.array(
                 [self._hit_box[0], self._hit_box[2], self._spacing[0], self._spacing[1]]))

@@ -33,6 +33,7 @@ plane and reaches it (status ``OK``).
 """
 import numpy as np
 
+from . import _threads
 from . import _validate as V
 from ._kernels import two_bone as K
 from ._kernels.two_bone import (  # noqa: F401  (re-exported constants)
@@ -194,6 +195,7 @@ def two_bone_ik_batch(a, b, c, t, eps, a_gr, b_gr, a_lr, b_lr, pole=None, weight
     soften = np.float32(_soften(soften))
     if not isinstance(parallel, (bool, np.bool_)):
         raise TypeError(f"parallel: expected a bool, got {type(parallel).__name__}")
+    parallel = _threads.parallel(parallel)
     V.no_alias(
         [("a_lr", a_lr), ("b_lr", b_lr), ("status", status), ("reached", reached)],
         [("a", a), ("b", b), ("c", c), ("t", t), ("a_gr", a_gr), ("b_gr", b_gr),

@@ -72,7 +72,7 @@ from numba import prange, types
 from numba.extending import overload
 
 from ._jit import jit, jit_inline, jit_parallel
-from ._llvm import fma, prefer_512_bit_vectors, select
+from ._llvm import flush_denormals, fma, prefer_512_bit_vectors, restore_fp_mode, select
 
 F = np.float32
 _ONE = F(1.0)
@@ -1009,14 +1009,22 @@ def align_parallel(rot, parents, axes, normals, weight, limit, out, inplace):
     """1BSA over the batch in chunks of ``CHUNK`` bones across threads.
 
     Every bone goes through the same ``align_range`` code as in ``align_serial``, with no
-    shared scratch (each chunk has its own buffers) and no reduction: identical bits.
+    shared scratch (each chunk has its own buffers) and no reduction, each chunk in the
+    caller's floating-point mode (numba's worker threads keep their own: with flush-to-zero
+    on, parallel and serial bits differed on bones with denormal values; found by a
+    review): identical bits.
     """
     n = rot.shape[0]
     nchunks = (n + CHUNK - 1) // CHUNK
+    mode = flush_denormals()            # (reads the caller's mode; put back at once)
+    restore_fp_mode(mode)
     for c in prange(nchunks):
+        own = flush_denormals()
+        restore_fp_mode(mode)
         s0 = c * CHUNK
         align_blocks(rot, parents, axes, normals, weight, limit, out, s0, min(n, s0 + CHUNK),
                      inplace)
+        restore_fp_mode(own)
 
 
 # Entry points for a shared coordinate axis ``c e_k``: ``c`` is passed as a float32 and the

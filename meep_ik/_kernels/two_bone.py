@@ -36,7 +36,7 @@ from numba import prange, types
 from numba.extending import overload
 
 from ._jit import jit, jit_inline, jit_parallel
-from ._llvm import prefer_512_bit_vectors, select
+from ._llvm import flush_denormals, prefer_512_bit_vectors, restore_fp_mode, select
 from . import quat as _quat
 from .one_bone import pick
 
@@ -591,11 +591,23 @@ def two_bone_batch(a, b, c, t, pole, has_pole, eps, soften, weight, a_gr, b_gr, 
 @jit_parallel
 def two_bone_batch_parallel(a, b, c, t, pole, has_pole, eps, soften, weight, a_gr, b_gr, a_lr,
                             b_lr, status, reached):
-    """Parallel batch (prange over limbs): the same per-limb code as ``two_bone_batch``."""
+    """Parallel batch (prange over chunks of ``PAR_CHUNK`` limbs): the same per-limb code as
+    ``two_bone_batch``, each chunk in the caller's floating-point mode (numba's worker
+    threads keep their own: a caller with flush-to-zero on got other bits in parallel than
+    serially, on limbs with denormal values; found by a review)."""
     prefer_512_bit_vectors()
     n = status.shape[0]
     a, b, c, t, pole = a.reshape(-1), b.reshape(-1), c.reshape(-1), t.reshape(-1), pole.reshape(-1)
     a_gr, b_gr, a_lr, b_lr = a_gr.reshape(-1), b_gr.reshape(-1), a_lr.reshape(-1), b_lr.reshape(-1)
-    for i in prange(n):
-        _solve_row(i, a, b, c, t, pole, has_pole, eps, soften, weight, a_gr, b_gr, a_lr, b_lr,
-                   status, reached)
+    mode = flush_denormals()            # (reads the caller's mode; put back at once)
+    restore_fp_mode(mode)
+    for k in prange((n + PAR_CHUNK - 1) // PAR_CHUNK):
+        own = flush_denormals()
+        restore_fp_mode(mode)
+        for i in range(k * PAR_CHUNK, min(n, (k + 1) * PAR_CHUNK)):
+            _solve_row(i, a, b, c, t, pole, has_pole, eps, soften, weight, a_gr, b_gr, a_lr, b_lr,
+                       status, reached)
+        restore_fp_mode(own)
+
+
+PAR_CHUNK = 1024   # limbs per parallel task

@@ -1,0 +1,127 @@
+"""Around the solvers, as a crowd simulation runs them: a caller's floating-point mode,
+worker processes forked after parallel kernels ran, a fork during a lazy Embree build."""
+import multiprocessing as mp
+
+import numpy as np
+import pytest
+from numba import njit
+
+from meep_ik._kernels._llvm import flush_denormals, restore_fp_mode
+from meep_ik.fabrik import fabrik_solve_batch
+from meep_ik.one_bone import align_bones
+from meep_ik.terrain import Terrain
+from meep_ik.two_bone import two_bone_ik_batch
+
+F = np.float32
+TINY = F(3e-39)                 # a float32 denormal
+
+
+@njit
+def _set_mode(mode):
+    old = flush_denormals()
+    if mode >= 0:
+        restore_fp_mode(np.int32(mode))
+    return old
+
+
+def _limbs(n=20_000):
+    r = np.random.default_rng(0)
+    a = np.zeros((n, 3), F)
+    a[:, 0] = TINY * r.integers(1, 5, n)
+    b = (a + np.array([0, -1, 0.1], F)).astype(F)
+    c = (a + np.array([0, -2, 0], F)).astype(F)
+    b[:, 2] = TINY * r.integers(1, 9, n)
+    c[:, 2] = TINY
+    t = np.column_stack([TINY * r.integers(0, 9, n), r.uniform(-1.9, -1.0, n),
+                         TINY * r.integers(0, 9, n)]).astype(F)
+    q = np.tile(np.array([0, 0, 0, 1], F), (n, 1))
+    return a, b, c, t, q
+
+
+def _two_bone(par, a, b, c, t, q):
+    al, bl = q.copy(), q.copy()
+    st = two_bone_ik_batch(a, b, c, t, 0.01, q, q, al, bl, parallel=par)
+    return al, bl, st
+
+
+def _one_bone(par, n=20_000):
+    nrm = np.column_stack([np.full(n, TINY), np.ones(n), np.full(n, TINY)]).astype(F)
+    rot = np.tile(np.array([TINY, 0, 0, 1], F), (n, 1))
+    return align_bones(rot, np.array([TINY, 1, 0], F), nrm, 1.0, parallel=par)
+
+
+def test_parallel_equals_serial_in_a_callers_flush_to_zero_mode():
+    """Game engines often run with flush-to-zero / denormals-are-zero on.  numba's worker
+    threads keep their own mode, so parallel two-bone and 1BSA batches gave other bits than
+    serial ones on inputs with denormals (17,950 and 19,520 values of 20,000 rows; found by
+    a review).  Each parallel chunk now runs in the caller's mode."""
+    limbs = _limbs()
+    # numba's worker threads start on the first parallel call, in the mode of the thread
+    # that starts them: started here in the default mode, as in a process that ran a
+    # parallel kernel before the engine turned flush-to-zero on
+    _one_bone(True, 100)
+    _two_bone(True, *_limbs(100))
+    saved = _set_mode(-1)              # flush-to-zero + denormals-are-zero on this thread
+    try:
+        serial, par = _two_bone(False, *limbs), _two_bone(True, *limbs)
+        s1, p1 = _one_bone(False), _one_bone(True)
+    finally:
+        _set_mode(saved)
+    assert all(np.array_equal(x, y) for x, y in zip(serial, par))
+    assert np.array_equal(s1, p1)
+    # and the mode matters here (else the test shows nothing): the default mode differs
+    assert not np.array_equal(_one_bone(False), s1) or not all(
+        np.array_equal(x, y) for x, y in zip(_two_bone(False, *limbs), serial))
+
+
+def _chains(m=600, n=5):
+    P = np.zeros((m, n, 3), F)
+    P[:, :, 1] = np.arange(n)
+    T = np.tile(np.array([1.0, 2.0, 0.5], F), (m, 1))
+    return P, np.ones(n - 1, F), np.zeros((m, 3), F), T
+
+
+def _parallel_jobs(_=None):
+    import meep_ik._threads
+    P, L, O, T = _chains()
+    fabrik_solve_batch(P, L, O, T, 8, parallel=True)
+    limbs = _limbs(2000)
+    return P, _two_bone(True, *limbs), _one_bone(True, 2000), meep_ik._threads._forked_after_omp
+
+
+def test_a_worker_forked_after_parallel_kernels_ran_still_solves_with_parallel_true():
+    """numba's OpenMP threads cannot start in a child forked after the parent started them:
+    with fork (Linux's default start method) every worker using parallel=True aborted, and
+    the pool broke (found by a review).  There parallel=True now runs the serial kernels:
+    the same bits, and a RuntimeWarning."""
+    want = _parallel_jobs()                     # the parent starts its OpenMP threads here
+    ctx = mp.get_context("fork")
+    with ctx.Pool(1) as pool:
+        got = pool.apply_async(_parallel_jobs).get(timeout=120)
+    from numba.np.ufunc import parallel as numba_parallel
+    assert got[3] == (numba_parallel._threading_layer == "omp")   # serial only where needed
+    assert np.array_equal(want[0], got[0])
+    assert all(np.array_equal(x, y) for x, y in zip(want[1], got[1]))
+    assert np.array_equal(want[2], got[2])
+
+
+def _first_raycast(terrain, q):
+    hit = terrain.raycast(np.array([[0.5, 5.0, 0.5]], F), np.array([[0, -1, 0]], F), backend="embree")
+    q.put(bool(hit.hit[0]))
+
+
+def test_a_child_forked_while_a_scene_is_being_built_can_raycast():
+    """A fork while another thread built a terrain's Embree scene (holding its lock) left
+    the child's copy of the lock held: its first raycast waited forever (found by a review).
+    The lock is made anew in the child."""
+    t = Terrain.from_heightfield(np.zeros((4, 4), F), 1.0)
+    ctx = mp.get_context("fork")
+    q = ctx.Queue()
+    with t._lock:                               # as a build in another thread does
+        child = ctx.Process(target=_first_raycast, args=(t, q))
+        child.start()
+    child.join(120)
+    alive = child.is_alive()
+    if alive:
+        child.kill()
+    assert not alive and child.exitcode == 0 and q.get(timeout=10) is True

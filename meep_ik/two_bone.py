@@ -106,7 +106,10 @@ def two_joint_ik(a, b, c, t, eps, a_gr, b_gr, a_lr, b_lr, pole=None, weight=1.0,
     a, b, c : (3,) world positions of the root A, the mid joint B and the effector C.
     t : (3,) world target.   pole : optional (3,) world point the knee/elbow bends toward;
         without one the limb keeps its current bend plane, turned the least that makes it
-        contain the target (a straight limb bends toward bone B's local -Z axis).
+        contain the target.  A straight limb takes the plane a limb bent slightly toward
+        bone B's local -Z would have, turned the same way: the knee goes toward -Z for
+        targets along the limb, and for others stays on the side a bent limb's knee would
+        (so not always toward -Z, as a pole there would make it: pass ``pole`` for that).
     eps : float >= 0, keeps the limb off full extension and off full fold: the target
         distance is clamped to ``[||ab|-|bc|| + eps, |ab|+|bc| - eps]`` (an eps above the
         shorter bone empties it: ``|ab|+|bc| - eps`` then, but never below ``||ab|-|bc||``).

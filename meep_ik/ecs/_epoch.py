@@ -5,7 +5,9 @@ Every setter that can change what the system builds from the components bumps on
 process-wide counters (only when the value really changes, so an engine that writes the same
 flag every frame keeps the caches).  The system compares them with the values its cache was
 built at: equal counters mean nothing it cached can have changed.  Global, not per world: a
-change anywhere makes every system re-check (cheap, and never stale).
+change anywhere makes every system re-check (never stale; the re-check walks every entity of
+its world, ~4-7 ms for 1,000 humanoids, though only changed entities are resolved again: a
+process running several worlds pays it in each for edits made in any).
 
 * ``world``: an entity or component added / removed (:class:`~meep_ik.ecs.World`): the
   system looks its entities up again.

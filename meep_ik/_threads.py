@@ -6,8 +6,11 @@ aborts ("fork() called from a process already using GNU OpenMP, this is unsafe")
 ``multiprocessing``'s default start method on Linux, so a crowd split over worker processes
 after any ``parallel=True`` call lost every worker (found by a review).  In such a child
 ``parallel=True`` runs the serial kernels instead -- the same bits (parallel == serial on
-every path), on one thread -- with a ``RuntimeWarning`` the first time.  The 'spawn' and
-'forkserver' start methods keep parallel workers parallel.
+every path), on one thread -- with a ``RuntimeWarning`` the first time.  The fork hook is
+registered when this module is imported, so the parent must have imported ``meep_ik`` before
+it forked (a parent that ran numba parallel code of its own and imports meep_ik only in the
+child is not seen).  The 'spawn' and 'forkserver' start methods keep parallel workers
+parallel.
 """
 import os
 import warnings

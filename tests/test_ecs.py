@@ -1192,6 +1192,15 @@ def test_a_mesh_subclass_is_the_entitys_mesh(hill_terrain):
     world.add_component(e, other)               # one Mesh per entity: it replaces the subclass
     assert world.get_component(e, _SkinnedMesh) is None and world.get_component(e, Mesh) is other
     assert world.remove_component(e, _SkinnedMesh) is None and world.remove_component(e, Mesh) is other
+    assert world.get_component(e, "Mesh") is None and world.query(None) == []   # not classes
+    # a world pickled when the subclass had a slot of its own: moved to the Mesh slot on load
+    import pickle
+    old = World(terrain=hill_terrain)
+    e = old.create_entity(cons())
+    old._entities[e][_SkinnedMesh] = _SkinnedMesh(SK, position=at)     # the earlier layout
+    back = pickle.loads(pickle.dumps(old))
+    assert list(back._entities[e]) == [InverseKinematics, Mesh]
+    assert isinstance(back.get_component(e, Mesh), _SkinnedMesh) and len(back.query(InverseKinematics, Mesh)) == 1
 
 
 def test_constraint_subclass_may_not_define_eq():

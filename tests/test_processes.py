@@ -74,6 +74,30 @@ def test_parallel_equals_serial_in_a_callers_flush_to_zero_mode():
         np.array_equal(x, y) for x, y in zip(_two_bone(False, *limbs), serial))
 
 
+@pytest.mark.parametrize("rounding", [1, 2, 3])      # MXCSR 13-14: down, up, toward zero
+def test_parallel_equals_serial_in_a_callers_rounding_mode(rounding):
+    """FABRIK or-ed flush-to-zero into the mode of whichever thread ran a block, so with a
+    caller rounding another way parallel gave other bits than serial (13,000 of 36,000
+    coordinates; found by a review): its kernels now set one fixed mode on every thread.
+    Two-bone and 1BSA run every chunk in the caller's mode."""
+    P, L, O, T = _chains(3000)
+    T = T + np.random.default_rng(1).normal(size=T.shape).astype(F)
+    limbs = _limbs(5000)
+    limbs = (limbs[0], limbs[1], limbs[2], (limbs[3] + F(0.3)).astype(F), limbs[4])
+    _parallel_jobs()                            # worker threads started in the default mode
+    saved = _set_mode(-1)
+    _set_mode(0x1F80 | (rounding << 13))
+    try:
+        runs = []
+        for par in (False, True):
+            p = P.copy()
+            res = fabrik_solve_batch(p, L, O, T, 6, parallel=par)
+            runs.append((p, res.distance_sq, *_two_bone(par, *limbs), _one_bone(par, 5000)))
+    finally:
+        _set_mode(saved)
+    assert all(np.array_equal(x, y) for x, y in zip(*runs))
+
+
 def _chains(m=600, n=5):
     P = np.zeros((m, n, 3), F)
     P[:, :, 1] = np.arange(n)

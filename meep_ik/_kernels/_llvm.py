@@ -127,6 +127,7 @@ def transpose8(typingctx, src, soffs, dst, doffs):
 
 
 _FTZ_DAZ = 0x8040      # MXCSR bits: flush-to-zero (15) and denormals-are-zero (6)
+_FIXED = 0x9FC0        # those, every exception masked (7-12), round to nearest (13-14 = 0)
 
 
 def _mxcsr(builder, name, slot):
@@ -142,8 +143,11 @@ def _is_x86(builder):
 
 @intrinsic
 def flush_denormals(typingctx):
-    """Turn on flush-to-zero and denormals-are-zero for this thread (x86 MXCSR); returns the
-    previous mode for ``restore_fp_mode``.  A no-op returning 0 on other CPUs.
+    """Set this thread's floating-point mode to a fixed one (x86 MXCSR): flush-to-zero and
+    denormals-are-zero on, round to nearest, every exception masked (the status flags kept);
+    returns the previous mode for ``restore_fp_mode``.  A no-op returning 0 on other CPUs.
+    Fixed, not or-ed into the caller's: numba's worker threads keep their own mode, so with a
+    caller rounding toward zero (say) parallel FABRIK gave other bits than serial (review).
 
     float32 FABRIK from a straight (axis-aligned) start makes coordinates like 1e-45 and
     squares below 1e-38; every such operand or result costs a microcode assist (~100+ cycles)
@@ -158,7 +162,8 @@ def flush_denormals(typingctx):
         slot = cgutils.alloca_once(builder, i32)
         _mxcsr(builder, "llvm.x86.sse.stmxcsr", slot)
         old = builder.load(slot)
-        builder.store(builder.or_(old, ir.Constant(i32, _FTZ_DAZ)), slot)
+        builder.store(builder.or_(builder.and_(old, ir.Constant(i32, 0x3F)),
+                                  ir.Constant(i32, _FIXED)), slot)
         _mxcsr(builder, "llvm.x86.sse.ldmxcsr", slot)
         return old
     return types.int32(), codegen

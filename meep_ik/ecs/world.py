@@ -21,22 +21,23 @@ _BASES = (Mesh, InverseKinematics)
 def _key(cls):
     """The slot a component class fills: Mesh / InverseKinematics for their subclasses (a
     SkinnedMesh entity was silently left out of the IK system's query(Mesh); found by a
-    review), else the class itself."""
-    k = _KEYS.get(cls)
-    if k is None:
-        k = _KEYS[cls] = next((b for b in _BASES if issubclass(cls, b)), cls)
-    return k
+    review), else the class itself (anything that is not a class: itself, found nowhere)."""
+    if isinstance(cls, type):
+        for base in _BASES:
+            if issubclass(cls, base):
+                return base
+    return cls
 
 
-_KEYS = {}
-
-
-def _pick(comps, cls):
-    """The component filling ``cls``'s slot if it is a ``cls``; KeyError otherwise."""
-    c = comps[_key(cls)]
-    if not isinstance(c, cls):
+def _pick(comps, cls, key):
+    """The component in slot ``key`` if it is a ``cls`` (``key`` = ``_key(cls)``); KeyError
+    otherwise.  Only a subclass of a base needs the isinstance test: the slot of any other
+    class holds exactly that class, a base's holds a base."""
+    c = comps[key]
+    if key is not cls and not isinstance(c, cls):
         raise KeyError(cls)
     return c
+
 
 __all__ = ["World"]
 
@@ -88,20 +89,21 @@ class World:
         """The entity's component of class ``cls`` (or of a subclass, for Mesh /
         InverseKinematics), or None."""
         try:
-            return _pick(self._get(entity), cls)
-        except KeyError:
+            return _pick(self._get(entity), cls, _key(cls))
+        except (KeyError, TypeError):      # (TypeError: an unhashable cls)
             return None
 
     def remove_component(self, entity, cls):
         """Remove and return the entity's component of class ``cls`` (as
         :meth:`get_component` finds it), or None."""
         comps = self._get(entity)
+        key = _key(cls)
         try:
-            _pick(comps, cls)
-        except KeyError:
+            _pick(comps, cls, key)
+        except (KeyError, TypeError):
             return None
         touch_world()
-        return comps.pop(_key(cls))
+        return comps.pop(key)
 
     def remove_entity(self, entity):
         self._get(entity)
@@ -117,13 +119,31 @@ class World:
     def query(self, *classes):
         """``(entity, component, ...)`` for every entity holding all ``classes``, in creation
         order (a list: safe to change the world while using it)."""
+        keys = tuple(map(_key, classes))
         out = []
+        if keys == classes:                 # every class its own slot: lookups only
+            for e, comps in self._entities.items():
+                try:
+                    out.append((e,) + tuple(comps[k] for k in keys))
+                except (KeyError, TypeError):
+                    continue
+            return out
         for e, comps in self._entities.items():
             try:
-                out.append((e,) + tuple(_pick(comps, c) for c in classes))
-            except KeyError:
+                out.append((e,) + tuple(_pick(comps, c, k) for c, k in zip(classes, keys)))
+            except (KeyError, TypeError):
                 continue
         return out
+
+    def __setstate__(self, state):
+        # a world pickled before subclasses of Mesh / InverseKinematics filled their base's
+        # slot keeps them under their own class: moved to the slot (the base's own
+        # component, if the entity held both, stays)
+        self.__dict__.update(state)
+        for comps in self._entities.values():
+            for cls in [c for c in comps if _key(c) is not c]:
+                comps.setdefault(_key(cls), comps[cls])
+                del comps[cls]
 
     def add_system(self, system):
         """Add ``system`` (anything with ``update(dt)``); sets ``system.world``; returns it.

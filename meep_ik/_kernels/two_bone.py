@@ -610,4 +610,4 @@ def two_bone_batch_parallel(a, b, c, t, pole, has_pole, eps, soften, weight, a_g
         restore_fp_mode(own)
 
 
-PAR_CHUNK = 1024   # limbs per parallel task
+PAR_CHUNK = 256    # limbs per parallel task (~3.5 us of work: many tasks for a mid-sized batch)

@@ -231,9 +231,9 @@ def fabrik3d_solve_primitive(positions, lengths, origin, target, max_iterations=
         previous bone projected into the hinge plane).  With limits the unreachable shortcut is
         not taken, and a chain already solved on entry is returned as it was, limits unchecked.
 
-    An unreachable target lays the chain straight toward it (0 passes); a chain already
-    solved on entry is left untouched (0 passes); without limits, a chain lying on the line
-    through origin and target is first bent into a shallow bow (see the module docstring).
+    Without limits an unreachable target lays the chain straight toward it (0 passes), and a
+    chain lying on the line through origin and target is first bent into a shallow bow (see
+    the module docstring); a chain already solved on entry is left untouched (0 passes).
     Unconstrained, the chain is solved straight on ``positions`` with no allocation; with joint
     limits a preallocated per-thread 64-joint workspace is used (longer chains allocate one),
     plus a few small n-sized temporaries per call.

@@ -1226,10 +1226,19 @@ def test_constraint_subclass_may_not_define_eq():
 def test_a_constraint_class_given_eq_after_it_was_made_is_refused_by_the_system(hill_terrain):
     """@dataclass adds __eq__ after the class exists (past IKConstraint's own check): the
     system refuses such a constraint, naming it, before anything is written."""
+    import dataclasses
+
     class Later(IKConstraint):
         __slots__ = ()
 
-    Later.__eq__ = lambda self, other: True          # what @dataclass(eq=True) does
+    with pytest.raises(TypeError, match="may not define __eq__"):
+        Later.__eq__ = lambda self, other: True      # what @dataclass(eq=True) does
+    with pytest.raises(TypeError, match="may not define __eq__"):
+        @dataclasses.dataclass(eq=True)
+        class Data(IKConstraint):
+            __slots__ = ()
+    # forced past the metaclass (type.__setattr__): the system still refuses it when it plans
+    type.__setattr__(Later, "__eq__", lambda self, other: True)
     Later.__hash__ = object.__hash__
     world = World(terrain=hill_terrain)
     world.add_system(InverseKinematicsSystem())

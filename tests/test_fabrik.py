@@ -1080,7 +1080,7 @@ def _on_line_chains(n, rng):
     return np.array(P, f32), lengths, np.array(O, f32), np.array(T, f32)
 
 
-@pytest.mark.parametrize("slack, start, passes", [(0.0, 0.01, 4), (1e-4, 0.01, 4), (1e-5, 0.0, 4),
+@pytest.mark.parametrize("slack, start, passes", [(0.0, 0.01, 4), (1e-4, 0.01, 4), (1e-5, 0.01, 4),
                                                   (1e-3, 0.0, 60)])
 def test_straight_chain_with_its_target_near_full_reach_is_bent_as_little(slack, start, passes):
     """A straight chain on its target line with the target at or just inside full reach

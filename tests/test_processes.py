@@ -106,11 +106,17 @@ def _chains(m=600, n=5):
 
 
 def _parallel_jobs(_=None):
+    import warnings
+
     import meep_ik._threads
-    P, L, O, T = _chains()
-    fabrik_solve_batch(P, L, O, T, 8, parallel=True)
-    limbs = _limbs(2000)
-    return P, _two_bone(True, *limbs), _one_bone(True, 2000), meep_ik._threads._forked_after_omp
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        P, L, O, T = _chains()
+        fabrik_solve_batch(P, L, O, T, 8, parallel=True)
+        limbs = _limbs(2000)
+        two, one = _two_bone(True, *limbs), _one_bone(True, 2000)
+    said = [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)]
+    return P, two, one, meep_ik._threads._forked_after_omp, said
 
 
 def test_a_worker_forked_after_parallel_kernels_ran_still_solves_with_parallel_true():
@@ -124,6 +130,7 @@ def test_a_worker_forked_after_parallel_kernels_ran_still_solves_with_parallel_t
         got = pool.apply_async(_parallel_jobs).get(timeout=120)
     from numba.np.ufunc import parallel as numba_parallel
     assert got[3] == (numba_parallel._threading_layer == "omp")   # serial only where needed
+    assert len([m for m in got[4] if "runs serially" in m]) == int(got[3])   # said once
     assert np.array_equal(want[0], got[0])
     assert all(np.array_equal(x, y) for x, y in zip(want[1], got[1]))
     assert np.array_equal(want[2], got[2])

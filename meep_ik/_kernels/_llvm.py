@@ -127,7 +127,7 @@ def transpose8(typingctx, src, soffs, dst, doffs):
 
 
 _FTZ_DAZ = 0x8040      # MXCSR bits: flush-to-zero (15) and denormals-are-zero (6)
-_FIXED = 0x9FC0        # those, every exception masked (7-12), round to nearest (13-14 = 0)
+_FIXED = _FTZ_DAZ | 0x1F80   # those, every exception masked (7-12), round to nearest (13-14 = 0)
 
 
 def _mxcsr(builder, name, slot):

@@ -58,7 +58,20 @@ def _axis(a):
     return out
 
 
-class IKConstraint:
+class _IdentityEquality(type):
+    """Metaclass of :class:`IKConstraint`: its classes keep identity equality.  Setting
+    ``__eq__`` on one after it was made (as ``@dataclass`` does) is refused, as defining it is
+    (``IKConstraint.__init_subclass__``): the IK system's per-frame check that the constraint
+    lists are unchanged is a C-level ``==``, which is identity only for such classes."""
+
+    def __setattr__(cls, name, value):
+        if name == "__eq__":
+            raise TypeError(f"{cls.__name__}: an IKConstraint subclass may not define __eq__; "
+                            "constraints compare by identity (the IK system tracks each object)")
+        super().__setattr__(name, value)
+
+
+class IKConstraint(metaclass=_IdentityEquality):
     """One IK goal of an entity, validated on every assignment (so a frame never meets a bad
     value).  Fields (Meep's, with its ``add`` defaults):
 
@@ -103,8 +116,8 @@ class IKConstraint:
         # the IK system tracks each constraint object (a list compared by identity, problems
         # bound to the objects): one equal by value to another would pass for it and leave
         # the problems on the old object (found by a review: a later edit was ignored)
-        # (inherited from a mixin too; one added later, as @dataclass does, is refused by
-        # the IK system when it meets the constraint)
+        # (inherited from a mixin too; one set later, as @dataclass does, is refused by the
+        # metaclass, and the IK system checks each constraint's class when it plans)
         super().__init_subclass__(**kw)
         if cls.__eq__ is not object.__eq__:
             raise TypeError(f"{cls.__name__}: an IKConstraint subclass may not define __eq__; "

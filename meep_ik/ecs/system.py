@@ -664,7 +664,8 @@ class _Plan:
 
     def _same_constraints(self):
         # == on tuples is identity for constraints (IKConstraint has no __eq__, nor may its
-        # subclasses): the C-level compare, twice as fast as an explicit identity walk
+        # subclasses get one: see components._IdentityEquality): the C-level compare, twice
+        # as fast as an explicit identity walk
         try:
             return list(map(tuple, map(_CONSTRAINTS, self.iks))) == self.cons
         except Exception:            # not a list any more, or an item whose == raises (an

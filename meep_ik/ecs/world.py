@@ -47,7 +47,7 @@ class World:
 
     def __init__(self, terrain=None):
         self.terrain = terrain
-        self._entities = {}       # entity -> {component class: component}, creation order
+        self._entities = {}       # entity -> {slot (_key of its class): component}, creation order
         self._next = 0
         self.systems = []
 
@@ -78,7 +78,8 @@ class World:
             raise ValueError(f"entity: {entity!r} is not an entity of this world") from None
 
     def add_component(self, entity, component):
-        """Attach ``component`` (replacing one of the same class)."""
+        """Attach ``component``, replacing the entity's component in that slot (its class;
+        Mesh / InverseKinematics for their subclasses)."""
         if isinstance(component, type):
             raise TypeError("component: pass an instance, not a class")
         self._get(entity)[_key(type(component))] = component

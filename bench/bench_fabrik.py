@@ -19,7 +19,11 @@ from conftest import limit, ratio
 
 f32 = np.float32
 ITER = 10
-TOL = 0.0  # never stop early: every chain runs the same 10 passes in both implementations
+# Tolerance 0 stops a chain only when its tip lands exactly on the target.  In float32 a
+# third of the batch's chains do, after 3-9 passes, so "per joint-iteration" figures divide by
+# the passes each chain really ran (the ``iterations`` output; the reference's own count):
+# dividing by ITER for every chain understated the njit figure by ~15% (found by a review).
+TOL = 0.0
 
 
 def chain(n, rng):
@@ -75,17 +79,18 @@ M_REF = 200  # the reference is timed on a subset and compared per joint-iterati
 
 @pytest.mark.parametrize("impl", ["njit", "njit-parallel", "reference"])
 def test_batch_10k_x8(benchmark, record, impl):
+    """Per joint-pass run (see TOL); the reference solves the batch's first M_REF chains."""
     rng = np.random.default_rng(1)
     m = M_REF if impl == "reference" else M
-    pos0, lengths, origins, targets = batch(m, N, rng)
+    pos0, lengths, origins, targets = batch(M, N, rng)
+    pos0, origins, targets = pos0[:m], origins[:m], targets[:m]
     if impl == "reference":
         chains = [(pos0[k].tolist(), origins[k].tolist(), targets[k].tolist()) for k in range(m)]
         L = lengths.tolist()
 
         def run():
-            for joints, o, t in chains:
-                fabrik_reference(joints, L, o, t, ITER, TOL)
-        benchmark.pedantic(run, rounds=3, iterations=1)
+            return sum(fabrik_reference(joints, L, o, t, ITER, TOL)[1] for joints, o, t in chains)
+        passes = benchmark.pedantic(run, rounds=3, iterations=1)
     else:
         pos = pos0.copy()
         it = np.zeros(m, np.int32)
@@ -98,7 +103,9 @@ def test_batch_10k_x8(benchmark, record, impl):
         benchmark.pedantic(lambda: F.fabrik_solve_batch(pos, lengths, origins, targets, ITER, TOL, parallel=par,
                                                          iterations=it, distance_sq=d2),
                            setup=setup, rounds=30, iterations=1)
-    record(f"fabrik batch {M}x{N}, 10 it [{impl}] per joint-iteration", benchmark, m * N * ITER)
+        passes = int(it.sum())          # every round the same (setup restores the start pose)
+    print(f"\n{impl}: {passes / m:.2f} passes per chain of at most {ITER}")
+    record(f"fabrik batch {M}x{N}, 10 it [{impl}] per joint-iteration", benchmark, N * passes)
 
 
 ratio("fabrik batch: reference / njit (one call)", f"fabrik batch {M}x{N}, 10 it [reference] per joint-iteration",
@@ -123,13 +130,15 @@ def test_ragged_10k(benchmark, record, layout):
                * (0.5 * (sizes[:, None] - 1))).astype(f32)
     origins = np.zeros((M, 3), f32)
     pos = pos0.copy()
-    F.fabrik_solve_ragged(pos, lengths, offsets, origins, targets, ITER, TOL)
+    res = F.fabrik_solve_ragged(pos, lengths, offsets, origins, targets, ITER, TOL)
 
     def setup():
         pos[:] = pos0
     benchmark.pedantic(F.fabrik_solve_ragged, args=(pos, lengths, offsets, origins, targets, ITER, TOL),
                        setup=setup, rounds=20, iterations=1)
-    record(f"fabrik {layout}, {M} chains, 10 it [njit] per joint-iteration", benchmark, int(sizes.sum()) * ITER)
+    # per joint-pass run (see TOL): each chain's joints times its passes
+    record(f"fabrik {layout}, {M} chains, 10 it [njit] per joint-iteration", benchmark,
+           int((sizes * res.iterations).sum()))
 
 
 # --------------------------------------------------------------- cold start

@@ -90,7 +90,9 @@ def test_heightfield_per_call(benchmark, record, scene, n):
 
 
 def test_slanted_rays(benchmark, record, scene):
-    """Foot-style rays: 1.5 m long, 30 degrees off vertical, random directions."""
+    """Slanted rays, 30 degrees off vertical, random azimuths, from y = 3 with a max distance
+    of 8 (hits at ~3.5 m, ~2% misses): longer walks than a foot's 1.5 m ray from 0.75 m above
+    the ground, which costs ~2/3 of this per ray (measured by a review)."""
     t = scene["t"]
     n = 200_000
     rng = np.random.default_rng(3)

@@ -4,9 +4,9 @@ overhead of a single ``two_joint_ik`` call.
 
     pytest bench/bench_two_bone.py --benchmark-only -s
 
-prints ns per limb and the ratios after the last benchmark (issue targets: >= 300x the
-reference, >= 10x numpy, <= 2.5 ns/limb on one core).  Every benchmark makes a warm-up call
-first, so compilation / cache loading is never timed.
+records ns per limb in the shared summary (bench/conftest.py) with the issue's targets as
+ratio / limit lines: >= 300x the reference, >= 10x numpy, <= 2.5 ns/limb on one core.  Every
+benchmark makes a warm-up call first, so compilation / cache loading is never timed.
 """
 import os
 import sys
@@ -18,6 +18,7 @@ from scipy.spatial.transform import Rotation as R
 
 sys.path.insert(0, os.path.dirname(__file__))
 from _numpy_two_bone import two_bone_ik_numpy  # noqa: E402
+from conftest import limit, ratio  # noqa: E402
 
 from meep_ik.reference import two_bone as ref  # noqa: E402
 from meep_ik.two_bone import MISSED, two_bone_ik_batch, two_joint_ik, warmup  # noqa: E402
@@ -25,7 +26,6 @@ from meep_ik.two_bone import MISSED, two_bone_ik_batch, two_joint_ik, warmup  # 
 N = 100_000
 N_REF = 2_000
 F32 = np.float32
-RESULTS = {}   # name -> ns per limb (or per call)
 
 
 @pytest.fixture(scope="module")
@@ -50,11 +50,7 @@ def limbs():
                 a_lr=f(a_lr.as_quat()), b_lr=f(b_lr.as_quat()))
 
 
-def _record(benchmark, name, per):
-    RESULTS[name] = benchmark.stats.stats.min * 1e9 / per
-
-
-def _batch(benchmark, limbs, name, **kw):
+def _batch(benchmark, record, limbs, name, **kw):
     d = limbs
     a_lr, b_lr, status = d["a_lr"].copy(), d["b_lr"].copy(), np.empty(N, np.uint8)
 
@@ -70,20 +66,20 @@ def _batch(benchmark, limbs, name, **kw):
     reset()
     benchmark.pedantic(run, setup=reset, rounds=40, warmup_rounds=2)
     assert (status & MISSED == 0).mean() > 0.999
-    _record(benchmark, name, N)
+    record(f"two-bone 100k, {name}", benchmark, N)
 
 
-def test_batch_serial(benchmark, limbs):
-    _batch(benchmark, limbs, "njit batch, serial")
+def test_batch_serial(benchmark, record, limbs):
+    _batch(benchmark, record, limbs, "njit batch, serial")
 
 
-def test_batch_parallel(benchmark, limbs):
-    _batch(benchmark, limbs, "njit batch, parallel", parallel=True)
+def test_batch_parallel(benchmark, record, limbs):
+    _batch(benchmark, record, limbs, "njit batch, parallel", parallel=True)
 
 
-def test_batch_per_limb_weights_and_reached(benchmark, limbs):
+def test_batch_per_limb_weights_and_reached(benchmark, record, limbs):
     """The other compiled variant: (N,) weights in, a reached mask out."""
-    _batch(benchmark, limbs, "njit batch, per-limb weight + reached",
+    _batch(benchmark, record, limbs, "njit batch, per-limb weight + reached",
            weight=np.ones(N, F32), reached=np.empty(N, np.bool_))
 
 
@@ -108,7 +104,7 @@ def _touch_only(a, b, c, t, a_gr, b_gr, a_lr, b_lr, status):
         status[u] = 1 if s > g else 0
 
 
-def test_memory_floor(benchmark, limbs):
+def test_memory_floor(benchmark, record, limbs):
     d = limbs
     a_lr, b_lr, status = d["a_lr"].copy(), d["b_lr"].copy(), np.empty(N, np.uint8)
 
@@ -117,10 +113,10 @@ def test_memory_floor(benchmark, limbs):
 
     run()
     benchmark.pedantic(run, rounds=40, warmup_rounds=2)
-    _record(benchmark, "data movement only (floor)", N)
+    record("two-bone 100k, data movement only (floor)", benchmark, N)
 
 
-def test_numpy_vectorised(benchmark, limbs):
+def test_numpy_vectorised(benchmark, record, limbs):
     d = limbs
     a_lr, b_lr = d["a_lr"].copy(), d["b_lr"].copy()
 
@@ -130,10 +126,10 @@ def test_numpy_vectorised(benchmark, limbs):
     run()
     status = benchmark.pedantic(run, rounds=5, warmup_rounds=0)
     assert (status & MISSED == 0).mean() > 0.999
-    _record(benchmark, "numpy vectorised", N)
+    record("two-bone 100k, numpy vectorised", benchmark, N)
 
 
-def test_reference_subset(benchmark, limbs):
+def test_reference_subset(benchmark, record, limbs):
     rows = {k: v[:N_REF].astype(float).tolist() for k, v in limbs.items()}
 
     def run():
@@ -144,35 +140,32 @@ def test_reference_subset(benchmark, limbs):
     run()
     status = benchmark.pedantic(run, rounds=3, warmup_rounds=0)
     assert sum(s & MISSED == 0 for s in status) > 0.99 * N_REF
-    _record(benchmark, "pure-Python reference", N_REF)
+    record("two-bone, pure-Python reference (2k subset)", benchmark, N_REF)
 
 
-def test_single_call_overhead(benchmark, limbs):
+def test_single_call_overhead(benchmark, record, limbs):
+    """One ``two_joint_ik`` call (wrapper checks + kernel); the local rotations are reset in
+    ``setup``, outside the timed call (the copies were ~0.3 us of the figure; review)."""
     d = {k: v[0].copy() for k, v in limbs.items()}
     a_lr, b_lr = d["a_lr"].copy(), d["b_lr"].copy()
 
-    def run():
+    def reset():
         a_lr[:] = d["a_lr"]
         b_lr[:] = d["b_lr"]
+
+    def run():
         return two_joint_ik(d["a"], d["b"], d["c"], d["t"], 0.01, d["a_gr"], d["b_gr"], a_lr, b_lr)
 
-    run()
-    assert benchmark(run)
-    _record(benchmark, "single two_joint_ik call", 1)
-    _report()
+    reset()
+    assert run()
+    benchmark.pedantic(run, setup=reset, rounds=3000, warmup_rounds=10)
+    record("two-bone, single two_joint_ik call, per call", benchmark, 1)
 
 
-def _report():
-    lines = ["", "two-bone IK, 100,000 limbs, float32 (min over rounds)"]
-    for name, ns in RESULTS.items():
-        unit = "ns per call" if "single" in name else "ns per limb"
-        lines.append(f"  {name:28s} {ns:12.1f} {unit}")
-    s = RESULTS.get("njit batch, serial")
-    if s:
-        r, n = RESULTS.get("pure-Python reference"), RESULTS.get("numpy vectorised")
-        if r:
-            lines.append(f"  speed-up vs reference  {r / s:9.0f}x   (target >= 300x: {'met' if r / s >= 300 else 'MISSED'})")
-        if n:
-            lines.append(f"  speed-up vs numpy      {n / s:9.1f}x   (target >= 10x: {'met' if n / s >= 10 else 'MISSED'})")
-        lines.append(f"  serial ns per limb     {s:9.2f}    (target <= 2.5 ns: {'met' if s <= 2.5 else 'MISSED'})")
-    print("\n".join(lines))
+ratio("two-bone 100k: reference / njit (per limb)", "two-bone, pure-Python reference (2k subset)",
+      "two-bone 100k, njit batch, serial", 300)
+ratio("two-bone 100k: numpy vectorised / njit", "two-bone 100k, numpy vectorised",
+      "two-bone 100k, njit batch, serial", 10)
+ratio("two-bone 100k: njit / data-movement floor (report only)", "two-bone 100k, njit batch, serial",
+      "two-bone 100k, data movement only (floor)")
+limit("two-bone 100k njit, one core, ns per limb", "two-bone 100k, njit batch, serial", 2.5)

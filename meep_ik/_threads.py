@@ -34,9 +34,11 @@ if hasattr(os, "register_at_fork"):
 
 
 def parallel(flag):
-    """``bool(flag)``; False in a process forked after numba's OpenMP threads started."""
+    """The ``parallel`` argument checked (a bool: TypeError otherwise); False in a process
+    forked after numba's OpenMP threads started."""
     global _warned
-    flag = bool(flag)
+    from ._validate import flag as _flag
+    flag = _flag("parallel", flag)
     if flag and _forked_after_omp:
         if not _warned:
             _warned = True

@@ -144,6 +144,16 @@ def integer(name, v, minimum=None):
     return int(v)
 
 
+def flag(name, v):
+    """A bool (``np.bool_``, or the ints 0 / 1, too); TypeError naming ``name`` otherwise (a
+    truth value taken of anything let ``parallel="no"`` run in parallel; review)."""
+    if isinstance(v, (bool, np.bool_)):
+        return bool(v)
+    if isinstance(v, (numbers.Integral, np.integer)) and v in (0, 1):
+        return bool(v)
+    raise TypeError(f"{name}: expected a bool (True / False), got {v!r}")
+
+
 def real(name, v, minimum=None, maximum=None):
     t = type(v)
     if (t is float or t is int) and math.isfinite(v) and (minimum is None or v >= minimum) and (

@@ -117,12 +117,13 @@ def align_bones(rotations, axes, normals, strength=1.0, influence=None, limit=ma
     bit-identical to serial; worth it only for large batches on otherwise idle cores.
     Every check (types, shapes, ranges, aliasing) runs before anything is written.
     """
+    par = _threads.parallel(parallel)
     st, inf, lim, out, inplace = _check_align(rotations, axes, normals, strength, influence,
                                               limit, parent_rotations, out)
     weight = _weight(st, inf)
     if rotations.shape[0] == 0:
         return out
-    kernel, axes = _K.kernel_for(axes, _threads.parallel(parallel))
+    kernel, axes = _K.kernel_for(axes, par)
     kernel(rotations, parent_rotations, axes, normals, weight, lim, out, inplace)
     return out
 
@@ -141,9 +142,11 @@ def _check_align(rotations, axes, normals, strength, influence, limit, parent_ro
     st = _scalar_or_array("strength", strength, n, 0.0, 1.0)
     inf = None if influence is None else _scalar_or_array("influence", influence, n, 0.0, 1.0)
     lim = _scalar_or_array("limit", limit, n, 0.0)
+    # in place (no out): the errors name rotations, the array the caller passed (review)
+    oname = "rotations" if out is None else "out"
     if out is None:
         out = rotations
-    V.array("out", out, (n, 4), np.float32, writable=True)
+    V.array(oname, out, (n, 4), np.float32, writable=True)
     # the same memory under another array object counts as in place (ctypes costs ~1.3 us
     # a call, so only asked when one of the two is a view: arrays that own their data and
     # are distinct never share it)
@@ -155,7 +158,7 @@ def _check_align(rotations, axes, normals, strength, influence, limit, parent_ro
             inputs.append((name, a))
     if not inplace:
         inputs.append(("rotations", rotations))
-    V.no_alias([("out", out)], inputs)
+    V.no_alias([(oname, out)], inputs)
     return st, inf, lim, out, inplace
 
 
@@ -183,6 +186,7 @@ def align_bones_to_terrain(terrain, rotations, axes, parent_positions, bone_posi
     ``(out, contacts)``.  Every check, of the alignment arguments too, runs before the contact
     step writes anything.
     """
+    par = _threads.parallel(parallel)        # checked before the contact step writes
     V.array("rotations", rotations, (None, 4), np.float32)
     n = rotations.shape[0]
     if isinstance(parent_positions, np.ndarray) and parent_positions.ndim == 2 \
@@ -192,6 +196,13 @@ def align_bones_to_terrain(terrain, rotations, axes, parent_positions, bone_posi
     # the alignment's checks up front (normals and influence come from the contact step)
     st, _, lim, out, inplace = _check_align(rotations, axes, np.zeros((n, 3), np.float32),
                                             strength, None, limit, parent_rotations, out)
+    # what the alignment writes must not be what the contact step reads (it was accepted,
+    # and the rotations overwrote the caller's positions; found by a review)
+    V.no_alias([("out" if out is not rotations else "rotations", out)],
+               [(k, a) for k, a in (("parent_positions", parent_positions),
+                                    ("bone_positions", bone_positions),
+                                    ("limb_lengths", limb_lengths), ("offset", offset))
+                if isinstance(a, np.ndarray)])
     if isinstance(contacts, tuple) and all(isinstance(a, np.ndarray) for a in contacts):
         # (the contact step writes these before the alignment reads its own inputs)
         V.no_alias([(f"contacts.{f}", a) for f, a in zip(Contacts._fields, contacts)],
@@ -204,7 +215,7 @@ def align_bones_to_terrain(terrain, rotations, axes, parent_positions, bone_posi
     normals = c.normal if c.normal.dtype == np.float32 else c.normal.astype(np.float32)
     infl = c.influence if c.influence.dtype == np.float32 else c.influence.astype(np.float32)
     if n > 0:
-        kernel, axes = _K.kernel_for(axes, _threads.parallel(parallel))
+        kernel, axes = _K.kernel_for(axes, par)
         kernel(rotations, parent_rotations, axes, normals, _weight(st, infl), lim, out, inplace)
     return out, Contacts(*c)
 

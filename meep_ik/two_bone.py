@@ -129,9 +129,14 @@ def two_joint_ik(a, b, c, t, eps, a_gr, b_gr, a_lr, b_lr, pole=None, weight=1.0,
     dt = _float_dtype("a", a)
     _arrays((("a", a, (3,)), ("b", b, (3,)), ("c", c, (3,)), ("t", t, (3,)),
              ("a_gr", a_gr, (4,)), ("b_gr", b_gr, (4,))), dt)
+    # read-only inputs (a pose's frozen arrays) as writable copies of their 3-4 numbers: the
+    # kernel is compiled for writable arrays, and a read-only one failed inside numba's
+    # typing, naming no argument (found by a review)
+    a, b, c, t, a_gr, b_gr = (x if x.flags.writeable else x.copy() for x in (a, b, c, t, a_gr, b_gr))
     _arrays((("a_lr", a_lr, (4,)), ("b_lr", b_lr, (4,))), dt, writable=True)
     if pole is not None:
         _arrays((("pole", pole, (3,)),), dt)
+        pole = pole if pole.flags.writeable else pole.copy()
     eps = V.real("eps", eps, minimum=0.0)
     weight = V.real("weight", weight, minimum=0.0, maximum=1.0)
     soften = _soften(soften)
@@ -196,8 +201,6 @@ def two_bone_ik_batch(a, b, c, t, eps, a_gr, b_gr, a_lr, b_lr, pole=None, weight
     n = V.same_len(arrays)
     eps = np.float32(V.real("eps", eps, minimum=0.0))
     soften = np.float32(_soften(soften))
-    if not isinstance(parallel, (bool, np.bool_)):
-        raise TypeError(f"parallel: expected a bool, got {type(parallel).__name__}")
     parallel = _threads.parallel(parallel)
     V.no_alias(
         [("a_lr", a_lr), ("b_lr", b_lr), ("status", status), ("reached", reached)],

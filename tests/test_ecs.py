@@ -1778,3 +1778,14 @@ def test_constraint_pickles_with_every_field():
             c2.offset = 0.3                      # a working constraint: setters still check
             with pytest.raises(ValueError, match="strength"):
                 c2.strength = 2.0
+
+
+def test_clamp_rotation_delta_refuses_non_finite_rotations():
+    """A NaN row in ``old`` returned ``new`` unclamped, the limit ignored (found by a review)."""
+    old = np.tile(np.array([0, 0, 0, 1], F), (3, 1))
+    new = np.tile(np.array([0, 0.7071, 0, 0.7071], F), (3, 1))
+    for name, bad in (("old", old.copy()), ("new", new.copy())):
+        bad[2, 3] = np.nan
+        args = (bad, new) if name == "old" else (old, bad)
+        with pytest.raises(ValueError, match=f"{name}: contains NaN or inf"):
+            clamp_rotation_delta(*args, 0.3)

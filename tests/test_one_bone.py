@@ -969,3 +969,27 @@ def test_terrain_flow_checks_terrain_and_names_contacts_buffers_and_their_overla
             align_bones_to_terrain(bad, rot.copy(), up, p, b, 0.45)
         with pytest.raises(TypeError, match="terrain: expected a meep_ik.Terrain"):
             terrain_contacts(bad, p, b, 0.45)
+
+
+def test_aliasing_and_read_only_errors_name_what_the_caller_passed():
+    """In place (no ``out``), a read-only or aliased ``rotations`` was reported as ``out``;
+    and align_bones_to_terrain took rotations sharing memory with the contact step's
+    positions, which the rotations then overwrote (found by a review)."""
+    r = np.array([[0, 0, 0, 1]], F)
+    r.flags.writeable = False
+    with pytest.raises(ValueError, match="^rotations: .*read-only"):
+        align_bones(r, np.array([0, 1, 0], F), np.ones((1, 3), F))
+    q = np.array([[0, 0, 0, 1]], F)
+    with pytest.raises(ValueError, match="^rotations: shares memory with axes"):
+        align_bones(q, q[:, :3].reshape(1, 3), np.ones((1, 3), F))
+    t = Terrain.from_heightfield(np.zeros((4, 4), F), 1.0)
+    buf = np.zeros(21, F)
+    rot = buf[:12].reshape(3, 4)
+    pv = buf[9:18].reshape(3, 3)
+    rot[:] = [0.1, 0, 0, 0.995]
+    pv[:] = [[1, 0.6, 1], [1.2, 0.6, 1.5], [2, 0.6, 0.5]]
+    bp = (pv - np.array([0, 0.55, 0], F)).astype(F)
+    before = buf.copy()
+    with pytest.raises(ValueError, match="rotations: shares memory with parent_positions"):
+        align_bones_to_terrain(t, rot, np.array([0, 1, 0], F), pv, bp, 0.55)
+    assert np.array_equal(buf, before)

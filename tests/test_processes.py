@@ -8,7 +8,7 @@ from numba import njit
 
 from meep_ik._kernels._llvm import flush_denormals, restore_fp_mode
 from meep_ik.fabrik import fabrik_solve_batch
-from meep_ik.one_bone import align_bones
+from meep_ik.one_bone import align_bones, align_bones_to_terrain
 from meep_ik.terrain import Terrain
 from meep_ik.two_bone import two_bone_ik_batch
 
@@ -156,3 +156,36 @@ def test_a_child_forked_while_a_scene_is_being_built_can_raycast():
     if alive:
         child.kill()
     assert not alive and child.exitcode == 0 and q.get(timeout=10) is True
+
+
+def test_parallel_must_be_a_bool_everywhere_and_is_checked_before_any_write():
+    """A truth value was taken of anything (``parallel="no"`` ran in parallel) in the FABRIK
+    and 1BSA wrappers; two-bone refused it (found by a review).  Every wrapper now takes a
+    bool (or 0 / 1), and align_bones_to_terrain checks it before its contact step writes."""
+    P, L, O, T = _chains(4)
+    q = np.tile(np.array([0, 0, 0, 1], F), (4, 1))
+    nrm = np.tile(np.array([0, 1, 0], F), (4, 1))
+    a, b, c, t, q2 = _limbs(4)
+    t_ = Terrain.from_heightfield(np.zeros((4, 4), F), 1.0)
+    p = np.tile(np.array([1.5, 1.0, 1.5], F), (4, 1))
+    bone = np.tile(np.array([1.5, 0.0, 1.5], F), (4, 1))
+    contacts = (np.full((4, 3), 7, F), np.full((4, 3), 7, F), np.zeros(4, bool), np.full(4, 7, F))
+    from meep_ik.fabrik import fabrik_solve_ragged
+    calls = [
+        lambda v: fabrik_solve_batch(P.copy(), L, O, T, 4, parallel=v),
+        lambda v: fabrik_solve_ragged(P.reshape(-1, 3).copy(), np.tile(L, 4), np.arange(0, 21, 5),
+                                      O, T, 4, parallel=v),
+        lambda v: align_bones(q.copy(), np.array([0, 1, 0], F), nrm, parallel=v),
+        lambda v: align_bones(q[:0].copy(), np.array([0, 1, 0], F), nrm[:0], parallel=v),
+        lambda v: two_bone_ik_batch(a, b, c, t, 0.01, q2, q2, q2.copy(), q2.copy(), parallel=v),
+        lambda v: align_bones_to_terrain(t_, q.copy(), np.array([0, 1, 0], F), p, bone, 1.0,
+                                         contacts=contacts, parallel=v),
+    ]
+    for call in calls:
+        for bad in ("no", None, 2, 0.5, [True]):
+            with pytest.raises(TypeError, match="parallel: expected a bool"):
+                call(bad)
+    assert (contacts[0] == 7).all() and (contacts[3] == 7).all()   # nothing written
+    for call in calls:
+        for good in (True, False, np.True_, 1, 0):
+            call(good)

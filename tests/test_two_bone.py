@@ -777,3 +777,22 @@ def test_float32_batch_reaches_with_very_unequal_bones(long_first, ratio):
         miss = np.linalg.norm(_fk_effector(a[i], b[i], c[i], al[i], bl[i]) - t[i])
         assert miss <= 1e-4 * limb, (i, miss, tb.status_names(status[i]))
 
+
+def test_two_joint_ik_takes_read_only_inputs():
+    """A read-only a, b, c, t, a_gr, b_gr or pole failed inside numba's typing (no argument
+    named; found by a review): read-only inputs are legitimate (a frozen pose)."""
+    for dt in (np.float32, np.float64):
+        args = dict(a=np.zeros(3, dt), b=np.array([0, -1, 0.1], dt), c=np.array([0, -2, 0], dt),
+                    t=np.array([0.5, -1.5, 0], dt), a_gr=np.array([0, 0, 0, 1], dt),
+                    b_gr=np.array([0, 0, 0, 1], dt), pole=np.array([0, -1, 2], dt))
+        al0, bl0 = np.array([0, 0, 0, 1], dt), np.array([0, 0, 0, 1], dt)
+        want_a, want_b = al0.copy(), bl0.copy()
+        k = dict(args)
+        tb.two_joint_ik(k.pop("a"), k.pop("b"), k.pop("c"), k.pop("t"), 0.01, k.pop("a_gr"),
+                        k.pop("b_gr"), want_a, want_b, pole=k.pop("pole"))
+        for v in args.values():
+            v.flags.writeable = False
+        al, bl = al0.copy(), bl0.copy()
+        assert tb.two_joint_ik(args["a"], args["b"], args["c"], args["t"], 0.01, args["a_gr"],
+                               args["b_gr"], al, bl, pole=args["pole"])
+        assert np.array_equal(al, want_a) and np.array_equal(bl, want_b)

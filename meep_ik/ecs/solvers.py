@@ -424,6 +424,8 @@ def clamp_rotation_delta(old, new, limit):
     V.array("old", old, (None, 4), np.float32)
     n = old.shape[0]
     V.array("new", new, (n, 4), np.float32)
+    V.finite("old", old)            # (a NaN row returned new unclamped; review)
+    V.finite("new", new)
     limit = _limits(limit, n)
     out, _ = _clamp(old, new, limit)
     return new.copy() if out is new else out

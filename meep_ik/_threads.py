@@ -15,6 +15,8 @@ parallel.
 import os
 import warnings
 
+from ._validate import flag as _flag
+
 _forked_after_omp = False
 _warned = False
 
@@ -37,7 +39,6 @@ def parallel(flag):
     """The ``parallel`` argument checked (a bool: TypeError otherwise); False in a process
     forked after numba's OpenMP threads started."""
     global _warned
-    from ._validate import flag as _flag
     flag = _flag("parallel", flag)
     if flag and _forked_after_omp:
         if not _warned:

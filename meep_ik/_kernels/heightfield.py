@@ -293,6 +293,14 @@ def _plane_crossing(face_normals, plane_d, p, ox, oy, oz, dx, dy, dz):
 
 
 @jit_inline
+def _hit_distance(den, h, tmax):
+    """The distance to a hit from ``_plane_crossing``'s ``d . n`` and height, in [0, tmax]
+    (a ray in the triangle's plane, ``den`` 0: a grazing edge hit, is on it at its origin):
+    ``embree_post``'s and every retry kernel's, one expression for all."""
+    return min(max(select(den != 0.0, h / den, 0.0), 0.0), tmax)
+
+
+@jit_inline
 def _near_line(v):
     """Whether ``v`` (in cells) lies within 1e-4 cell of a whole number (a grid line)."""
     return abs(v - math.floor(v + 0.5)) <= 1e-4
@@ -347,7 +355,7 @@ def embree_suspect_hits(valid, prim, o32, d32, tfar, face_normals, plane_d, grid
             sel[m] = i
             keep[m, 0] = p
             keep[m, 1] = np.float64(tfar[i])
-            t = np.float32(min(max(select(den != 0.0, h / den, 0.0), 0.0), np.float64(tfar[i])))
+            t = np.float32(_hit_distance(den, h, np.float64(tfar[i])))
             keep[m, 2] = t
             keep[m, 3] = select(den * ny > 0.0, 1.0, 0.0)
             tfar[i] = t
@@ -381,7 +389,7 @@ def embree_suspect_recheck(sel, keep, prim, tfar, o32, d32, face_normals, plane_
             continue
         ox, oy, oz, dx, dy, dz = _ray64(o32, d32, i)
         _, ny, _, den, h = _plane_crossing(face_normals, plane_d, p, ox, oy, oz, dx, dy, dz)
-        t = min(max(select(den != 0.0, h / den, 0.0), 0.0), np.float64(tfar[i]))
+        t = _hit_distance(den, h, np.float64(tfar[i]))
         tol = (max(abs(ox), abs(oy), abs(oz)) + keep[j, 2]) * (2.0 ** -20)
         if t < keep[j, 2] - tol:
             if den * ny > 0.0:
@@ -432,7 +440,7 @@ def embree_outside_prep(valid, prim, o32, d32, tfar, face_normals, plane_d, box,
             continue
         ox, oy, oz, dx, dy, dz = _ray64(o32, d32, i)
         _, _, _, den, h = _plane_crossing(face_normals, plane_d, p, ox, oy, oz, dx, dy, dz)
-        t = min(max(select(den != 0.0, h / den, 0.0), 0.0), np.float64(tfar[i]))   # as post
+        t = _hit_distance(den, h, np.float64(tfar[i]))
         cx = ox + t * dx
         cz = oz + t * dz
         if cx >= box[0] and cx < box[1] and cz >= box[2] and cz < box[3]:
@@ -634,9 +642,7 @@ def embree_post(origins, o32, d32, valid, tfar, prim, face_normals, plane_d, box
             nz = np.float64(face_normals[p, 2])
             h = plane_d[p] - (nx * ox + ny * oy + nz * oz)    # signed height of o over the plane
             den = nx * dx + ny * dy + nz * dz
-            # a ray in the triangle's plane (den 0: a grazing edge hit) is on it at its origin
-            t = select(den != 0.0, h / den, 0.0)
-            t = min(max(t, 0.0), np.float64(tfar[k]))
+            t = _hit_distance(den, h, np.float64(tfar[k]))
             cx = ox + t * dx
             cz = oz + t * dz
             ok = cx >= box[0] and cx < box[1] and cz >= box[2] and cz < box[3]

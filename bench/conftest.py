@@ -18,6 +18,7 @@ RESULTS = {}
 RATIOS = []
 LIMITS = []
 PROBES = []
+NOTES = []
 
 
 # Machine-speed probes, run at the start and the end of the session and printed with the
@@ -90,6 +91,11 @@ def limit(label, name, max_ns):
     LIMITS.append((label, name, max_ns))
 
 
+def note(label, text):
+    """A line printed with the summary (a figure that is not ns per item)."""
+    NOTES.append((label, text))
+
+
 def pytest_terminal_summary(terminalreporter):
     if not RESULTS:
         return
@@ -107,6 +113,8 @@ def pytest_terminal_summary(terminalreporter):
         if name in RESULTS:
             v = RESULTS[name]
             w(f"  limit {label:<52s} {v:10.2f} ns (target <= {max_ns}: {'ok' if v <= max_ns else 'MISSED'})")
+    for label, text in NOTES:
+        w(f"  {label:<58s} {text}")
     for when, lat, thr in PROBES:
         w(f"  machine probe at {when:<5s}: dependent fma {lat:.3f} ns (~{4 / lat:.1f} GHz), "
           f"streaming fma {thr * 1e3:.1f} ps per float")

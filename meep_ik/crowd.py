@@ -52,17 +52,20 @@ class CrowdResults(NamedTuple):
     view keep their older values).  ``point`` (m, L, 3) float64: the contact point (surface
     + the 2BIK offset along the normal; the 1BSA offset for a 1BSA-only leg), ``normal``
     (m, L, 3) float64, ``hit`` (m, L) bool: a ground contact; ``two_bone_weight`` /
-    ``one_bone_weight`` (m, L) float32: strength x influence; ``two_bone_status`` (m, L)
+    ``one_bone_weight`` (m, L) float32: strength x influence (``two_bone_influence`` /
+    ``one_bone_influence`` (m, L) float64: the contact window's influence alone); ``two_bone_status`` (m, L)
     uint8: :mod:`meep_ik.two_bone` status bits of the unclamped solve; ``two_bone_written`` /
     ``one_bone_written`` (m, L) bool: rotations written; ``two_bone_clamped`` (m, L) bool:
     a written leg whose hip or knee change was cut to ``limit``."""
     point: np.ndarray
     normal: np.ndarray
     hit: np.ndarray
+    two_bone_influence: np.ndarray
     two_bone_weight: np.ndarray
     two_bone_status: np.ndarray
     two_bone_written: np.ndarray
     two_bone_clamped: np.ndarray
+    one_bone_influence: np.ndarray
     one_bone_weight: np.ndarray
     one_bone_written: np.ndarray
 
@@ -225,11 +228,11 @@ class Crowd:
                 t[f + s] = np.zeros((cap, L), np.float64)
         t["axis"] = np.zeros((cap, L, 3), np.float32)
         t["default_axis"] = np.zeros((cap, L), np.bool_)
-        t["res"] = _K.Results(np.zeros((cap, L, 3)), np.zeros((cap, L, 3)),
-                              np.zeros((cap, L), np.bool_), np.zeros((cap, L), np.float32),
-                              np.zeros((cap, L), np.uint8), np.zeros((cap, L), np.bool_),
-                              np.zeros((cap, L), np.bool_), np.zeros((cap, L), np.float32),
-                              np.zeros((cap, L), np.bool_))
+        z = np.zeros
+        t["res"] = _K.Results(z((cap, L, 3)), z((cap, L, 3)), z((cap, L), np.bool_),
+                              z((cap, L)), z((cap, L), np.float32), z((cap, L), np.uint8),
+                              z((cap, L), np.bool_), z((cap, L), np.bool_), z((cap, L)),
+                              z((cap, L), np.float32), z((cap, L), np.bool_))
         t["active"] = np.zeros(cap, np.int64)
         c = self._count
         for k, a in self._t.items():

@@ -1317,19 +1317,33 @@ def test_solvers_give_the_same_bits_without_the_prepared_batches(hill_terrain):
     wrapped = {k: Copying(s) for k, s in reg.ordered()}
     for k, s in wrapped.items():
         reg.register(k, s, replace=True, order=reg._order[k])
-    world, system, meshes = build(hill_terrain, specs, f2, f1)
+    # the prepared batches run on the registry's solvers: subclasses keep the system off
+    # its crowd tables (which cast one contact per leg; compared below)
+    direct = default_registry.copy()
+    for k, s in direct.ordered():
+        direct.register(k, type("Own" + type(s).__name__, (type(s),), {})(), replace=True,
+                        order=direct._order[k])
+    world, system, meshes = build(hill_terrain, specs, f2, f1, registry=direct)
     world2, system2, meshes2 = build(hill_terrain, specs, f2, f1, registry=reg)
-    for ik in iks_of(world)[::3] + iks_of(world2)[::3]:
+    world3, system3, meshes3 = build(hill_terrain, specs, f2, f1)
+    for ik in iks_of(world)[::3] + iks_of(world2)[::3] + iks_of(world3)[::3]:
         ik.constraints[1].axis = (0.1, 1.0, 0.2)             # some own axes among the defaults
-    for w in (world, world2):
+    for w in (world, world2, world3):
         w.update(1 / 60)
+    assert system3.frame is not None and system._state.tables is False
+    assert system3._state.tables                              # the default: crowd tables
     assert all(s.calls == 1 for s in wrapped.values())
-    for m, m2 in zip(meshes, meshes2):
+    for m, m2, m3 in zip(meshes, meshes2, meshes3):
         np.testing.assert_array_equal(m.pose.local_rotations, m2.pose.local_rotations)
+        # one contact per leg: the feet meet the same ground planes to float32 rounding
+        assert np.abs(m.pose.local_rotations - m3.pose.local_rotations).max() <= 1e-6
     for key in ("2BIK", "1BSA"):
-        r, r2 = system.frame.reports[key], system2.frame.reports[key]
+        r, r2, r3 = (s.frame.reports[key] for s in (system, system2, system3))
         np.testing.assert_array_equal(r.weight, r2.weight)
         np.testing.assert_array_equal(r.contacts.point, r2.contacts.point)
+        np.testing.assert_array_equal(r.written, r3.written)
+    np.testing.assert_array_equal(system.frame.reports["2BIK"].contacts.point,
+                                  system3.frame.reports["2BIK"].contacts.point)
 
 
 @settings(max_examples=15, deadline=None)
@@ -1729,6 +1743,17 @@ def test_world_pickled_after_an_update_solves_in_another_process():
 
     t = hills()
     world = _crowd(range(40), terrain=t)
+    # the child runs its 1BSA through a subclass (the registry's solver path, not the crowd
+    # tables, which share one contact per leg): so does this process, for the same bits
+    inner = default_registry.get("1BSA")
+    default_registry.register("1BSA", type("Own", (type(inner),), {})(), replace=True)
+    try:
+        _pickled_world_checks(world, t, pickle, subprocess, sys, EPOCH)
+    finally:
+        default_registry.register("1BSA", inner, replace=True)
+
+
+def _pickled_world_checks(world, t, pickle, subprocess, sys, EPOCH):
     world.update(1 / 60)
     mesh = world.query(Mesh)[0][1]
     mesh.pose = mesh.pose.copy()                 # the plan of the next update: counters moved

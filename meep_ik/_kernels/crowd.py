@@ -46,7 +46,7 @@ Rig = namedtuple("Rig", "fk_bones fk_parent legs fk_legs has2 has1 rest_axis res
 #: One solver's per-leg parameters, each (m, L) float64.
 Params = namedtuple("Params", "offset dmin dmax strength limit")
 #: Per-leg results of the last frame, (m, L) (``point`` / ``normal`` (m, L, 3)).
-Results = namedtuple("Results", "point normal hit w2 status written2 clamped w1 written1")
+Results = namedtuple("Results", "point normal hit inf2 w2 status written2 clamped inf1 w1 written1")
 #: Scratch, every array with a leading worker axis and one row per leg slot of a chunk
 #: (``fkp`` / ``fkr``: one row per character and forward-kinematics bone).  Float64: forward
 #: kinematics, the rays (``r1*`` / ``r2*``: origin, direction, max distance, hit, point,
@@ -84,29 +84,27 @@ def _norm4_64(x, y, z, w):
 
 
 @jit
-def _used32(q, i, b):
-    """Bone ``b`` of character ``i`` of float32 (m, n, 4) ``q`` as the solvers use it: unit
-    rows (``|q|^2`` within 1e-6 of 1) as they are, others normalised in float64 (zero:
-    identity)."""
-    x, y, z, w = q[i, b, 0], q[i, b, 1], q[i, b, 2], q[i, b, 3]
+def _used32(x, y, z, w):
+    """A float32 rotation as the solvers use it: unit (``|q|^2`` within 1e-6 of 1) as it
+    is, otherwise normalised in float64 (zero: identity).  (Scalars in and out: a helper
+    taking an array pays a reference-count round trip per call.)"""
     n2 = x * x + y * y + z * z + w * w
     if abs(n2 - np.float32(1.0)) <= np.float32(1e-6):
         return x, y, z, w
-    a, b_, c, d = _norm4_64(x, y, z, w)
-    return np.float32(a), np.float32(b_), np.float32(c), np.float32(d)
+    a, b, c, d = _norm4_64(x, y, z, w)
+    return np.float32(a), np.float32(b), np.float32(c), np.float32(d)
 
 
 @jit
-def _check_params(p, i, leg):
-    """0, or the code of the first bad parameter of one solver's leg."""
-    if not math.isfinite(p.offset[i, leg]):
+def _check_params(offset, lo, hi, strength, limit):
+    """OK, or the code of the first bad parameter of one solver's leg."""
+    if not math.isfinite(offset):
         return OFFSET
-    lo, hi = p.dmin[i, leg], p.dmax[i, leg]
     if not (lo >= 0.0 and hi >= lo and hi < math.inf):
         return DISTANCE
-    if not (p.strength[i, leg] >= 0.0 and p.strength[i, leg] <= 1.0):
+    if not (strength >= 0.0 and strength <= 1.0):
         return STRENGTH
-    if not (p.limit[i, leg] >= 0.0 and p.limit[i, leg] < math.inf):
+    if not (limit >= 0.0 and limit < math.inf):
         return LIMIT
     return OK
 
@@ -121,13 +119,16 @@ def check_frame(in_view, count, lp, lr, root_p, root_r, rig, p2, p1, axis, defau
     is on and the solver (0: 2BIK, 1: 1BSA) of a parameter.  Nothing is written but
     ``active``.
     """
+    off2_, lo2_, hi2_, st2_, lim2_ = p2
+    off1_, lo1_, hi1_, st1_, lim1_ = p1
     na = 0
+    fk_bones, has2, has1 = rig.fk_bones, rig.has2, rig.has1
     L = rig.legs.shape[0]
     for i in range(count):
         if not in_view[i]:
             continue
-        for j in range(rig.fk_bones.shape[0]):
-            b = rig.fk_bones[j]
+        for j in range(fk_bones.shape[0]):
+            b = fk_bones[j]
             ok = True
             for c in range(3):
                 ok &= math.isfinite(lp[i, b, c])
@@ -146,12 +147,14 @@ def check_frame(in_view, count, lp, lr, root_p, root_r, rig, p2, p1, axis, defau
         if not abs(math.sqrt(n2) - 1.0) <= 1e-3:
             return na, ROOT_ROTATION, i, 0, 0
         for leg in range(L):
-            if rig.has2[leg]:
-                code = _check_params(p2, i, leg)
+            if has2[leg]:
+                code = _check_params(off2_[i, leg], lo2_[i, leg], hi2_[i, leg],
+                                     st2_[i, leg], lim2_[i, leg])
                 if code != OK:
                     return na, code, i, leg, 0
-            if rig.has1[leg]:
-                code = _check_params(p1, i, leg)
+            if has1[leg]:
+                code = _check_params(off1_[i, leg], lo1_[i, leg], hi1_[i, leg],
+                                     st1_[i, leg], lim1_[i, leg])
                 if code != OK:
                     return na, code, i, leg, 1
                 if not default_axis[i, leg]:
@@ -170,18 +173,21 @@ def check_frame(in_view, count, lp, lr, root_p, root_r, rig, p2, p1, axis, defau
 @jit
 def stage_a(k0, k1, w, active, lp, lr, root_p, root_r, rig, p2, p1, up, sc):
     """Forward kinematics and ray 1 for active characters ``k0:k1`` (scratch rows from 0)."""
+    off2_, lo2_, hi2_, st2_, lim2_ = p2
+    off1_, lo1_, hi1_, st1_, lim1_ = p1
     fkp, fkr = sc.fkp[w], sc.fkr[w]
     climb, reach, o1, d1, m1 = sc.climb[w], sc.reach[w], sc.r1o[w], sc.r1d[w], sc.r1m[w]
+    fk_bones, fk_parent, fk_legs, has2 = rig.fk_bones, rig.fk_parent, rig.fk_legs, rig.has2
     L = rig.legs.shape[0]
-    K = rig.fk_bones.shape[0]
+    K = fk_bones.shape[0]
     for kk in range(k1 - k0):
         i = active[k0 + kk]
         rx, ry, rz, rw = root_r[i, 0], root_r[i, 1], root_r[i, 2], root_r[i, 3]
         px, py, pz = root_p[i, 0], root_p[i, 1], root_p[i, 2]
         # forward kinematics (fk_sorted's float64 operations): world = parent * local
         for j in range(K):
-            b = rig.fk_bones[j]
-            par = rig.fk_parent[j]
+            b = fk_bones[j]
+            par = fk_parent[j]
             if par < 0:
                 ax, ay, az, aw = rx, ry, rz, rw
                 ox, oy, oz = px, py, pz
@@ -196,22 +202,22 @@ def stage_a(k0, k1, w, active, lp, lr, root_p, root_r, rig, p2, p1, up, sc):
             fkp[kk, j, 0], fkp[kk, j, 1], fkp[kk, j, 2] = ox + x, oy + y, oz + z
         for leg in range(L):
             s = kk * L + leg
-            ja, jb, jc = rig.fk_legs[leg, 0], rig.fk_legs[leg, 1], rig.fk_legs[leg, 2]
+            ja, jb, jc = fk_legs[leg, 0], fk_legs[leg, 1], fk_legs[leg, 2]
             bx, by, bz = fkp[kk, jb, 0], fkp[kk, jb, 1], fkp[kk, jb, 2]
             cx, cy, cz = fkp[kk, jc, 0], fkp[kk, jc, 1], fkp[kk, jc, 2]
             ex, ey, ez = cx - bx, cy - by, cz - bz
             lbc = math.sqrt(ex * ex + ey * ey + ez * ez)
-            if rig.has2[leg]:
+            if has2[leg]:
                 # a two-bone leg's contact: from the hip, normalised by the whole limb
                 tx, ty, tz = fkp[kk, ja, 0], fkp[kk, ja, 1], fkp[kk, ja, 2]
                 ex, ey, ez = bx - tx, by - ty, bz - tz
                 limb = math.sqrt(ex * ex + ey * ey + ez * ez) + lbc
-                dmax, off = p2.dmax[i, leg], p2.offset[i, leg]
+                dmax, off = hi2_[i, leg], off2_[i, leg]
             else:
                 # a foot with 1BSA only: from its parent, normalised by that bone
                 tx, ty, tz = bx, by, bz
                 limb = lbc
-                dmax, off = p1.dmax[i, leg], p1.offset[i, leg]
+                dmax, off = hi1_[i, leg], off1_[i, leg]
             limb = limb if limb > 1e-6 else 1.0
             climb[s] = limb
             r = max(dmax, 1.0) * limb + abs(off)
@@ -237,12 +243,13 @@ def stage_b(k0, k1, w, rig, up, sc):
     climb, reach = sc.climb[w], sc.reach[w]
     h1, p1, n1 = sc.r1hit[w], sc.r1pt[w], sc.r1n[w]
     o2, d2, m2 = sc.r2o[w], sc.r2d[w], sc.r2m[w]
-    L = rig.legs.shape[0]
+    fk_legs = rig.fk_legs
+    L = fk_legs.shape[0]
     ux, uy, uz = up[0], up[1], up[2]
     for kk in range(k1 - k0):
         for leg in range(L):
             s = kk * L + leg
-            jc = rig.fk_legs[leg, 2]
+            jc = fk_legs[leg, 2]
             cx, cy, cz = fkp[kk, jc, 0], fkp[kk, jc, 1], fkp[kk, jc, 2]
             if ground_contact(h1, n1, s, ux, uy, uz):
                 nx, ny, nz = n1[s, 0], n1[s, 1], n1[s, 2]
@@ -293,31 +300,26 @@ def _clamp_delta(ox, oy, oz, ow, nx, ny, nz, nw, limit):
 
 
 @jit
-def _default_axis(ob_axis, s, root_r, i, rig, leg, up):
+def _default_axis(rx, ry, rz, rw, fx, fy, fz, fw, ax, ay, az, ux, uy, uz):
     """The default 1BSA axis: the foot's bone-local direction that points world-up in the
-    rest pose as the root rotation places it (the rig's rest axis while that rotation keeps
-    model up on world up, within 1e-9)."""
-    ux, uy, uz = up[0], up[1], up[2]
-    rx, ry, rz, rw = root_r[i, 0], root_r[i, 1], root_r[i, 2], root_r[i, 3]
+    rest pose as the root rotation ``r`` places it; the rig's rest axis ``a`` while ``r``
+    keeps model up on world up (within 1e-9).  ``f``: the foot's rest world rotation."""
     n = math.sqrt(rx * rx + ry * ry + rz * rz + rw * rw)
     rx, ry, rz, rw = rx / n, ry / n, rz / n, rw / n
     mx, my, mz = q_rotate(-rx, -ry, -rz, rw, ux, uy, uz)          # model up
     if max(abs(mx - ux), abs(my - uy), abs(mz - uz)) > 1e-9:
-        f = rig.rest_foot
-        fx, fy, fz, fw = _norm4_64(f[leg, 0], f[leg, 1], f[leg, 2], f[leg, 3])
+        fx, fy, fz, fw = _norm4_64(fx, fy, fz, fw)
         x, y, z = q_rotate(-fx, -fy, -fz, fw, mx, my, mz)
         ln = math.sqrt(x * x + y * y + z * z)
-        ob_axis[s, 0] = np.float32(x / ln)
-        ob_axis[s, 1] = np.float32(y / ln)
-        ob_axis[s, 2] = np.float32(z / ln)
-    else:
-        for c in range(3):
-            ob_axis[s, c] = rig.rest_axis[leg, c]
+        return np.float32(x / ln), np.float32(y / ln), np.float32(z / ln)
+    return ax, ay, az
 
 
 @jit
 def stage_c(k0, k1, w, active, lr, rig, p1, p2, up, eps, soften, sc, res):
     """The contacts (contact_finish) and the two-bone batch for active characters ``k0:k1``."""
+    off2_, lo2_, hi2_, st2_, lim2_ = p2
+    off1_, lo1_, hi1_, st1_, lim1_ = p1
     fkp, fkr = sc.fkp[w], sc.fkr[w]
     climb, inf1 = sc.climb[w], sc.inf1[w]
     h1, q1, n1 = sc.r1hit[w], sc.r1pt[w], sc.r1n[w]
@@ -339,7 +341,6 @@ def stage_c(k0, k1, w, active, lr, rig, p1, p2, up, eps, soften, sc, res):
             s = kk * L + leg
             jc = fk_legs[leg, 2]
             cx, cy, cz = fkp[kk, jc, 0], fkp[kk, jc, 1], fkp[kk, jc, 2]
-            p = p2 if has2[leg] else p1
             hit = ground_contact(h1, n1, s, ux, uy, uz)
             if not hit:
                 sx, sy, sz, nx, ny, nz = cx, cy, cz, ux, uy, uz
@@ -352,9 +353,12 @@ def stage_c(k0, k1, w, active, lr, rig, p1, p2, up, eps, soften, sc, res):
                 else:
                     sx, sy, sz = q1[s, 0], q1[s, 1], q1[s, 2]
                     nx, ny, nz = n1[s, 0], n1[s, 1], n1[s, 2]
-                off = p.offset[i, leg]
-                infl = _hover_influence(cx, cy, cz, sx, sy, sz, nx, ny, nz, off, climb[s],
-                                        p.dmin[i, leg], p.dmax[i, leg])
+                if has2[leg]:
+                    off, lo, hi = off2_[i, leg], lo2_[i, leg], hi2_[i, leg]
+                else:
+                    off, lo, hi = off1_[i, leg], lo1_[i, leg], hi1_[i, leg]
+                infl = _hover_influence(cx, cy, cz, sx, sy, sz, nx, ny, nz, off, climb[s], lo,
+                                        hi)
             cs[s, 0], cs[s, 1], cs[s, 2] = sx, sy, sz
             cn[s, 0], cn[s, 1], cn[s, 2] = nx, ny, nz
             res.hit[i, leg] = hit
@@ -362,6 +366,7 @@ def stage_c(k0, k1, w, active, lr, rig, p1, p2, up, eps, soften, sc, res):
             res.point[i, leg, 0], res.point[i, leg, 1], res.point[i, leg, 2] = tx, ty, tz
             res.normal[i, leg, 0], res.normal[i, leg, 1], res.normal[i, leg, 2] = nx, ny, nz
             inf1[s] = infl
+            res.inf2[i, leg] = infl
             ja, jb = fk_legs[leg, 0], fk_legs[leg, 1]
             ax_, ay_, az_ = fkp[kk, ja, 0], fkp[kk, ja, 1], fkp[kk, ja, 2]
             bx, by, bz = fkp[kk, jb, 0], fkp[kk, jb, 1], fkp[kk, jb, 2]
@@ -370,7 +375,7 @@ def stage_c(k0, k1, w, active, lr, rig, p1, p2, up, eps, soften, sc, res):
             limb = (math.sqrt(e1x * e1x + e1y * e1y + e1z * e1z)
                     + math.sqrt(e2x * e2x + e2y * e2y + e2z * e2z))
             ok = 1.0 if limb > 1e-6 else 0.0
-            w2[s] = f32(p2.strength[i, leg] * infl * ok) if has2[leg] else f32(0.0)
+            w2[s] = f32(st2_[i, leg] * infl * ok) if has2[leg] else f32(0.0)
             a32[s, 0], a32[s, 1], a32[s, 2] = f32(0.0), f32(0.0), f32(0.0)
             b32[s, 0], b32[s, 1], b32[s, 2] = f32(e1x), f32(e1y), f32(e1z)
             c32[s, 0], c32[s, 1], c32[s, 2] = f32(cx - ax_), f32(cy - ay_), f32(cz - az_)
@@ -378,8 +383,10 @@ def stage_c(k0, k1, w, active, lr, rig, p1, p2, up, eps, soften, sc, res):
             for c in range(4):
                 agr[s, c] = f32(fkr[kk, ja, c])
                 bgr[s, c] = f32(fkr[kk, jb, c])
-            qa = _used32(lr, i, legs[leg, 0])
-            qb = _used32(lr, i, legs[leg, 1])
+            a = legs[leg, 0]
+            qa = _used32(lr[i, a, 0], lr[i, a, 1], lr[i, a, 2], lr[i, a, 3])
+            b = legs[leg, 1]
+            qb = _used32(lr[i, b, 0], lr[i, b, 1], lr[i, b, 2], lr[i, b, 3])
             for c in range(4):
                 alr0[s, c] = qa[c]
                 alr[s, c] = qa[c]
@@ -393,6 +400,8 @@ def stage_c(k0, k1, w, active, lr, rig, p1, p2, up, eps, soften, sc, res):
 def stage_d(k0, k1, w, active, lp, lr, root_r, rig, p1, p2, axis, default_axis, up, sc, res):
     """The limits, forward kinematics of each moved leg and the 1BSA batch (its influence
     from the moved foot's hover over the leg's contact) for active characters ``k0:k1``."""
+    off2_, lo2_, hi2_, st2_, lim2_ = p2
+    off1_, lo1_, hi1_, st1_, lim1_ = p1
     fkp, fkr = sc.fkp[w], sc.fkr[w]
     inf1, cs, cn = sc.inf1[w], sc.cs[w], sc.cn[w]
     alr, blr, alr0, blr0 = sc.tb_alr[w], sc.tb_blr[w], sc.tb_alr0[w], sc.tb_blr0[w]
@@ -400,6 +409,7 @@ def stage_d(k0, k1, w, active, lp, lr, root_r, rig, p1, p2, axis, default_axis, 
     rot, par, ax1, nr = sc.ob_rot[w], sc.ob_par[w], sc.ob_axis[w], sc.ob_normal[w]
     w1, lim, out = sc.ob_w[w], sc.ob_limit[w], sc.ob_out[w]
     legs, fk_legs, has2, has1 = rig.legs, rig.fk_legs, rig.has2, rig.has1
+    fk_parent, rest_axis, rest_foot = rig.fk_parent, rig.rest_axis, rig.rest_foot
     L = legs.shape[0]
     n = (k1 - k0) * L
     f32 = np.float32
@@ -411,7 +421,7 @@ def stage_d(k0, k1, w, active, lp, lr, root_r, rig, p1, p2, axis, default_axis, 
             ja, jb, jc = fk_legs[leg, 0], fk_legs[leg, 1], fk_legs[leg, 2]
             wrote = False
             if has2[leg]:
-                lim2 = p2.limit[i, leg]
+                lim2 = lim2_[i, leg]
                 x0, y0, z0, q0, ca = _clamp_delta(alr0[s, 0], alr0[s, 1], alr0[s, 2], alr0[s, 3],
                                                   alr[s, 0], alr[s, 1], alr[s, 2], alr[s, 3], lim2)
                 x1, y1, z1, q1_, cb = _clamp_delta(blr0[s, 0], blr0[s, 1], blr0[s, 2],
@@ -428,7 +438,7 @@ def stage_d(k0, k1, w, active, lp, lr, root_r, rig, p1, p2, axis, default_axis, 
                 continue
             # the shin's world rotation and the knee / foot positions after the two-bone write
             if wrote:
-                pa = rig.fk_parent[ja]
+                pa = fk_parent[ja]
                 if pa < 0:
                     ax_, ay_, az_, aw_ = root_r[i, 0], root_r[i, 1], root_r[i, 2], root_r[i, 3]
                 else:
@@ -458,23 +468,28 @@ def stage_d(k0, k1, w, active, lp, lr, root_r, rig, p1, p2, axis, default_axis, 
                 # the foot's own hover over the leg's contact, normalised by its bone
                 if res.hit[i, leg]:
                     infl = _hover_influence(fx, fy, fz, cs[s, 0], cs[s, 1], cs[s, 2], cn[s, 0],
-                                            cn[s, 1], cn[s, 2], p1.offset[i, leg],
-                                            length if ok else 1.0, p1.dmin[i, leg],
-                                            p1.dmax[i, leg])
+                                            cn[s, 1], cn[s, 2], off1_[i, leg],
+                                            length if ok else 1.0, lo1_[i, leg],
+                                            hi1_[i, leg])
                 else:
                     infl = 0.0
             else:
                 infl = inf1[s]
-            strength = f32(p1.strength[i, leg] * (1.0 if ok else 0.0))
+            res.inf1[i, leg] = infl
+            strength = f32(st1_[i, leg] * (1.0 if ok else 0.0))
             w1[s] = strength * f32(infl)
-            lim[s] = f32(min(p1.limit[i, leg], np.pi))
-            q = _used32(lr, i, legs[leg, 2])
+            lim[s] = f32(min(lim1_[i, leg], np.pi))
+            c = legs[leg, 2]
+            q = _used32(lr[i, c, 0], lr[i, c, 1], lr[i, c, 2], lr[i, c, 3])
             for cc in range(4):
                 rot[s, cc] = q[cc]
             par[s, 0], par[s, 1], par[s, 2], par[s, 3] = f32(bwx), f32(bwy), f32(bwz), f32(bww)
             nr[s, 0], nr[s, 1], nr[s, 2] = f32(cn[s, 0]), f32(cn[s, 1]), f32(cn[s, 2])
             if default_axis[i, leg]:
-                _default_axis(ax1, s, root_r, i, rig, leg, up)
+                ax1[s, 0], ax1[s, 1], ax1[s, 2] = _default_axis(
+                    root_r[i, 0], root_r[i, 1], root_r[i, 2], root_r[i, 3], rest_foot[leg, 0],
+                    rest_foot[leg, 1], rest_foot[leg, 2], rest_foot[leg, 3], rest_axis[leg, 0],
+                    rest_axis[leg, 1], rest_axis[leg, 2], up[0], up[1], up[2])
             else:
                 ax1[s, 0], ax1[s, 1], ax1[s, 2] = axis[i, leg, 0], axis[i, leg, 1], axis[i, leg, 2]
     for leg in range(L):

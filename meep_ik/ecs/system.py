@@ -14,6 +14,7 @@ from ..skeleton import _levels
 from ._epoch import EPOCH
 from .components import IKConstraint, InverseKinematics, Mesh
 from .solvers import IKFrame, IKProblem, SolveReport, SolverRegistry, _Batch, default_registry
+from .tables import CrowdTables
 from .world import World
 
 __all__ = ["InverseKinematicsSystem"]
@@ -292,6 +293,12 @@ class InverseKinematicsSystem:
         if not plan.meshes:
             self.frame = None
             return
+        if terrain is not None and plan.error is None:
+            if plan.tables is None:
+                plan.tables = CrowdTables.build(plan, solvers, terrain, self.up) or False
+            if plan.tables:
+                self._update_tables(plan, plan.tables, terrain)
+                return
         lp = np.concatenate(plan.anim_positions)
         lr = np.concatenate(plan.anim_rotations)
         self._check_finite(plan.entities, plan.bases, lp, lr)
@@ -334,6 +341,33 @@ class InverseKinematicsSystem:
         for start, stop, n, targets in plan.runs:
             deque(map(operator.setitem, targets, repeat(Ellipsis),
                       flat[start:stop].reshape(-1, n, 4)), 0)
+        self.frame = frame
+
+    def _update_tables(self, plan, tables, terrain):
+        """A frame on the crowd tables (``ecs.tables``): gather, check, solve, report."""
+        if tables.params_at != EPOCH.params:
+            tables.refresh_params(plan)
+        tables.gather(terrain)
+        if not tables.finite():
+            self._check_finite(plan.entities, plan.bases, np.concatenate(plan.anim_positions),
+                               np.concatenate(plan.anim_rotations))
+        tables.solve()
+        self.queues = {k: list(q) for k, q in plan.queues.items()}
+        pos = np.concatenate(list(map(_POSITION, plan.meshes))).reshape(-1, 3)
+        rot = np.concatenate(list(map(_ROTATION, plan.meshes))).reshape(-1, 4)
+        if len(tables.groups) == 1:
+            crowd = tables.groups[0][0]
+            m, n = len(crowd), len(crowd.skeleton)
+            lp = crowd._t["pose_positions"][:m].reshape(m * n, 3)
+            lr = crowd._t["pose_rotations"][:m].reshape(m * n, 4)
+        else:
+            lp = np.concatenate(plan.pose_positions)
+            lr = np.concatenate([m.pose._local_rotations for m in plan.meshes])
+        frame = IKFrame(terrain, np.array(self.up), lp, lr, plan.parents, plan.levels,
+                        pos[plan.root_entity], rot[plan.root_entity])
+        frame._skeletons = plan.skeletons
+        frame._mesh_rot, frame._bases = rot, plan.bases
+        frame.reports = tables.reports(plan)
         self.frame = frame
 
     def _make_plan(self, world, registry, solvers):
@@ -653,6 +687,7 @@ class _Plan:
         self.queues = {}
         self.solves = []
         self.error = None
+        self.tables = None        # CrowdTables, False (not on that path) or None (not asked)
 
     def current(self, world, registry, solvers, up):
         return (self.view_at == EPOCH.view and self.buffers_at == EPOCH.buffers

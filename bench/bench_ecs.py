@@ -103,6 +103,21 @@ limit("ECS 1000: steady update per entity (own aim, no issue)",
       "ECS update, 1000 humanoids x 4 constraints, per entity", 8000)
 
 
+@pytest.mark.parametrize("n", [1000, 10_000])
+def test_update_tables(benchmark, record, n):
+    """The default registry: the system runs its crowd tables (``meep_ik.ecs.tables``)."""
+    world, system = crowd(n)
+    world.update(1 / 60)
+    assert system._state.tables and system.frame.reports["2BIK"].written.mean() > 0.9
+    gc.collect()
+    benchmark.pedantic(world.update, args=(1 / 60,), rounds=10, warmup_rounds=1)
+    record(f"ECS update on crowd tables, {n} humanoids, per entity", benchmark, n)
+
+
+limit("ECS 10k on crowd tables: steady update per entity",
+      "ECS update on crowd tables, 10000 humanoids, per entity", 300)
+
+
 def _toggle(world, i):
     m = world.get_component(i % len(world), Mesh)
     m.in_view = not m.in_view

@@ -6,7 +6,7 @@ as tables a simulation fills and reads with numpy, no ECS needed:
 * ``animated_positions`` (m, n, 3) / ``animated_rotations`` (m, n, 4) float32: the local
   pose animation wrote this frame (IK only reads it);
 * ``root_positions`` (m, 3) / ``root_rotations`` (m, 4) float64: each character's
-  model-to-world transform (rotations unit, x y z w);
+  model-to-world transform (rotations x y z w, unit within 1e-3, used normalised);
 * ``pose_positions`` (m, n, 3) / ``pose_rotations`` (m, n, 4) float32: the output, the
   animated pose with the IK corrections, rewritten every frame (no drift);
 * ``in_view`` (m,) bool: characters out of view are skipped, both poses untouched;

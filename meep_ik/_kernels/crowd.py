@@ -84,6 +84,17 @@ def _norm4_64(x, y, z, w):
 
 
 @jit
+def _unit_root(x, y, z, w):
+    """A root rotation at unit length: as given when its squared norm is within 1e-14 of 1
+    (a normalised float64 quaternion: the ECS's), else divided by its norm."""
+    n2 = x * x + y * y + z * z + w * w
+    if abs(n2 - 1.0) <= 1e-14:
+        return x, y, z, w
+    n = math.sqrt(n2)
+    return x / n, y / n, z / n, w / n
+
+
+@jit
 def _used32(x, y, z, w):
     """A float32 rotation as the solvers use it: unit (``|q|^2`` within 1e-6 of 1) as it
     is, otherwise normalised in float64 (zero: identity).  (Scalars in and out: a helper
@@ -182,7 +193,7 @@ def stage_a(k0, k1, w, active, lp, lr, root_p, root_r, rig, p2, p1, up, sc):
     K = fk_bones.shape[0]
     for kk in range(k1 - k0):
         i = active[k0 + kk]
-        rx, ry, rz, rw = root_r[i, 0], root_r[i, 1], root_r[i, 2], root_r[i, 3]
+        rx, ry, rz, rw = _unit_root(root_r[i, 0], root_r[i, 1], root_r[i, 2], root_r[i, 3])
         px, py, pz = root_p[i, 0], root_p[i, 1], root_p[i, 2]
         # forward kinematics (fk_sorted's float64 operations): world = parent * local
         for j in range(K):
@@ -440,7 +451,8 @@ def stage_d(k0, k1, w, active, lp, lr, root_r, rig, p1, p2, axis, default_axis, 
             if wrote:
                 pa = fk_parent[ja]
                 if pa < 0:
-                    ax_, ay_, az_, aw_ = root_r[i, 0], root_r[i, 1], root_r[i, 2], root_r[i, 3]
+                    ax_, ay_, az_, aw_ = _unit_root(root_r[i, 0], root_r[i, 1], root_r[i, 2],
+                                                    root_r[i, 3])
                 else:
                     ax_, ay_, az_, aw_ = (fkr[kk, pa, 0], fkr[kk, pa, 1], fkr[kk, pa, 2],
                                           fkr[kk, pa, 3])

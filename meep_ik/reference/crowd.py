@@ -12,7 +12,8 @@ Numpy appears only at the boundary: reading the crowd's tables, writing the resu
 Per character in view (``crowd.in_view``), per leg (thigh A, shin B, foot C):
 
 1. forward kinematics in float64 of the animated pose under the character's root
-   (``world = parent world * normalised local``; the root rotation used at unit length);
+   (``world = parent world * normalised local``; the root rotation used at unit length,
+   as ``Skeleton.forward_kinematics`` and ``ecs.Mesh`` use it);
 2. one contact: a two-bone leg casts ray 1 from A toward C with the two-bone offset and
    window, normalised by the whole limb ``|AB| + |BC|``; a 1BSA-only leg casts it from B
    with the 1BSA ones, normalised by ``|BC|``.  Ray 1 reaches
@@ -56,16 +57,20 @@ class CrowdFrame(NamedTuple):
     rotations; ``positions`` (m, n, 3) float64: output local positions (the animated ones);
     per character and leg (m, L): ``hit`` bool, ``point`` / ``normal`` (m, L, 3) float64
     (contact point with the two-bone offset -- the 1BSA offset for a 1BSA-only leg -- and
-    the unit normal), ``two_bone_weight`` / ``one_bone_weight`` float64,
-    ``two_bone_written`` / ``one_bone_written`` / ``two_bone_clamped`` bool."""
+    the unit normal), ``two_bone_influence`` (the contact's influence, of any leg) /
+    ``one_bone_influence`` (the moved foot's, of a leg with 1BSA) and ``two_bone_weight`` /
+    ``one_bone_weight`` (strength x influence) float64, ``two_bone_written`` /
+    ``one_bone_written`` / ``two_bone_clamped`` bool."""
     rotations: np.ndarray
     positions: np.ndarray
     hit: np.ndarray
     point: np.ndarray
     normal: np.ndarray
+    two_bone_influence: np.ndarray
     two_bone_weight: np.ndarray
     two_bone_written: np.ndarray
     two_bone_clamped: np.ndarray
+    one_bone_influence: np.ndarray
     one_bone_weight: np.ndarray
     one_bone_written: np.ndarray
 
@@ -180,7 +185,8 @@ def leg_frame(terrain, up, eps, soften, parents, lp, lr, root_position, root_rot
                                                prm["distance_min"], prm["distance_max"], up)
     off = prm["offset"] if hit else 0.0
     out = {"hit": hit, "normal": normal, "point": add(surface, scale(normal, off)),
-           "w2": 0.0, "w1": 0.0, "written2": False, "written1": False, "clamped": False}
+           "inf2": influence, "inf1": 0.0, "w2": 0.0, "w1": 0.0, "written2": False,
+           "written1": False, "clamped": False}
 
     # two-bone IK to the contact point, each bone's change clamped to the limit
     a_old, b_old = qnormalize(lr[ia]), qnormalize(lr[ib])
@@ -220,7 +226,7 @@ def leg_frame(terrain, up, eps, soften, parents, lp, lr, root_position, root_rot
     else:
         infl1 = influence
     w1 = p1["strength"] * (1.0 if ok else 0.0) * infl1
-    out["w1"] = w1
+    out["inf1"], out["w1"] = infl1, w1
     if axis is None:
         # world up in model space, then in the foot's rest frame
         model_up = _rotate(qconj(qnormalize(root_rotation)), up)
@@ -241,7 +247,7 @@ def crowd_frame(crowd):
     """One frame of ``crowd`` (a :class:`~meep_ik.crowd.Crowd`) by the reference, reading its
     tables and terrain and writing nothing to it.  Returns :class:`CrowdFrame`."""
     sk = crowd.skeleton
-    m, n = len(crowd), len(sk)
+    m = len(crowd)
     legs = [tuple(int(b) for b in row) for row in crowd.leg_bones]
     L = len(legs)
     parents = [int(p) for p in sk.parents]
@@ -257,6 +263,8 @@ def crowd_frame(crowd):
     hit = np.zeros((m, L), np.bool_)
     point = np.zeros((m, L, 3))
     normal = np.zeros((m, L, 3))
+    inf2 = np.zeros((m, L))
+    inf1 = np.zeros((m, L))
     w2 = np.zeros((m, L))
     w1 = np.zeros((m, L))
     written2 = np.zeros((m, L), np.bool_)
@@ -283,6 +291,7 @@ def crowd_frame(crowd):
                 hit[i, k] = r["hit"]
                 point[i, k] = r["point"]
                 normal[i, k] = r["normal"]
+                inf2[i, k], inf1[i, k] = r["inf2"], r["inf1"]
                 w2[i, k], w1[i, k] = r["w2"], r["w1"]
                 written2[i, k], written1[i, k] = r["written2"], r["written1"]
                 clamped[i, k] = r["clamped"]
@@ -290,5 +299,5 @@ def crowd_frame(crowd):
                     if key in r:
                         out_rot[bone] = r[key]
         rotations[i] = out_rot
-    return CrowdFrame(rotations, positions, hit, point, normal, w2, written2, clamped, w1,
-                      written1)
+    return CrowdFrame(rotations, positions, hit, point, normal, inf2, w2, written2, clamped,
+                      inf1, w1, written1)

@@ -1814,3 +1814,27 @@ def test_clamp_rotation_delta_refuses_non_finite_rotations():
         args = (bad, new) if name == "old" else (old, bad)
         with pytest.raises(ValueError, match=f"{name}: contains NaN or inf"):
             clamp_rotation_delta(*args, 0.3)
+
+
+def test_crowd_tables_output_views_and_a_frame_without_terrain():
+    """On crowd tables the output poses are views of table rows; a later frame without
+    terrain (the registry path) writes the animated pose into those same arrays."""
+    heights = [[0.1 * i] * 64 for i in range(64)]
+    world = World(terrain=Terrain.from_heightfield(heights, spacing=0.5))
+    system = world.add_system(InverseKinematicsSystem())
+    rig = humanoid_skeleton()
+    meshes = []
+    for i in range(5):
+        ik = InverseKinematics([IKConstraint(f"foot-{side}", solver, offset=0.06, distance=(0, 0.3))
+                                for side in ("left", "right") for solver in ("2BIK", "1BSA")])
+        meshes.append(Mesh(rig, position=(4 + 0.25 * i, 0.8 + 0.05 * i, 5 + i % 10)))
+        world.create_entity(meshes[-1], ik)
+    world.update(1 / 60)
+    assert system._state.tables
+    rows = meshes[0].pose.local_rotations
+    assert rows.base is not None                          # a view of the table
+    assert not np.array_equal(rows, meshes[0].animated.local_rotations)
+    world.terrain = None
+    world.update(1 / 60)
+    for m in meshes:
+        np.testing.assert_array_equal(m.pose.local_rotations, m.animated.local_rotations)

@@ -133,6 +133,13 @@ class CrowdTables:
                 pose._local_positions = pp[r]
                 pose._local_rotations = pr[r]
                 plan.pose_positions[j] = pose._local_positions
+        # the general path's copy-out lists (a frame without terrain takes it) follow too
+        at = 0
+        for run in plan.runs:
+            targets = run[3]
+            for k in range(len(targets)):
+                targets[k] = plan.meshes[at + k].pose._local_rotations
+            at += len(targets)
         # every entity's entry (a hidden one may hold the same Pose object): the next plan
         # checks sharing on these
         poses = [getattr(m, "pose", None) for m in plan.all_meshes]

@@ -28,10 +28,10 @@ from collections import namedtuple
 import numpy as np
 from numba import prange
 
-from ._jit import jit, jit_parallel
+from ._jit import jit, jit_inline, jit_parallel
 from ._llvm import flush_denormals, restore_fp_mode
 from .heightfield import hf_raycast
-from .one_bone import align_serial, ground_contact
+from .one_bone import align_serial, ground_contact, hover_influence, ray1_item, ray2_item
 from .quat import q_mul, q_rotate
 from .two_bone import NON_FINITE, two_bone_batch
 
@@ -81,6 +81,17 @@ def _norm4_64(x, y, z, w):
     if n > 0.0:
         return x / n, y / n, z / n, w / n
     return 0.0, 0.0, 0.0, 1.0
+
+
+@jit_inline
+def _fk_bone(ax, ay, az, aw, ox, oy, oz, qx, qy, qz, qw, lx, ly, lz):
+    """One bone's float64 world transform from its parent's (rotation ``a``, position ``o``)
+    and its float32 local one (rotation ``q``, used normalised, position ``l``), with
+    ``fk_sorted``'s operations: world rotation ``a * q``, position ``o + a l a*``."""
+    nx, ny, nz, nw = _norm4_64(qx, qy, qz, qw)
+    wx, wy, wz, ww = q_mul(ax, ay, az, aw, nx, ny, nz, nw)
+    x, y, z = q_rotate(ax, ay, az, aw, np.float64(lx), np.float64(ly), np.float64(lz))
+    return wx, wy, wz, ww, ox + x, oy + y, oz + z
 
 
 @jit
@@ -205,12 +216,10 @@ def stage_a(k0, k1, w, active, lp, lr, root_p, root_r, rig, p2, p1, up, sc):
             else:
                 ax, ay, az, aw = fkr[kk, par, 0], fkr[kk, par, 1], fkr[kk, par, 2], fkr[kk, par, 3]
                 ox, oy, oz = fkp[kk, par, 0], fkp[kk, par, 1], fkp[kk, par, 2]
-            qx, qy, qz, qw = _norm4_64(lr[i, b, 0], lr[i, b, 1], lr[i, b, 2], lr[i, b, 3])
-            fkr[kk, j, 0], fkr[kk, j, 1], fkr[kk, j, 2], fkr[kk, j, 3] = q_mul(
-                ax, ay, az, aw, qx, qy, qz, qw)
-            x, y, z = q_rotate(ax, ay, az, aw, np.float64(lp[i, b, 0]), np.float64(lp[i, b, 1]),
-                               np.float64(lp[i, b, 2]))
-            fkp[kk, j, 0], fkp[kk, j, 1], fkp[kk, j, 2] = ox + x, oy + y, oz + z
+            (fkr[kk, j, 0], fkr[kk, j, 1], fkr[kk, j, 2], fkr[kk, j, 3], fkp[kk, j, 0],
+             fkp[kk, j, 1], fkp[kk, j, 2]) = _fk_bone(
+                ax, ay, az, aw, ox, oy, oz, lr[i, b, 0], lr[i, b, 1], lr[i, b, 2], lr[i, b, 3],
+                lp[i, b, 0], lp[i, b, 1], lp[i, b, 2])
         for leg in range(L):
             s = kk * L + leg
             ja, jb, jc = fk_legs[leg, 0], fk_legs[leg, 1], fk_legs[leg, 2]
@@ -233,23 +242,15 @@ def stage_a(k0, k1, w, active, lp, lr, root_p, root_r, rig, p2, p1, up, sc):
             climb[s] = limb
             r = max(dmax, 1.0) * limb + abs(off)
             reach[s] = r
-            # ray 1 (contact_ray1): from the top of the chain toward the foot
-            dx, dy, dz = cx - tx, cy - ty, cz - tz
-            l2 = dx * dx + dy * dy + dz * dz
-            if l2 > 1e-24:
-                ln = math.sqrt(l2)
-                dx, dy, dz = dx / ln, dy / ln, dz / ln
-            else:
-                ln = 0.0
-                dx, dy, dz = -up[0], -up[1], -up[2]
+            # ray 1: from the top of the chain toward the foot
             o1[s, 0], o1[s, 1], o1[s, 2] = tx, ty, tz
-            d1[s, 0], d1[s, 1], d1[s, 2] = dx, dy, dz
-            m1[s] = ln + r
+            d1[s, 0], d1[s, 1], d1[s, 2], m1[s] = ray1_item(tx, ty, tz, cx, cy, cz, r, up[0],
+                                                            up[1], up[2])
 
 
 @jit
 def stage_b(k0, k1, w, rig, up, sc):
-    """Ray 2 of each contact (contact_ray2): back down the ray-1 normal from above the foot."""
+    """Ray 2 of each contact: back down the ray-1 normal from above the foot."""
     fkp = sc.fkp[w]
     climb, reach = sc.climb[w], sc.reach[w]
     h1, p1, n1 = sc.r1hit[w], sc.r1pt[w], sc.r1n[w]
@@ -264,28 +265,13 @@ def stage_b(k0, k1, w, rig, up, sc):
             cx, cy, cz = fkp[kk, jc, 0], fkp[kk, jc, 1], fkp[kk, jc, 2]
             if ground_contact(h1, n1, s, ux, uy, uz):
                 nx, ny, nz = n1[s, 0], n1[s, 1], n1[s, 2]
-                depth = (p1[s, 0] - cx) * nx + (p1[s, 1] - cy) * ny + (p1[s, 2] - cz) * nz
-                u = max(depth, 0.0) + climb[s]
-                o2[s, 0], o2[s, 1], o2[s, 2] = cx + u * nx, cy + u * ny, cz + u * nz
+                o2[s, 0], o2[s, 1], o2[s, 2], m2[s] = ray2_item(
+                    cx, cy, cz, p1[s, 0], p1[s, 1], p1[s, 2], nx, ny, nz, climb[s], reach[s])
                 d2[s, 0], d2[s, 1], d2[s, 2] = -nx, -ny, -nz
-                m2[s] = u + reach[s]
             else:
                 o2[s, 0], o2[s, 1], o2[s, 2] = cx, cy, cz
                 d2[s, 0], d2[s, 1], d2[s, 2] = 0.0, 0.0, 0.0
                 m2[s] = 0.0
-
-
-@jit
-def _hover_influence(cx, cy, cz, sx, sy, sz, nx, ny, nz, off, L, lo, hi):
-    """contact_finish's influence: ``hover = dot(c - s, n) - off`` normalised by ``L``; 1 at
-    or below ``lo`` (penetration too), 0 at or above ``hi``, linear between."""
-    hover = (cx - sx) * nx + (cy - sy) * ny + (cz - sz) * nz - off
-    x = hover / L if L > 0.0 else (0.0 if hover <= 0.0 else np.inf)
-    if hover <= 0.0 or x <= lo:
-        return 1.0
-    if x >= hi:
-        return 0.0
-    return (hi - x) / (hi - lo)
 
 
 @jit
@@ -368,7 +354,7 @@ def stage_c(k0, k1, w, active, lr, rig, p1, p2, up, eps, soften, sc, res):
                     off, lo, hi = off2_[i, leg], lo2_[i, leg], hi2_[i, leg]
                 else:
                     off, lo, hi = off1_[i, leg], lo1_[i, leg], hi1_[i, leg]
-                infl = _hover_influence(cx, cy, cz, sx, sy, sz, nx, ny, nz, off, climb[s], lo,
+                infl = hover_influence(cx, cy, cz, sx, sy, sz, nx, ny, nz, off, climb[s], lo,
                                         hi)
             cs[s, 0], cs[s, 1], cs[s, 2] = sx, sy, sz
             cn[s, 0], cn[s, 1], cn[s, 2] = nx, ny, nz
@@ -460,11 +446,9 @@ def stage_d(k0, k1, w, active, lp, lr, root_r, rig, p1, p2, axis, default_axis, 
                 qx, qy, qz, qw = _norm4_64(alr[s, 0], alr[s, 1], alr[s, 2], alr[s, 3])
                 ax_, ay_, az_, aw_ = q_mul(ax_, ay_, az_, aw_, qx, qy, qz, qw)   # A world
                 b = legs[leg, 1]
-                x, y, z = q_rotate(ax_, ay_, az_, aw_, np.float64(lp[i, b, 0]),
-                                   np.float64(lp[i, b, 1]), np.float64(lp[i, b, 2]))
-                kx, ky, kz = ox + x, oy + y, oz + z                             # knee
-                qx, qy, qz, qw = _norm4_64(blr[s, 0], blr[s, 1], blr[s, 2], blr[s, 3])
-                bwx, bwy, bwz, bww = q_mul(ax_, ay_, az_, aw_, qx, qy, qz, qw)   # B world
+                bwx, bwy, bwz, bww, kx, ky, kz = _fk_bone(                     # B world, knee
+                    ax_, ay_, az_, aw_, ox, oy, oz, blr[s, 0], blr[s, 1], blr[s, 2], blr[s, 3],
+                    lp[i, b, 0], lp[i, b, 1], lp[i, b, 2])
                 c = legs[leg, 2]
                 x, y, z = q_rotate(bwx, bwy, bwz, bww, np.float64(lp[i, c, 0]),
                                    np.float64(lp[i, c, 1]), np.float64(lp[i, c, 2]))
@@ -479,7 +463,7 @@ def stage_d(k0, k1, w, active, lp, lr, root_r, rig, p1, p2, axis, default_axis, 
             if has2[leg]:
                 # the foot's own hover over the leg's contact, normalised by its bone
                 if res.hit[i, leg]:
-                    infl = _hover_influence(fx, fy, fz, cs[s, 0], cs[s, 1], cs[s, 2], cn[s, 0],
+                    infl = hover_influence(fx, fy, fz, cs[s, 0], cs[s, 1], cs[s, 2], cn[s, 0],
                                             cn[s, 1], cn[s, 2], off1_[i, leg],
                                             length if ok else 1.0, lo1_[i, leg],
                                             hi1_[i, leg])

@@ -1122,6 +1122,45 @@ def ground_contact(hit, normal, i, ux, uy, uz):
     return hit[i] and (normal[i, 0] * ux + normal[i, 1] * uy + normal[i, 2] * uz) > 0.0
 
 
+@jit_inline
+def ray1_item(ax, ay, az, cx, cy, cz, reach, ux, uy, uz):
+    """Ray 1 of one item (float64 scalars): the unit direction from the parent ``a`` toward
+    the bone ``c`` (-u, straight down, for a zero a->c) and the max distance ``|c - a| +
+    reach``; the ray starts at ``a``."""
+    dx = cx - ax
+    dy = cy - ay
+    dz = cz - az
+    l2 = dx * dx + dy * dy + dz * dz
+    if l2 > 1e-24:
+        ln = math.sqrt(l2)
+        return dx / ln, dy / ln, dz / ln, ln + reach
+    return -ux, -uy, -uz, reach
+
+
+@jit_inline
+def ray2_item(cx, cy, cz, px, py, pz, nx, ny, nz, limb, reach):
+    """Ray 2 of one item with a ray-1 ground contact (point ``p``, normal ``n``): its origin,
+    ``depth + limb`` above the bone ``c`` along ``n`` (``depth`` >= 0: how far ``c`` lies
+    below the contact plane), and its max distance; the ray runs along ``-n``."""
+    depth = (px - cx) * nx + (py - cy) * ny + (pz - cz) * nz
+    up = max(depth, 0.0) + limb
+    return cx + up * nx, cy + up * ny, cz + up * nz, up + reach
+
+
+@jit_inline
+def hover_influence(cx, cy, cz, sx, sy, sz, nx, ny, nz, off, limb, lo, hi):
+    """The contact window's influence of a bone ``c`` over a surface point ``s`` with unit
+    normal ``n``: ``hover = dot(c - s, n) - off`` normalised by ``limb``; 1 at or below
+    ``lo`` (penetrating, hover < 0, included), 0 at or above ``hi``, linear between."""
+    hover = (cx - sx) * nx + (cy - sy) * ny + (cz - sz) * nz - off
+    x = select(limb > 0.0, hover / limb, select(hover <= 0.0, 0.0, np.inf))
+    if hover <= 0.0 or x <= lo:
+        return 1.0
+    if x >= hi:
+        return 0.0
+    return (hi - x) / (hi - lo)
+
+
 @jit
 def contact_ray1(parent_pos, bone_pos, reach, origins, dirs, maxd, ux, uy, uz):
     """Ray 1 per item: from the parent toward the bone, reaching ``reach[i]`` past the bone.
@@ -1133,23 +1172,16 @@ def contact_ray1(parent_pos, bone_pos, reach, origins, dirs, maxd, ux, uy, uz):
         ax = np.float64(parent_pos[i, 0])
         ay = np.float64(parent_pos[i, 1])
         az = np.float64(parent_pos[i, 2])
-        dx = np.float64(bone_pos[i, 0]) - ax
-        dy = np.float64(bone_pos[i, 1]) - ay
-        dz = np.float64(bone_pos[i, 2]) - az
-        l2 = dx * dx + dy * dy + dz * dz
-        if l2 > 1e-24:
-            ln = math.sqrt(l2)
-            dx, dy, dz = dx / ln, dy / ln, dz / ln
-        else:
-            ln = 0.0
-            dx, dy, dz = -ux, -uy, -uz
+        dx, dy, dz, m = ray1_item(ax, ay, az, np.float64(bone_pos[i, 0]),
+                                  np.float64(bone_pos[i, 1]), np.float64(bone_pos[i, 2]),
+                                  np.float64(reach[i]), ux, uy, uz)
         origins[i, 0] = ax
         origins[i, 1] = ay
         origins[i, 2] = az
         dirs[i, 0] = dx
         dirs[i, 1] = dy
         dirs[i, 2] = dz
-        maxd[i] = ln + np.float64(reach[i])
+        maxd[i] = m
 
 
 @jit
@@ -1172,16 +1204,16 @@ def contact_ray2(bone_pos, limb, reach, hit1, point1, normal1, origins, dirs, ma
             nx = np.float64(normal1[i, 0])
             ny = np.float64(normal1[i, 1])
             nz = np.float64(normal1[i, 2])
-            depth = ((np.float64(point1[i, 0]) - cx) * nx + (np.float64(point1[i, 1]) - cy) * ny
-                     + (np.float64(point1[i, 2]) - cz) * nz)
-            up = max(depth, 0.0) + np.float64(limb[i])
-            origins[i, 0] = cx + up * nx
-            origins[i, 1] = cy + up * ny
-            origins[i, 2] = cz + up * nz
+            ox, oy, oz, m = ray2_item(cx, cy, cz, np.float64(point1[i, 0]),
+                                      np.float64(point1[i, 1]), np.float64(point1[i, 2]), nx, ny,
+                                      nz, np.float64(limb[i]), np.float64(reach[i]))
+            origins[i, 0] = ox
+            origins[i, 1] = oy
+            origins[i, 2] = oz
             dirs[i, 0] = -nx
             dirs[i, 1] = -ny
             dirs[i, 2] = -nz
-            maxd[i] = up + np.float64(reach[i])
+            maxd[i] = m
         else:
             origins[i, 0] = cx
             origins[i, 1] = cy
@@ -1240,19 +1272,10 @@ def contact_finish(bone_pos, limb, offset, dmin, dmax, hit1, point1, normal1,
             ny = np.float64(normal1[i, 1])
             nz = np.float64(normal1[i, 2])
         off = np.float64(offset[i])
-        hover = (cx - sx) * nx + (cy - sy) * ny + (cz - sz) * nz - off
-        L = np.float64(limb[i])
-        x = select(L > 0.0, hover / L, select(hover <= 0.0, 0.0, np.inf))
-        lo = np.float64(dmin[i])
-        hi = np.float64(dmax[i])
-        if hover <= 0.0 or x <= lo:      # penetrating (below surface + offset): full
-            f = 1.0
-        elif x >= hi:
-            f = 0.0
-        else:
-            f = (hi - x) / (hi - lo)
         hit[i] = True
-        influence[i] = f
+        influence[i] = hover_influence(cx, cy, cz, sx, sy, sz, nx, ny, nz, off,
+                                       np.float64(limb[i]), np.float64(dmin[i]),
+                                       np.float64(dmax[i]))
         points[i, 0] = sx + off * nx
         points[i, 1] = sy + off * ny
         points[i, 2] = sz + off * nz

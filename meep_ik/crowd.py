@@ -29,6 +29,7 @@ import math
 import numbers
 from typing import NamedTuple
 
+import numba
 import numpy as np
 
 from . import _threads
@@ -325,7 +326,7 @@ class Crowd:
         if t is not None and not isinstance(t, Terrain):
             raise TypeError(f"terrain: expected a meep_ik.Terrain or None, got {type(t).__name__}")
         if t is not None:
-            _up_axis(self._up if hasattr(self, "_up") else (0.0, 1.0, 0.0), t)
+            _up_axis(self._up, t)          # (a height grid needs an up with a +y component)
         self._terrain = t
 
     @property
@@ -406,7 +407,6 @@ class Crowd:
         if ter.backend == "heightfield":
             par = _threads.parallel(self._parallel)
             if par:
-                import numba
                 sc = self._scratch(numba.get_num_threads(), _K.CHUNK)
                 kernel = _K.frame_parallel
             else:

@@ -353,16 +353,17 @@ class InverseKinematicsSystem:
                                np.concatenate(plan.anim_rotations))
         tables.solve()
         self.queues = {k: list(q) for k, q in plan.queues.items()}
-        pos = np.concatenate(list(map(_POSITION, plan.meshes))).reshape(-1, 3)
-        rot = np.concatenate(list(map(_ROTATION, plan.meshes))).reshape(-1, 4)
-        if len(tables.groups) == 1:
+        if len(tables.groups) == 1:      # rows in visible order: the tables as they are
             crowd = tables.groups[0][0]
             m, n = len(crowd), len(crowd.skeleton)
             lp = crowd._t["pose_positions"][:m].reshape(m * n, 3)
             lr = crowd._t["pose_rotations"][:m].reshape(m * n, 4)
+            pos, rot = crowd.root_positions, crowd.root_rotations
         else:
             lp = np.concatenate(plan.pose_positions)
             lr = np.concatenate([m.pose._local_rotations for m in plan.meshes])
+            pos = np.concatenate(list(map(_POSITION, plan.meshes))).reshape(-1, 3)
+            rot = np.concatenate(list(map(_ROTATION, plan.meshes))).reshape(-1, 4)
         frame = IKFrame(terrain, np.array(self.up), lp, lr, plan.parents, plan.levels,
                         pos[plan.root_entity], rot[plan.root_entity])
         frame._skeletons = plan.skeletons

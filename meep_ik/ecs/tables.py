@@ -69,9 +69,8 @@ class CrowdTables:
             layout = tuple(sorted((f, a is not None, b is not None) for f, (a, b) in lg.items()))
             groups.setdefault((id(plan.meshes[j].skeleton), layout), []).append(j)
         self = cls()
-        eps = 1e-3 if tb is None else tb.eps
-        soften = 0.0 if tb is None else tb.soften
-        parallel = False if tb is None else tb.parallel
+        # the 2BIK solver's options (no 2BIK queue: no leg reads them)
+        opts = {} if tb is None else dict(eps=tb.eps, soften=tb.soften, parallel=tb.parallel)
         where = {k: {} for k in keys}
         for (_, layout), rows in groups.items():
             sk = plan.meshes[rows[0]].skeleton
@@ -79,7 +78,7 @@ class CrowdTables:
                 crowd = Crowd(sk, len(rows), legs=[f for f, _, _ in layout],
                               two_bone=[a for _, a, _ in layout],
                               one_bone=[b for _, _, b in layout], terrain=terrain, up=up,
-                              eps=eps, soften=soften, parallel=parallel)
+                              **opts)
             except ValueError:
                 return None
             g = len(self.groups)
@@ -172,38 +171,29 @@ class CrowdTables:
         out = {}
         res = [c.results for c, *_ in self.groups]
         for key, (g, r, leg) in self.where.items():
-            def take(field):
-                if len(res) == 1:
-                    return getattr(res[0], field)[r, leg]
-                first = getattr(res[0], field)
-                out = np.empty((g.shape[0],) + first.shape[2:], first.dtype)
-                for i, x in enumerate(res):
+            def take(arrays):
+                if len(arrays) == 1:
+                    return arrays[0][r, leg]
+                o = np.empty((g.shape[0],) + arrays[0].shape[2:], arrays[0].dtype)
+                for i, a in enumerate(arrays):
                     sel = g == i
-                    out[sel] = getattr(x, field)[r[sel], leg[sel]]
-                return out
-            point, normal, hit = take("point"), take("normal"), take("hit")
-            if key == "2BIK":
-                out[key] = SolveReport(Contacts(point, normal, hit, take("two_bone_influence")),
-                                       take("two_bone_weight"), take("two_bone_written"),
-                                       take("two_bone_status"), take("two_bone_clamped"))
-            else:
-                cons = [p.constraint for p in plan.queues[key]]
-                shift = np.fromiter((c._offset for c in cons), np.float64, len(cons))
-                has2 = self._two_bone_offset(plan, key)
-                point = point + (shift - has2)[:, None] * normal
-                out[key] = SolveReport(Contacts(point, normal, hit, take("one_bone_influence")),
-                                       take("one_bone_weight"), take("one_bone_written"))
-        return out
+                    o[sel] = a[r[sel], leg[sel]]
+                return o
 
-    def _two_bone_offset(self, plan, key):
-        """Per 1BSA problem, the offset its leg's contact point carries (its 2BIK's, or its
-        own for a 1BSA-only leg)."""
-        g, r, leg = self.where[key]
-        out = np.empty(g.shape[0])
-        for i, (crowd, *_rest) in enumerate(self.groups):
-            sel = g == i
-            has2 = crowd._rig.has2[leg[sel]]
-            off = np.where(has2, crowd._t["offset2"][r[sel], leg[sel]],
-                           crowd._t["offset1"][r[sel], leg[sel]])
-            out[sel] = off
+            def field(name):
+                return take([getattr(x, name) for x in res])
+            point, normal, hit = field("point"), field("normal"), field("hit")
+            if key == "2BIK":
+                out[key] = SolveReport(Contacts(point, normal, hit, field("two_bone_influence")),
+                                       field("two_bone_weight"), field("two_bone_written"),
+                                       field("two_bone_status"), field("two_bone_clamped"))
+            else:
+                # the leg's contact point carries its 2BIK offset (its own for a 1BSA-only
+                # leg): moved along the normal to the 1BSA offset
+                crowds = [c for c, *_ in self.groups]
+                shift = take([np.where(c._rig.has2, c._t["offset1"] - c._t["offset2"], 0.0)
+                              for c in crowds])
+                out[key] = SolveReport(Contacts(point + shift[:, None] * normal, normal, hit,
+                                                field("one_bone_influence")),
+                                       field("one_bone_weight"), field("one_bone_written"))
         return out

@@ -202,6 +202,10 @@ class Crowd:
         self._count = 0
         self._cap = 0
         self._t = {}
+        if isinstance(count, bool) or not isinstance(count, numbers.Integral):
+            raise TypeError(f"count: expected an int >= 0, got {type(count).__name__}")
+        if count < 0:
+            raise ValueError(f"count: expected an int >= 0, got {count}")
         self._grow(max(int(count), 1))
         self._sc = {}
         if count:
@@ -255,8 +259,10 @@ class Crowd:
         """Append ``n`` characters (rest pose, identity root at the origin, in view, default
         parameters: offset 0, distance (0, 0.1), strength 1, limit 0.9 pi, default axis);
         returns their indices."""
-        if isinstance(n, bool) or not isinstance(n, numbers.Integral) or n < 0:
-            raise TypeError(f"n: expected an int >= 0, got {n!r}")
+        if isinstance(n, bool) or not isinstance(n, numbers.Integral):
+            raise TypeError(f"n: expected an int >= 0, got {type(n).__name__}")
+        if n < 0:
+            raise ValueError(f"n: expected an int >= 0, got {n}")
         n = int(n)
         c = self._count
         if c + n > self._cap:

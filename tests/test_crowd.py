@@ -837,3 +837,19 @@ def test_no_terrain_output_is_animated():
     d.terrain = None
     d.update()
     assert d.pose_rotations.tobytes() == d.animated_rotations.tobytes()
+
+
+def test_counts_are_checked():
+    """A crowd size or an add count: TypeError for a non-int, ValueError for a negative one;
+    nothing is added."""
+    with pytest.raises(TypeError, match="count: expected an int"):
+        Crowd(SK, 2.0)
+    with pytest.raises(ValueError, match="count: expected an int >= 0, got -1"):
+        Crowd(SK, -1)
+    c = Crowd(SK, 3)
+    with pytest.raises(TypeError, match="n: expected an int"):
+        c.add(True)
+    with pytest.raises(ValueError, match="n: expected an int >= 0, got -2"):
+        c.add(-2)
+    assert len(c) == 3
+    assert c.add(0).size == 0 and len(c) == 3

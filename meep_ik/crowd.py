@@ -433,7 +433,8 @@ class Crowd:
         for k0 in range(0, na, rows):
             k1 = min(na, k0 + rows)
             n = (k1 - k0) * L
-            _K.stage_a(k0, k1, 0, active, lp, lr, rp, rr, rig, p2, p1, up, sc)
+            _K.stage_fk(k0, k1, 0, active, lp, lr, rp, rr, rig, sc)
+            _K.stage_a(k0, k1, 0, active, rig, p2, p1, up, sc)
             ter.raycast(sc.r1o[0][:n], sc.r1d[0][:n], sc.r1m[0][:n],
                         out=(sc.r1hit[0][:n], sc.r1pt[0][:n], sc.r1n[0][:n], sc.r1t[0][:n]))
             _K.stage_b(k0, k1, 0, rig, up, sc)

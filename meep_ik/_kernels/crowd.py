@@ -94,6 +94,21 @@ def _fk_bone(ax, ay, az, aw, ox, oy, oz, qx, qy, qz, qw, lx, ly, lz):
     return wx, wy, wz, ww, ox + x, oy + y, oz + z
 
 
+@jit_inline
+def leg_fk(pax, pay, paz, paw, ox, oy, oz, qax, qay, qaz, qaw, qbx, qby, qbz, qbw, bx, by, bz,
+           cx, cy, cz):
+    """A leg after its thigh A and shin B got new local rotations ``qa`` / ``qb`` (float32,
+    used normalised): the shin's world rotation and the knee and foot positions (float64),
+    from A's parent world rotation ``pa``, A's world position ``o`` and the float32 local
+    positions ``b`` of B and ``c`` of the foot."""
+    qx, qy, qz, qw = _norm4_64(qax, qay, qaz, qaw)
+    ax, ay, az, aw = q_mul(pax, pay, paz, paw, qx, qy, qz, qw)          # A world
+    bwx, bwy, bwz, bww, kx, ky, kz = _fk_bone(ax, ay, az, aw, ox, oy, oz, qbx, qby, qbz, qbw,
+                                              bx, by, bz)                # B world, knee
+    x, y, z = q_rotate(bwx, bwy, bwz, bww, np.float64(cx), np.float64(cy), np.float64(cz))
+    return bwx, bwy, bwz, bww, kx, ky, kz, kx + x, ky + y, kz + z
+
+
 @jit
 def _unit_root(x, y, z, w):
     """A root rotation at unit length: as given when its squared norm is within 1e-14 of 1
@@ -193,20 +208,16 @@ def check_frame(in_view, count, lp, lr, root_p, root_r, rig, p2, p1, axis, defau
 
 
 @jit
-def stage_a(k0, k1, w, active, lp, lr, root_p, root_r, rig, p2, p1, up, sc):
-    """Forward kinematics and ray 1 for active characters ``k0:k1`` (scratch rows from 0)."""
-    off2_, lo2_, hi2_, st2_, lim2_ = p2
-    off1_, lo1_, hi1_, st1_, lim1_ = p1
+def stage_fk(k0, k1, w, active, lp, lr, root_p, root_r, rig, sc):
+    """Forward kinematics (``fk_sorted``'s float64 operations: world = parent * local) of the
+    rig's FK bones for active characters ``k0:k1`` into ``sc.fkp`` / ``sc.fkr`` (rows from 0)."""
     fkp, fkr = sc.fkp[w], sc.fkr[w]
-    climb, reach, o1, d1, m1 = sc.climb[w], sc.reach[w], sc.r1o[w], sc.r1d[w], sc.r1m[w]
-    fk_bones, fk_parent, fk_legs, has2 = rig.fk_bones, rig.fk_parent, rig.fk_legs, rig.has2
-    L = rig.legs.shape[0]
+    fk_bones, fk_parent = rig.fk_bones, rig.fk_parent
     K = fk_bones.shape[0]
     for kk in range(k1 - k0):
         i = active[k0 + kk]
         rx, ry, rz, rw = _unit_root(root_r[i, 0], root_r[i, 1], root_r[i, 2], root_r[i, 3])
         px, py, pz = root_p[i, 0], root_p[i, 1], root_p[i, 2]
-        # forward kinematics (fk_sorted's float64 operations): world = parent * local
         for j in range(K):
             b = fk_bones[j]
             par = fk_parent[j]
@@ -220,6 +231,19 @@ def stage_a(k0, k1, w, active, lp, lr, root_p, root_r, rig, p2, p1, up, sc):
              fkp[kk, j, 1], fkp[kk, j, 2]) = _fk_bone(
                 ax, ay, az, aw, ox, oy, oz, lr[i, b, 0], lr[i, b, 1], lr[i, b, 2], lr[i, b, 3],
                 lp[i, b, 0], lp[i, b, 1], lp[i, b, 2])
+
+
+@jit
+def stage_a(k0, k1, w, active, rig, p2, p1, up, sc):
+    """Ray 1 of each leg's contact for active characters ``k0:k1``, after ``stage_fk``."""
+    off2_, lo2_, hi2_, st2_, lim2_ = p2
+    off1_, lo1_, hi1_, st1_, lim1_ = p1
+    fkp = sc.fkp[w]
+    climb, reach, o1, d1, m1 = sc.climb[w], sc.reach[w], sc.r1o[w], sc.r1d[w], sc.r1m[w]
+    fk_legs, has2 = rig.fk_legs, rig.has2
+    L = rig.legs.shape[0]
+    for kk in range(k1 - k0):
+        i = active[k0 + kk]
         for leg in range(L):
             s = kk * L + leg
             ja, jb, jc = fk_legs[leg, 0], fk_legs[leg, 1], fk_legs[leg, 2]
@@ -442,17 +466,12 @@ def stage_d(k0, k1, w, active, lp, lr, root_r, rig, p1, p2, axis, default_axis, 
                 else:
                     ax_, ay_, az_, aw_ = (fkr[kk, pa, 0], fkr[kk, pa, 1], fkr[kk, pa, 2],
                                           fkr[kk, pa, 3])
-                ox, oy, oz = fkp[kk, ja, 0], fkp[kk, ja, 1], fkp[kk, ja, 2]
-                qx, qy, qz, qw = _norm4_64(alr[s, 0], alr[s, 1], alr[s, 2], alr[s, 3])
-                ax_, ay_, az_, aw_ = q_mul(ax_, ay_, az_, aw_, qx, qy, qz, qw)   # A world
-                b = legs[leg, 1]
-                bwx, bwy, bwz, bww, kx, ky, kz = _fk_bone(                     # B world, knee
-                    ax_, ay_, az_, aw_, ox, oy, oz, blr[s, 0], blr[s, 1], blr[s, 2], blr[s, 3],
-                    lp[i, b, 0], lp[i, b, 1], lp[i, b, 2])
-                c = legs[leg, 2]
-                x, y, z = q_rotate(bwx, bwy, bwz, bww, np.float64(lp[i, c, 0]),
-                                   np.float64(lp[i, c, 1]), np.float64(lp[i, c, 2]))
-                fx, fy, fz = kx + x, ky + y, kz + z                             # foot
+                b, c = legs[leg, 1], legs[leg, 2]
+                bwx, bwy, bwz, bww, kx, ky, kz, fx, fy, fz = leg_fk(
+                    ax_, ay_, az_, aw_, fkp[kk, ja, 0], fkp[kk, ja, 1], fkp[kk, ja, 2],
+                    alr[s, 0], alr[s, 1], alr[s, 2], alr[s, 3], blr[s, 0], blr[s, 1], blr[s, 2],
+                    blr[s, 3], lp[i, b, 0], lp[i, b, 1], lp[i, b, 2], lp[i, c, 0], lp[i, c, 1],
+                    lp[i, c, 2])
             else:
                 kx, ky, kz = fkp[kk, jb, 0], fkp[kk, jb, 1], fkp[kk, jb, 2]
                 bwx, bwy, bwz, bww = fkr[kk, jb, 0], fkr[kk, jb, 1], fkr[kk, jb, 2], fkr[kk, jb, 3]
@@ -529,7 +548,8 @@ def _chunk_hf(k0, k1, w, heights, grid, active, lp, lr, root_p, root_r, rig, p2,
               default_axis, up, eps, soften, sc, pose_p, pose_r, res):
     """One chunk on a height grid: every stage, the rays by ``hf_raycast``."""
     n = (k1 - k0) * rig.legs.shape[0]
-    stage_a(k0, k1, w, active, lp, lr, root_p, root_r, rig, p2, p1, up, sc)
+    stage_fk(k0, k1, w, active, lp, lr, root_p, root_r, rig, sc)
+    stage_a(k0, k1, w, active, rig, p2, p1, up, sc)
     hf_raycast(heights, grid, sc.r1o[w][:n], sc.r1d[w][:n], sc.r1m[w][:n], sc.r1hit[w][:n],
                sc.r1pt[w][:n], sc.r1n[w][:n], sc.r1t[w][:n])
     stage_b(k0, k1, w, rig, up, sc)

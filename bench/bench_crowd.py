@@ -6,7 +6,9 @@ pure-Python reference frame for the ratio; the split per stage; table memory per
     pytest bench/bench_crowd.py --benchmark-only -s
 
 Targets (the crowd-frame issue): <= 200 ns per character on one core on the height grid;
-``parallel=True`` >= 1.7x serial on 2 cores; <= 1 us per character on the mesh.
+``parallel=True`` >= 1.7x serial on 2 cores; <= 1 us per character on the mesh.  The
+terrain-adapted frame (``Crowd(adaptation=Adaptation())``) with every option on costs
+<= 1.5x the same frame with them off (the terrain-adaptation issue).
 """
 import os
 import sys
@@ -18,7 +20,7 @@ import pytest
 sys.path.insert(0, os.path.dirname(__file__))
 from conftest import RESULTS, limit, note, ratio  # noqa: E402
 
-from meep_ik import Terrain  # noqa: E402
+from meep_ik import Adaptation, Terrain  # noqa: E402
 from meep_ik._kernels import crowd as K  # noqa: E402
 from meep_ik._kernels.heightfield import hf_raycast  # noqa: E402
 from meep_ik.crowd import Crowd  # noqa: E402
@@ -37,11 +39,12 @@ def ground(backend="heightfield"):
     return _GROUND[backend]
 
 
-def crowd(m, terrain, parallel=False, seed=0):
+def crowd(m, terrain, parallel=False, seed=0, adaptation=None):
     """m humanoids at random places and headings, standing on the ground, random poses near
-    rest (the legs a little bent), README's contact settings."""
+    rest (the legs a little bent), README's contact settings; Meep's frame unless an
+    ``adaptation`` is given."""
     rig = humanoid_skeleton()
-    cr = Crowd(rig, m, terrain=terrain, parallel=parallel)
+    cr = Crowd(rig, m, terrain=terrain, parallel=parallel, adaptation=adaptation)
     rng = np.random.default_rng(seed)
     xz = rng.uniform(5.0, 150.0, (m, 2))
     top = ground().raycast(np.column_stack([xz[:, 0], np.full(m, 100.0), xz[:, 1]]),
@@ -53,10 +56,11 @@ def crowd(m, terrain, parallel=False, seed=0):
     q = np.tile(rig.rest_rotations, (m, 1, 1))
     q[..., :3] += rng.normal(0, 0.05, q[..., :3].shape).astype(np.float32)
     cr.animated_rotations[:] = q / np.linalg.norm(q, axis=2, keepdims=True)
-    for t in (cr.two_bone, cr.one_bone):
-        t.offset = 0.06
-        t.distance_max = 0.3
-    cr.update()
+    if adaptation is None:
+        for t in (cr.two_bone, cr.one_bone):
+            t.offset = 0.06
+            t.distance_max = 0.3
+    cr.update(1 / 60)
     return cr
 
 
@@ -67,6 +71,26 @@ def test_crowd_frame(benchmark, record, m):
     record(f"crowd frame, heightfield, {m} chars (ns/char)", benchmark, m)
     assert cr.results.two_bone_written.mean() > 0.5
     limit(f"crowd frame {m} chars, one core", f"crowd frame, heightfield, {m} chars (ns/char)", 200)
+
+
+@pytest.mark.parametrize("options", ["all", "off"])
+def test_crowd_frame_adapted(benchmark, record, options):
+    """The terrain-adapted frame (hips, foot locks, ground-relative feet, knee damping) and
+    the same frame with every option off (ground-relative placement alone)."""
+    m = 10_000
+    ad = Adaptation() if options == "all" else Adaptation.off()
+    cr = crowd(m, ground(), adaptation=ad)
+    benchmark(cr.update, 1 / 60)
+    record(f"adapted crowd frame, options {options}, {m} chars (ns/char)", benchmark, m)
+    assert cr.results.two_bone_written.mean() > 0.5
+    if options == "all":
+        assert cr.results.planted.any() and cr.results.hip_drop.any()
+    ratio("adapted frame, options off / all on (target: all on <= 1.5x)",
+          f"adapted crowd frame, options off, {m} chars (ns/char)",
+          f"adapted crowd frame, options all, {m} chars (ns/char)", 1 / 1.5)
+    ratio("Meep's crowd frame / adapted frame, all options on",
+          f"crowd frame, heightfield, {m} chars (ns/char)",
+          f"adapted crowd frame, options all, {m} chars (ns/char)")
 
 
 def test_crowd_frame_parallel(benchmark, record):

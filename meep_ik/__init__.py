@@ -12,6 +12,8 @@ first use and cached on disk; call :func:`warmup` to pay that before the first f
 * Skeletons: :class:`HumanoidBoneType`, :class:`BoneMapping`, :class:`Skeleton`,
   :func:`forward_kinematics`, :func:`find_skeleton_bone_by_type` (``meep_ik.skeleton``).
 * Motion capture: ``meep_ik.bvh.read_bvh``.
+* Crowds: :class:`Crowd` (one rig's characters as numpy tables, a whole frame per call) with
+  :class:`Adaptation` (hips, foot locking, ground-relative feet on terrain).
 * The ECS layer (``meep_ik.ecs``): :class:`InverseKinematics` of :class:`IKConstraint`s,
   :class:`InverseKinematicsSystem` dispatching to the ``"2BIK"`` and ``"1BSA"`` solvers.
 """
@@ -37,6 +39,8 @@ from .skeleton import (  # noqa: F401
     forward_kinematics,
 )
 from .ecs import IKConstraint, InverseKinematics, InverseKinematicsSystem  # noqa: F401
+from .adaptation import Adaptation  # noqa: F401
+from .crowd import Crowd  # noqa: F401
 
 
 def warmup(chain_lengths=()):

@@ -34,7 +34,9 @@ import numpy as np
 
 from . import _threads
 from . import _validate as V
+from ._kernels import adaptation as _A
 from ._kernels import crowd as _K
+from .adaptation import Adaptation
 from .contact import _up_axis
 from .skeleton import HumanoidBoneType, Skeleton
 from .terrain import Terrain
@@ -57,7 +59,11 @@ class CrowdResults(NamedTuple):
     ``one_bone_influence`` (m, L) float64: the contact window's influence alone); ``two_bone_status`` (m, L)
     uint8: :mod:`meep_ik.two_bone` status bits of the unclamped solve; ``two_bone_written`` /
     ``one_bone_written`` (m, L) bool: rotations written; ``two_bone_clamped`` (m, L) bool:
-    a written leg whose hip or knee change was cut to ``limit``."""
+    a written leg whose hip or knee change was cut to ``limit``.  With terrain adaptation
+    (``Crowd(adaptation=...)``), ``point`` is the target ankle position, and ``hip_drop``
+    (m,) float64 is how far the pelvis went down (metres along -up), ``planted`` (m, L) bool
+    which feet are planted, ``lock_weight`` (m, L) float64 how far each lock is blended in
+    (zeros without adaptation)."""
     point: np.ndarray
     normal: np.ndarray
     hit: np.ndarray
@@ -69,6 +75,9 @@ class CrowdResults(NamedTuple):
     one_bone_influence: np.ndarray
     one_bone_weight: np.ndarray
     one_bone_written: np.ndarray
+    hip_drop: np.ndarray
+    planted: np.ndarray
+    lock_weight: np.ndarray
 
 
 class SolverTable:
@@ -154,7 +163,7 @@ class Crowd:
 
     def __init__(self, skeleton, count=0, *, legs=("foot-left", "foot-right"), two_bone=True,
                  one_bone=True, terrain=None, up=(0.0, 1.0, 0.0), eps=1e-3, soften=0.0,
-                 parallel=False):
+                 parallel=False, adaptation=Adaptation()):
         if not isinstance(skeleton, Skeleton):
             raise TypeError(f"skeleton: expected a meep_ik.skeleton.Skeleton, got "
                             f"{type(skeleton).__name__}")
@@ -198,6 +207,17 @@ class Crowd:
         self.terrain = terrain
         self.eps = V.real("eps", eps, minimum=0.0)
         self.soften = V.real("soften", soften, minimum=0.0, maximum=1.0)
+        if adaptation is not None and not isinstance(adaptation, Adaptation):
+            raise TypeError(f"adaptation: expected a meep_ik.Adaptation or None, got "
+                            f"{type(adaptation).__name__}")
+        if adaptation is not None and self.soften != 0.0:
+            raise ValueError("soften: the adapted frame damps the knee by "
+                             "Adaptation(knee_soften=...); pass soften=0 (or adaptation=None)")
+        self._adaptation = adaptation
+        self._pelvis = _pelvis(skeleton, legs_arr[:, 0], where)
+        if adaptation is not None and adaptation.hips and self._pelvis < 0:
+            raise ValueError("adaptation: hips=True needs a bone above every thigh (the pelvis) "
+                             "to lower; these legs have none: pass Adaptation(hips=False)")
         self.parallel = parallel
         self._count = 0
         self._cap = 0
@@ -238,11 +258,14 @@ class Crowd:
                               z((cap, L)), z((cap, L), np.float32), z((cap, L), np.uint8),
                               z((cap, L), np.bool_), z((cap, L), np.bool_), z((cap, L)),
                               z((cap, L), np.float32), z((cap, L), np.bool_))
+        t["state"] = _A.State(z(cap, np.bool_), z(cap), z((cap, L, 3)), z((cap, L)),
+                              z((cap, L), np.bool_), z((cap, L, 3)), z((cap, L)),
+                              z((cap, L, 4)), z((cap, L), np.bool_))
         t["active"] = np.zeros(cap, np.int64)
         c = self._count
         for k, a in self._t.items():
-            if k == "res":
-                for new, old in zip(t["res"], a):
+            if isinstance(a, tuple):
+                for new, old in zip(t[k], a):
                     new[:c] = old[:c]
             else:
                 t[k][:c] = a[:c]
@@ -280,8 +303,9 @@ class Crowd:
                 t[f + s][rows] = v
         t["axis"][rows] = self._rig.rest_axis
         t["default_axis"][rows] = True
-        for a in t["res"]:
+        for a in t["res"] + t["state"]:
             a[rows] = 0
+        t["state"].tilt[rows, :, 3] = 1.0
         self._count = c + n
         return np.arange(c, c + n)
 
@@ -298,7 +322,7 @@ class Crowd:
         for k, a in self._t.items():
             if k == "active":
                 continue
-            for arr in (a if k == "res" else (a,)):
+            for arr in (a if isinstance(a, tuple) else (a,)):
                 arr[:c] = arr[:self._count][keep]
         self._count = c
 
@@ -347,14 +371,40 @@ class Crowd:
     def results(self) -> CrowdResults:
         """:class:`CrowdResults` of the last frame, views of the first ``count`` rows."""
         c = self._count
-        return CrowdResults(*(a[:c] for a in self._t["res"]))
+        st = self._t["state"]
+        return CrowdResults(*(a[:c] for a in self._t["res"]),
+                            *(a[:c] for a in (st.drop, st.planted, st.lockw)))
+
+    @property
+    def adaptation(self):
+        """The :class:`~meep_ik.adaptation.Adaptation` options, or None (Meep's frame)."""
+        return self._adaptation
+
+    @property
+    def plant_channels(self):
+        """(m, L) bool: the caller's foot plants, read each frame by
+        ``Adaptation(lock="channels")`` (True: planted)."""
+        return self._t["state"].channel[:self._count]
+
+    @plant_channels.setter
+    def plant_channels(self, value):
+        self._t["state"].channel[:self._count] = value
+
+    def reset_adaptation(self, indices=None):
+        """Forget the adaptation state (hip drop, plants, locks, foot tilt) of the characters
+        at ``indices`` (all by default): their next frame starts afresh, as after a cut."""
+        valid = self._t["state"].valid[:self._count]
+        if indices is None:
+            valid[:] = False
+        else:
+            valid[indices] = False
 
     def table_bytes(self):
         """Bytes of table memory per character (poses, roots, parameters, results; not the
         per-frame scratch, which is per chunk)."""
         per = 0
         for k, a in self._t.items():
-            for arr in (a if k == "res" else (a,)):
+            for arr in (a if isinstance(a, tuple) else (a,)):
                 per += arr.nbytes
         return per / self._cap
 
@@ -369,7 +419,8 @@ class Crowd:
             spec = dict(fkp=((rows, K, 3), f8), fkr=((rows, K, 4), f8), climb=((S,), f8),
                         reach=((S,), f8), cs=((S, 3), f8), cn=((S, 3), f8), inf1=((S,), f8),
                         tb_w=((S,), f4), tb_st=((S,), np.uint8), ob_w=((S,), f4),
-                        ob_limit=((S,), f4))
+                        ob_limit=((S,), f4), ad_h=((S,), f8), ad_x=((S, 3), f8),
+                        ad_new=((rows,), np.bool_))
             for r in ("r1", "r2"):
                 spec.update({r + "o": ((S, 3), f8), r + "d": ((S, 3), f8), r + "m": ((S,), f8),
                              r + "hit": ((S,), np.bool_), r + "pt": ((S, 3), f8),
@@ -384,11 +435,15 @@ class Crowd:
         return sc
 
     def update(self, dt=None):
-        """Solve one frame for every character in view (``dt``: seconds, finite, or None;
-        the IK of a frame is stateless).  Raises TypeError / ValueError naming the character
-        and what to fix before anything is written; returns None."""
+        """Solve one frame for every character in view.  ``dt``: seconds since the last
+        frame (finite, >= 0 with adaptation), or None; Meep's frame is stateless, the
+        adapted one reads ``dt`` for its smoothing, plant speeds and rates (None or 0: a
+        cut, every character's adaptation state starts again).  Raises TypeError /
+        ValueError naming the character and what to fix before anything is written;
+        returns None."""
+        ad = self._adaptation
         if dt is not None:
-            V.real("dt", dt)
+            dt = V.real("dt", dt, minimum=0.0 if ad is not None else None)
         t, rig, c = self._t, self._rig, self._count
         na, code, i, where, solver = _K.check_frame(
             t["in_view"], c, t["animated_positions"], t["animated_rotations"],
@@ -396,6 +451,9 @@ class Crowd:
             t["default_axis"], t["active"])
         if code != _K.OK:
             raise ValueError(self._message(code, i, where, solver))
+        st = t["state"]
+        if ad is not None:
+            _A.begin(t["in_view"], c, st.valid, 0.0 if dt is None else dt)
         if na == 0:
             return
         lp, lr = t["animated_positions"], t["animated_rotations"]
@@ -405,45 +463,61 @@ class Crowd:
             idx = active[:na]
             pp[idx] = lp[idx]
             pr[idx] = lr[idx]
+            st.valid[idx] = False
             return
         up = np.array(self._up)
         eps, soften = np.float32(self.eps), np.float32(self.soften)
-        args = (rig, self._p2, self._p1, t["axis"], t["default_axis"], up, eps, soften)
+        rp, rr = t["root_positions"], t["root_rotations"]
+        if ad is None:
+            args = (rig, self._p2, self._p1, t["axis"], t["default_axis"], up, eps, soften)
+            kernels = (_K.frame_serial, _K.frame_parallel)
+        else:
+            op = ad._opts(self._pelvis, 0.0 if dt is None else dt)
+            args = (rig, self._p2, self._p1, t["axis"], t["default_axis"], st, op, up, eps)
+            kernels = (_A.frame_serial, _A.frame_parallel)
         ter = self._terrain
         if ter.backend == "heightfield":
             par = _threads.parallel(self._parallel)
-            if par:
-                sc = self._scratch(numba.get_num_threads(), _K.CHUNK)
-                kernel = _K.frame_parallel
-            else:
-                sc = self._scratch(1, _K.CHUNK)
-                kernel = _K.frame_serial
-            kernel(na, ter._heights, ter._grid, active, lp, lr, t["root_positions"],
-                   t["root_rotations"], *args, sc, pp, pr, t["res"])
+            sc = self._scratch(numba.get_num_threads() if par else 1, _K.CHUNK)
+            kernels[par](na, ter._heights, ter._grid, active, lp, lr, rp, rr, *args, sc, pp, pr,
+                         t["res"])
             return
         self._frame_embree(na, ter, active, lp, lr, t, args, pp, pr)
 
     def _frame_embree(self, na, ter, active, lp, lr, t, args, pp, pr):
         """A frame on mesh ground: the stages from here, chunk by chunk, the rays by Embree."""
-        rig, p2, p1, axis, default_axis, up, eps, soften = args
         rows = min(EMBREE_CHUNK, max(na, 1))
         sc = self._scratch(1, rows)
         L = len(self._legs)
         rp, rr, res = t["root_positions"], t["root_rotations"], t["res"]
+
+        def cast(r, n):
+            o, d, m, hit, pt, nr, dist = (getattr(sc, r + k)[0][:n]
+                                          for k in ("o", "d", "m", "hit", "pt", "n", "t"))
+            ter.raycast(o, d, m, out=(hit, pt, nr, dist))
+
         for k0 in range(0, na, rows):
             k1 = min(na, k0 + rows)
             n = (k1 - k0) * L
-            _K.stage_fk(k0, k1, 0, active, lp, lr, rp, rr, rig, sc)
-            _K.stage_a(k0, k1, 0, active, rig, p2, p1, up, sc)
-            ter.raycast(sc.r1o[0][:n], sc.r1d[0][:n], sc.r1m[0][:n],
-                        out=(sc.r1hit[0][:n], sc.r1pt[0][:n], sc.r1n[0][:n], sc.r1t[0][:n]))
-            _K.stage_b(k0, k1, 0, rig, up, sc)
-            ter.raycast(sc.r2o[0][:n], sc.r2d[0][:n], sc.r2m[0][:n],
-                        out=(sc.r2hit[0][:n], sc.r2pt[0][:n], sc.r2n[0][:n], sc.r2t[0][:n]))
-            _K.stage_c(k0, k1, 0, active, lr, rig, p1, p2, up, eps, soften, sc, res)
-            _K.stage_d(k0, k1, 0, active, lp, lr, rr, rig, p1, p2, axis, default_axis, up, sc,
-                       res)
-            _K.stage_e(k0, k1, 0, active, lp, lr, rig, sc, pp, pr, res)
+            _K.stage_fk(k0, k1, 0, active, lp, lr, rp, rr, args[0], sc)
+            if self._adaptation is None:
+                rig, p2, p1, axis, default_axis, up, eps, soften = args
+                _K.stage_a(k0, k1, 0, active, rig, p2, p1, up, sc)
+                cast("r1", n)
+                _K.stage_b(k0, k1, 0, rig, up, sc)
+                cast("r2", n)
+                _K.stage_c(k0, k1, 0, active, lr, rig, p1, p2, up, eps, soften, sc, res)
+                _K.stage_d(k0, k1, 0, active, lp, lr, rr, rig, p1, p2, axis, default_axis, up,
+                           sc, res)
+                _K.stage_e(k0, k1, 0, active, lp, lr, rig, sc, pp, pr, res)
+            else:
+                rig, p2, p1, axis, default_axis, st, op, up, eps = args
+                _A.stage_a(k0, k1, 0, active, rp, rig, st, op, up, sc)
+                cast("r1", n)
+                _A.stage_c(k0, k1, 0, active, lr, rig, p2, p1, st, op, up, eps, sc, res)
+                _A.stage_d(k0, k1, 0, active, lp, lr, rr, rig, p2, p1, st, op, axis,
+                           default_axis, up, sc, res)
+                _A.stage_e(k0, k1, 0, active, lp, lr, rr, rig, st, op, up, sc, pp, pr, res)
 
     def _message(self, code, i, where, solver):
         sk = self._skeleton
@@ -464,6 +538,20 @@ class Crowd:
                _K.LIMIT: "limit: expected finite radians >= 0 (pi or more: no limit)",
                _K.AXIS: "axis: expected a finite non-zero direction (or default_axis True)"}
         return f"character {i}, {leg}: {fix[code]}"
+
+
+def _pelvis(skeleton, thighs, where):
+    """The place in the FK bone list of the deepest bone above every thigh (the one the hip
+    drop moves), or -1 when the thighs share no ancestor."""
+    parents = skeleton.parents
+    common = None
+    for a in thighs:
+        chain, b = [], int(parents[a])
+        while b >= 0:
+            chain.append(b)
+            b = int(parents[b])
+        common = chain if common is None else [b for b in common if b in set(chain)]
+    return where[common[0]] if common else -1
 
 
 def _check_independent(skeleton, chains, has2, has1, legs):

@@ -12,7 +12,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from meep_ik import Terrain
-from meep_ik.crowd import Crowd
+from meep_ik import crowd as _crowd
 from meep_ik.ecs import (
     IKConstraint,
     InverseKinematics,
@@ -36,6 +36,13 @@ LEG_BONES = {name: SK.index(name) for name in
 THIGHS_SHINS = [LEG_BONES[b] for b in ("LeftUpLeg", "LeftLeg", "RightUpLeg", "RightLeg")]
 FEET = [LEG_BONES["LeftFoot"], LEG_BONES["RightFoot"]]
 PARAM_FIELDS = ("offset", "distance_min", "distance_max", "strength", "limit")
+
+
+def Crowd(*args, **kw):
+    """Meep's frame (no terrain adaptation): what the reference and the ECS compute
+    (``tests/test_adaptation.py`` covers the adapted frame)."""
+    kw.setdefault("adaptation", None)
+    return _crowd.Crowd(*args, **kw)
 
 
 # ------------------------------------------------------------------ ground

@@ -54,11 +54,13 @@ Results = namedtuple("Results", "point normal hit inf2 w2 status written2 clampe
 #: length its window is normalised by, ``reach`` how far past the foot the rays look,
 #: ``inf1`` a 1BSA-only leg's influence).  Float32: the two-bone batch (``tb_*``, inputs
 #: recentred on the hip; ``tb_alr0`` / ``tb_blr0`` the rotations before it, for the limit)
-#: and the 1BSA batch (``ob_*``).
+#: and the 1BSA batch (``ob_*``).  Terrain adaptation (``_kernels/adaptation.py``): ``ad_h``
+#: the ankle's height above the floor, ``ad_x`` its ground point, ``ad_new`` (one per
+#: character) a character whose state starts this frame.
 Scratch = namedtuple("Scratch", (
     "fkp fkr climb reach r1o r1d r1m r1hit r1pt r1n r1t r2o r2d r2m r2hit r2pt r2n r2t cs cn "
     "inf1 tb_a tb_b tb_c tb_t tb_agr tb_bgr tb_alr tb_blr tb_alr0 tb_blr0 tb_w tb_st "
-    "ob_rot ob_par ob_axis ob_normal ob_w ob_limit ob_out"))
+    "ob_rot ob_par ob_axis ob_normal ob_w ob_limit ob_out ad_h ad_x ad_new"))
 
 # error codes of ``check_frame`` (``meep_ik.crowd`` turns them into messages)
 OK = 0
@@ -308,13 +310,16 @@ def _clamp_delta(ox, oy, oz, ow, nx, ny, nz, nw, limit):
                            np.float64(nw))
     if dw < 0.0:
         dx, dy, dz, dw = -dx, -dy, -dz, -dw
-    s = math.sqrt(dx * dx + dy * dy + dz * dz)
-    ang = 2.0 * math.atan2(s, dw)
-    if not ang > limit:
+    if not limit < math.pi:            # the delta's angle is at most pi
         return nx, ny, nz, nw, False
+    s = math.sqrt(dx * dx + dy * dy + dz * dz)
+    # angle 2 atan2(s, dw) > limit  <=>  dw < cos(limit / 2) |d|  (dw >= 0, limit < pi)
     half = 0.5 * limit
+    ch = math.cos(half)
+    if not dw < ch * math.sqrt(s * s + dw * dw):
+        return nx, ny, nz, nw, False
     sh = math.sin(half)
-    qx, qy, qz, qw = q_mul(a, b, c, d, dx / s * sh, dy / s * sh, dz / s * sh, math.cos(half))
+    qx, qy, qz, qw = q_mul(a, b, c, d, dx / s * sh, dy / s * sh, dz / s * sh, ch)
     n = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
     return (np.float32(qx / n), np.float32(qy / n), np.float32(qz / n), np.float32(qw / n),
             True)

@@ -78,7 +78,7 @@ class CrowdTables:
                 crowd = Crowd(sk, len(rows), legs=[f for f, _, _ in layout],
                               two_bone=[a for _, a, _ in layout],
                               one_bone=[b for _, _, b in layout], terrain=terrain, up=up,
-                              **opts)
+                              adaptation=None, **opts)
             except ValueError:
                 return None
             g = len(self.groups)

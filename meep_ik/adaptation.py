@@ -1,0 +1,102 @@
+"""Terrain adaptation: what a crowd's feet do on real ground (``docs/adaptation.md``).
+
+An :class:`Adaptation` is the set of options of a :class:`~meep_ik.crowd.Crowd` frame that
+make animated characters walk on terrain the clip was not captured on:
+
+* **ground-relative placement**: each ankle keeps the height above the ground that it had
+  above the animation's floor (measured along the ground normal), moved straight up or down
+  (no sideways push: a foot does not skate on a slope);
+* **hip adjustment**: the pelvis goes down as far as the lowest placed foot (so both legs
+  reach and the lower one keeps its animated bend), never above the animation, smoothed and
+  rate-limited;
+* **foot locking**: plants detected from the animation (ankle near its lowest height and
+  slow, with hysteresis) or given per foot; a planted foot stays where it landed (in the
+  ground plane), blending in and out, and lets go when the leg cannot reach;
+* **ground-relative feet**: the foot keeps its animated rotation and gains only the tilt
+  from up to the ground normal (the clip's heel-toe roll is kept), rate-limited; Meep's
+  1BSA axis-to-normal alignment stays available;
+* **knee damping**: a target near full extension is approached softly (soft IK), above
+  the animation's own extension only.
+
+Every option can be turned off; the defaults are what a walking crowd needs.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+from . import _validate as V
+
+__all__ = ["Adaptation"]
+
+_LOCK = {None: 0, "auto": 1, "channels": 2}
+_FEET = {None: 0, "ground": 1, "align": 2}
+
+
+@dataclass(frozen=True)
+class Adaptation:
+    """Options of the terrain-adapted crowd frame (``Crowd(..., adaptation=Adaptation())``).
+
+    ``hips``: lower the pelvis so both feet reach; ``hip_speed`` (m/s): the most the drop
+    changes per second; ``hip_smoothing`` (s): its time constant (0: none).
+
+    ``lock``: ``"auto"`` (plants detected from the animation), ``"channels"`` (the caller
+    sets ``crowd.plant_channels[i, leg]`` each frame) or None (no locking).  A foot plants
+    when its animated ankle is at most ``plant_height`` (m) above the lowest height it has
+    had and moves slower than ``plant_speed`` (m/s, in the ground plane), and is released
+    above ``release_height`` or faster than ``release_speed``; ``lock_blend`` (s): the time
+    the lock takes to blend in and out.
+
+    ``feet``: ``"ground"`` (the animated foot rotation tilted from up onto the ground
+    normal), ``"align"`` (Meep's 1BSA: the foot's axis turned onto the normal) or None (the
+    foot's local rotation as animated); ``foot_rate`` (rad/s): the most the ground tilt turns
+    per second.  ``knee_soften``: the fraction of the leg's reach over which a target beyond
+    the animation's own extension is approached softly (0: none).
+    """
+
+    hips: bool = True
+    hip_speed: float = 1.0
+    hip_smoothing: float = 0.05
+    lock: str | None = "auto"
+    plant_height: float = 0.03
+    plant_speed: float = 0.3
+    release_height: float = 0.05
+    release_speed: float = 0.6
+    lock_blend: float = 0.1
+    feet: str | None = "ground"
+    foot_rate: float = 10.0
+    knee_soften: float = 0.02
+
+    def __post_init__(self):
+        V.flag("hips", self.hips)
+        for name in ("hip_speed", "hip_smoothing", "plant_height", "plant_speed",
+                     "release_height", "release_speed", "lock_blend", "foot_rate"):
+            V.real(name, getattr(self, name), minimum=0.0)
+        V.real("knee_soften", self.knee_soften, minimum=0.0, maximum=1.0)
+        if self.lock not in _LOCK:
+            raise ValueError(f"lock: expected 'auto', 'channels' or None, got {self.lock!r}")
+        if self.feet not in _FEET:
+            raise ValueError(f"feet: expected 'ground', 'align' or None, got {self.feet!r}")
+        if self.release_height < self.plant_height:
+            raise ValueError(f"release_height ({self.release_height}) must be >= plant_height "
+                             f"({self.plant_height}): a foot would plant and release at once")
+        if self.release_speed < self.plant_speed:
+            raise ValueError(f"release_speed ({self.release_speed}) must be >= plant_speed "
+                             f"({self.plant_speed}): a foot would plant and release at once")
+
+    def _opts(self, pelvis, dt):
+        """The kernel's ``Opts`` for one frame (``dt`` seconds, 0 for a cut)."""
+        from ._kernels.adaptation import Opts
+        return Opts(bool(self.hips), float(self.hip_speed), float(self.hip_smoothing),
+                    _LOCK[self.lock], float(self.plant_height), float(self.plant_speed),
+                    float(self.release_height), float(self.release_speed),
+                    float(self.lock_blend), _FEET[self.feet], float(self.foot_rate),
+                    float(self.knee_soften), float(dt), int(pelvis))
+
+    @classmethod
+    def off(cls):
+        """Every option off: ground-relative placement alone (feet left as animated)."""
+        return cls(hips=False, lock=None, feet=None, knee_soften=0.0)
+
+    def __repr__(self):
+        d = {f.name: getattr(self, f.name) for f in fields(self)}
+        return "Adaptation(" + ", ".join(f"{k}={v!r}" for k, v in d.items()) + ")"

@@ -55,7 +55,7 @@ class Adaptation:
 
     hips: bool = True
     hip_speed: float = 1.0
-    hip_smoothing: float = 0.05
+    hip_smoothing: float = 0.1
     lock: str | None = "auto"
     plant_height: float = 0.03
     plant_speed: float = 0.3

@@ -258,7 +258,7 @@ class Crowd:
                               z((cap, L)), z((cap, L), np.float32), z((cap, L), np.uint8),
                               z((cap, L), np.bool_), z((cap, L), np.bool_), z((cap, L)),
                               z((cap, L), np.float32), z((cap, L), np.bool_))
-        t["state"] = _A.State(z(cap, np.bool_), z(cap), z((cap, L, 3)), z((cap, L)),
+        t["state"] = _A.State(z(cap, np.bool_), z(cap), z(cap), z((cap, L, 3)), z((cap, L)),
                               z((cap, L), np.bool_), z((cap, L, 3)), z((cap, L)),
                               z((cap, L, 4)), z((cap, L), np.bool_))
         t["active"] = np.zeros(cap, np.int64)

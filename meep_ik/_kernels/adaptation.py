@@ -48,12 +48,13 @@ from .two_bone import NON_FINITE, two_bone_batch
 Opts = namedtuple("Opts", "hips hip_speed hip_tau lock plant_height plant_speed release_height "
                           "release_speed lock_blend feet foot_rate soften dt pelvis")
 #: Per character (m,) / per character and leg (m, L): ``valid`` the state continues from the
-#: last frame; ``drop`` the hip drop (m, along -up); ``prev`` the animated ankle last frame
+#: last frame; ``drop`` the hip drop (m, along -up) and ``rate`` its velocity
+#: (m/s); ``prev`` the animated ankle last frame
 #: (world, (m, L, 3)); ``low`` its lowest height above the floor so far; ``planted`` the
 #: plant detector's state; ``lock`` the locked ankle position ((m, L, 3) world); ``lockw``
 #: the lock weight in [0, 1]; ``tilt`` the foot tilt last frame ((m, L, 4)); ``channel``
 #: the caller's plant channels (``lock`` 2).
-State = namedtuple("State", "valid drop prev low planted lock lockw tilt channel")
+State = namedtuple("State", "valid drop rate prev low planted lock lockw tilt channel")
 
 _MIN_COS = 0.2       # ground steeper than ~78 degrees is measured as if it were that steep
 
@@ -140,6 +141,26 @@ def stage_a(k0, k1, w, active, root_p, rig, st, op, up, sc):
 
 
 @jit
+def _follow(x, v, goal, dt, tau, speed):
+    """One step of ``dt`` of a critically damped follower (position ``x``, velocity ``v``,
+    natural frequency ``1 / tau``) toward ``goal``, exact for a goal held over the step;
+    the velocity kept within ``speed`` and the step within ``speed dt``.  ``tau`` 0: at the
+    goal at once (still within ``speed dt``)."""
+    if tau > 0.0:
+        w = 1.0 / tau
+        y = x - goal
+        k = (v + w * y) * dt
+        e = math.exp(-w * dt)
+        nx = goal + (y + k) * e
+        nv = (v - w * k) * e
+    else:
+        nx, nv = goal, 0.0
+    lim = speed * dt
+    nx = min(max(nx, x - lim), x + lim)
+    return nx, min(max(nv, -speed), speed)
+
+
+@jit
 def _soft_reach(d, da, hi):
     """The damped distance for a target ``d`` from the hip: ``d`` up to ``da``, then
     ``da + ds x / (ds + x)`` (``x = d - da``, ``ds = hi - da``): it approaches ``hi``
@@ -172,6 +193,7 @@ def stage_c(k0, k1, w, active, lr, rig, p2, p1, st, op, up, eps, sc, res):
     for kk in range(k1 - k0):
         i = active[k0 + kk]
         need = 0.0
+        must = 0.0
         for leg in range(L):
             s = kk * L + leg
             ja, jc = fk_legs[leg, 0], fk_legs[leg, 2]
@@ -199,31 +221,34 @@ def stage_c(k0, k1, w, active, lr, rig, p2, p1, st, op, up, eps, sc, res):
             res.inf2[i, leg] = infl
             res.inf1[i, leg] = infl
             if hit and has2[leg] and st2_[i, leg] > 0.0 and op.pelvis >= 0:
-                # the hips go down as far as this foot does, and further where its target
-                # (a lock point) is out of reach from there
+                # the hips follow the foot that goes down the most (``need``: that leg keeps
+                # its animated bend), and must go at least as low as lets every target be
+                # reached without the knee damping (``must``)
                 need = max(need, (cx - tx) * ux + (cy - ty) * uy + (cz - tz) * uz)
                 ax, ay, az = fkp[kk, ja, 0], fkp[kk, ja, 1], fkp[kk, ja, 2]
                 ex, ey, ez = ax - tx, ay - ty, az - tz
                 v = ex * ux + ey * uy + ez * uz
                 hz2 = max(ex * ex + ey * ey + ez * ez - v * v, 0.0)
                 anim = math.sqrt((cx - ax) ** 2 + (cy - ay) ** 2 + (cz - az) ** 2)
-                r = max(anim, (climb[s] - eps) * (1.0 - op.soften))
+                hi = climb[s] - eps
+                r = min(max(anim, hi * (1.0 - op.soften)), hi)
                 if hz2 < r * r:
-                    need = max(need, v - math.sqrt(r * r - hz2))
+                    must = max(must, v - math.sqrt(r * r - hz2))
         drop = 0.0
         if op.hips and op.pelvis >= 0:
+            goal = max(need, must, 0.0)
             if fresh[kk]:
-                drop = need
+                drop, rate = goal, 0.0
             else:
-                # down as fast as hip_speed allows (a foot must reach), back up smoothed
-                drop = st.drop[i]
-                lim = op.hip_speed * dt
-                if need >= drop:
-                    drop += min(need - drop, lim)
-                else:
-                    gain = 1.0 - math.exp(-dt / op.hip_tau) if op.hip_tau > 0.0 else 1.0
-                    drop += max((need - drop) * gain, -lim)
-            drop = max(drop, 0.0)
+                # smoothed toward the goal, pushed down (within hip_speed) where a target
+                # would be out of reach: one state, so the hips never jump back up
+                prev = st.drop[i]
+                drop, rate = _follow(prev, st.rate[i], goal, dt, op.hip_tau, op.hip_speed)
+                floor = min(must, prev + op.hip_speed * dt)
+                if drop < floor:
+                    drop, rate = floor, (floor - prev) / dt
+                drop = max(drop, 0.0)
+            st.rate[i] = rate
         st.drop[i] = drop
         for leg in range(L):
             s = kk * L + leg
@@ -239,8 +264,16 @@ def stage_c(k0, k1, w, active, lr, rig, p2, p1, st, op, up, eps, sc, res):
             da = min(max(anim, hi * (1.0 - op.soften)), hi)
             ds = _soft_reach(d, da, hi)
             if d > 0.0 and ds < d:
-                sc_ = ds / d
-                ex, ey, ez = ex * sc_, ey * sc_, ez * sc_
+                # raised straight up to the damped distance (no sideways slip), or pulled
+                # toward the hip where even that is too far sideways
+                v = ex * ux + ey * uy + ez * uz
+                disc = v * v - d * d + ds * ds
+                if disc >= 0.0 and v < 0.0:
+                    lift = -v - math.sqrt(disc)
+                    ex, ey, ez = ex + lift * ux, ey + lift * uy, ez + lift * uz
+                else:
+                    sc_ = ds / d
+                    ex, ey, ez = ex * sc_, ey * sc_, ez * sc_
             if res.inf2[i, leg] > 0.0 and (cx - ax) ** 2 + (cy - ay) ** 2 + (cz - az) ** 2 > 0.0:
                 # a lock whose point stays out of reach lets go (it blends out from here)
                 if st.planted[i, leg] and d > hi + 1e-4 and op.lock == 1:

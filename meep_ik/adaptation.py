@@ -22,11 +22,15 @@ Every option can be turned off; the defaults are what a walking crowd needs.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields
+from typing import NamedTuple
+
+import numpy as np
 
 from . import _validate as V
 
-__all__ = ["Adaptation"]
+__all__ = ["Adaptation", "ContactQuality", "contact_quality"]
 
 _LOCK = {None: 0, "auto": 1, "channels": 2}
 _FEET = {None: 0, "ground": 1, "align": 2}
@@ -36,8 +40,10 @@ _FEET = {None: 0, "ground": 1, "align": 2}
 class Adaptation:
     """Options of the terrain-adapted crowd frame (``Crowd(..., adaptation=Adaptation())``).
 
-    ``hips``: lower the pelvis so both feet reach; ``hip_speed`` (m/s): the most the drop
-    changes per second; ``hip_smoothing`` (s): its time constant (0: none).
+    ``hips``: lower the pelvis so both feet reach; the drop follows the lowest placed foot as
+    a critically damped follower of time constant ``hip_smoothing`` (s, 0: none), going
+    lower at once (within ``hip_speed``) where a foot could not reach otherwise;
+    ``hip_speed`` (m/s): the most the drop changes per second.
 
     ``lock``: ``"auto"`` (plants detected from the animation), ``"channels"`` (the caller
     sets ``crowd.plant_channels[i, leg]`` each frame) or None (no locking).  A foot plants
@@ -100,3 +106,69 @@ class Adaptation:
     def __repr__(self):
         d = {f.name: getattr(self, f.name) for f in fields(self)}
         return "Adaptation(" + ", ".join(f"{k}={v!r}" for k, v in d.items()) + ")"
+
+
+class ContactQuality(NamedTuple):
+    """How feet meet the ground over a played clip, at the frames where the source foot is
+    planted (see :func:`contact_quality`).  Distances in metres."""
+    planted: int                #: planted foot-frames measured
+    sole_median: float          #: |sole-to-ground error|: median, 95th percentile, max
+    sole_p95: float
+    sole_max: float
+    placed: float               #: fraction with |error| < 1 cm
+    slide: float                #: planted ankles' mean path per frame on the ground plane
+    source_slide: float         #: the same for the source (the clip's own slide)
+
+    def __str__(self):
+        return (f"{self.planted} planted foot-frames: sole off the ground median "
+                f"{self.sole_median * 100:.2f} cm, p95 {self.sole_p95 * 100:.2f} cm, max "
+                f"{self.sole_max * 100:.2f} cm; {self.placed * 100:.1f}% within 1 cm; planted "
+                f"ankles slide {self.slide * 1e3:.2f} mm/frame (the clip: "
+                f"{self.source_slide * 1e3:.2f})")
+
+
+def contact_quality(terrain, source, output, floor, dt, up=(0.0, 1.0, 0.0), height=0.02,
+                    speed=0.2):
+    """Contact figures of a clip played over ``terrain``, before vs after IK.
+
+    ``source`` / ``output``: (F, m, L, 3) world ankle positions per frame, character and
+    leg, of the animated and the output pose; ``floor``: (F, m) the height (along ``up``) of
+    each character's animation floor (its root position's); ``dt``: seconds per frame.
+
+    A source foot is planted where its ankle is within ``height`` of the lowest it gets
+    above the floor and slower than ``speed`` (m/s) in the ground plane.  There, the sole
+    error is the output ankle's height over the ground under it (along the ground normal)
+    minus the source ankle's height over its floor: 0 for a foot that meets the ground as
+    the clip's foot met its floor.  ``slide`` / ``source_slide``: the planted ankles' mean
+    path per frame in the ground plane, output and source (locks hold feet: less)."""
+    up = np.asarray(up, np.float64)
+    src = np.asarray(source, np.float64)
+    outp = np.asarray(output, np.float64)
+    floor = np.asarray(floor, np.float64)
+    if src.ndim != 4 or src.shape[-1] != 3 or outp.shape != src.shape:
+        raise ValueError(f"source / output: expected two (frames, characters, legs, 3) arrays "
+                         f"of one shape, got {src.shape} and {outp.shape}")
+    if floor.shape != src.shape[:2]:
+        raise ValueError(f"floor: expected (frames, characters) = {src.shape[:2]}, got "
+                         f"{floor.shape}")
+    h = src @ up - floor[:, :, None]
+    flat = src - (src @ up)[..., None] * up
+    v = np.full(h.shape, np.inf)
+    v[1:] = np.linalg.norm(np.diff(flat, axis=0), axis=-1) / dt
+    planted = (h <= h.min(axis=0, keepdims=True) + height) & (v <= speed)
+    pts = outp.reshape(-1, 3)
+    hits = terrain.raycast(pts + 100.0 * up, np.tile(-up, (len(pts), 1)))
+    g = hits.point.reshape(src.shape)
+    n = hits.normal.reshape(src.shape)
+    err = np.abs(np.einsum("fmlc,fmlc->fml", outp - g, n) - h)
+    err = np.where(hits.hit.reshape(h.shape), err, np.inf)[planted]
+    both = planted[1:] & planted[:-1]
+    oflat = outp - (outp @ up)[..., None] * up
+    k = max(int(both.sum()), 1)
+    path_o = np.linalg.norm(np.diff(oflat, axis=0), axis=-1)[both].sum() / k
+    path_s = np.linalg.norm(np.diff(flat, axis=0), axis=-1)[both].sum() / k
+    if not err.size:
+        return ContactQuality(0, *(math.nan,) * 6)
+    return ContactQuality(int(err.size), float(np.median(err)), float(np.percentile(err, 95)),
+                          float(err.max()), float(np.mean(err < 0.01)), float(path_o),
+                          float(path_s))

@@ -4,6 +4,9 @@
 2. A crowd of 10,000 identical 8-joint chains solved in one batched FABRIK call.
 3. A crowd's legs on rolling procedural ground: one frame of batched contact raycasts,
    two-bone legs and one-bone foot alignment, checked by forward kinematics.
+4. The same through the ECS layer (``InverseKinematicsSystem``).
+5. Terrain adaptation: a crowd walking a procedural clip over the hills, the contact
+   figures of the clip as it is, of Meep's recipe and of ``Adaptation()``.
 
 ``legs_on_terrain`` is reusable with any height grid (``examples/crowd_on_terrain.py`` runs it
 on a real elevation model).
@@ -191,6 +194,124 @@ def ecs_crowd(heights, spacing, characters, out=print):
     return err, int(rep.written.sum())
 
 
+def walk_clip(skeleton, frames, fps=60.0, period=1.0, stride=0.4, hip=0.9):
+    """A procedural in-place walk for ``humanoid_skeleton``: (F, n, 3) / (F, n, 4) float32
+    local poses and the root travel per frame (F,) along +Z (metres), for ``frames`` at
+    ``fps``.  Each stance foot slides back by ``stride`` over 60% of the ``period`` (so it
+    stays put in the world while the root travels), then swings forward with a 6 cm lift;
+    thighs and shins come from planar two-bone IK (knees forward), feet kept flat."""
+    sk = skeleton
+    lp = np.tile(sk.rest_positions, (frames, 1, 1)).astype(np.float32)
+    lr = np.tile(sk.rest_rotations, (frames, 1, 1)).astype(np.float32)
+    t = np.arange(frames) / fps
+    speed = stride / (0.6 * period)
+    lp[:, 0, 1] = hip + 0.01 * np.cos(4 * np.pi * t / period)             # a little bob
+    ankle = float(sk.rest_world()[0][sk.bone_by_type("foot-left"), 1])   # rest ankle height
+    for side, shift in (("left", 0.0), ("right", 0.5)):
+        a, b, c = sk.chain(sk.bone_by_type(f"foot-{side}"), 3)
+        p = (t / period + shift) % 1.0
+        stance = p < 0.6
+        q = np.where(stance, p / 0.6, (p - 0.6) / 0.4)
+        z = np.where(stance, stride / 2 - stride * q, -stride / 2 + stride * q)
+        y = ankle + np.where(stance, 0.0, 0.06 * np.sin(np.pi * q))
+        # in the leg's plane (y, z) from the hip joint: two-link IK, the knee forward
+        r1, r2 = sk.rest_positions[b].astype(np.float64), sk.rest_positions[c].astype(np.float64)
+        l1, l2 = np.hypot(r1[1], r1[2]), np.hypot(r2[1], r2[2])
+        ty = y - (lp[:, 0, 1] + sk.rest_positions[a, 1])
+        d = np.minimum(np.hypot(ty, z), l1 + l2 - 1e-4)
+        phi = np.arctan2(z, ty)
+        beta = np.arccos(np.clip((l1 * l1 + d * d - l2 * l2) / (2 * l1 * d), -1.0, 1.0))
+        f1 = phi - beta
+        ky, kz = l1 * np.cos(f1), l1 * np.sin(f1)
+        f2 = np.arctan2(z - kz, ty - ky)
+        th_a = f1 - np.arctan2(r1[2], r1[1])
+        th_b = f2 - np.arctan2(r2[2], r2[1]) - th_a
+        for bone, th in ((a, th_a), (b, th_b), (c, -(th_a + th_b))):
+            lr[:, bone] = np.c_[np.sin(th / 2), 0 * th, 0 * th, np.cos(th / 2)]
+    return lp, lr, speed * t
+
+
+def play_on_terrain(skeleton, lp, lr, travel, terrain, characters, frames, adaptation, fps,
+                    extent, seed=7, step=1, offset=0.0, **crowd_options):
+    """A :class:`~meep_ik.Crowd` of ``characters`` playing one clip (local poses ``lp`` /
+    ``lr`` (F, n, ·), root ``travel`` (F, 2) in the clip's x z or (F,) along +Z) over
+    ``terrain``, each from its own start frame, heading and place in ``extent`` (lo, hi of
+    x and z), the clip's floor on the ground under its root; ``adaptation`` (None: Meep's
+    frame); ``offset``: both solvers' (the ankle height, for Meep's frame).  Returns (source ankles, output ankles, floors, seconds per frame), the ankles
+    (frames, characters, legs, 3) world by forward kinematics of the animated and output
+    poses."""
+    from meep_ik import Crowd
+
+    rng = np.random.default_rng(seed)
+    c = Crowd(skeleton, characters, terrain=terrain, adaptation=adaptation, **crowd_options)
+    c.two_bone.offset = c.one_bone.offset = offset
+    travel = np.asarray(travel, np.float64)
+    if travel.ndim == 1:
+        travel = np.c_[np.zeros_like(travel), travel]
+    start = rng.integers(0, len(lp) - step * frames, characters)
+    yaw = rng.uniform(-np.pi, np.pi, characters)
+    origin = rng.uniform(extent[0], extent[1], (characters, 2))
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    c.root_rotations[:] = np.c_[0 * yaw, np.sin(yaw / 2), 0 * yaw, np.cos(yaw / 2)]
+    feet = c.leg_bones[:, 2]
+    down = np.tile([0.0, -1.0, 0.0], (characters, 1))
+    top = 1e4
+    src, res, floors, times = [], [], [], []
+    for f in range(frames):
+        k = start + step * f
+        d = travel[k] - travel[start]
+        x = origin[:, 0] + cy * d[:, 0] + sy * d[:, 1]
+        z = origin[:, 1] - sy * d[:, 0] + cy * d[:, 1]
+        g = terrain.raycast(np.c_[x, np.full(characters, top), z], down)
+        c.animated_positions[:] = lp[k]
+        c.animated_rotations[:] = lr[k]
+        c.root_positions[:] = np.c_[x, g.point[:, 1], z]
+        t0 = time.perf_counter()
+        c.update(step / fps)
+        times.append(time.perf_counter() - t0)
+        rp, rr = c.root_positions, c.root_rotations
+        ps, _ = skeleton.forward_kinematics(c.animated_positions, c.animated_rotations, rp, rr,
+                                            dtype=np.float64)
+        po, _ = skeleton.forward_kinematics(c.pose_positions, c.pose_rotations, rp, rr,
+                                            dtype=np.float64)
+        src.append(ps[:, feet])
+        res.append(po[:, feet])
+        floors.append(rp[:, 1].copy())
+    return np.array(src), np.array(res), np.array(floors), float(np.median(times[1:]))
+
+
+def adapted_walk(heights, spacing, characters=24, frames=240, out=print):
+    """The terrain adaptation on the embedded default: ``characters`` humanoids walking
+    ``walk_clip`` over the ground ``heights``; the contact figures of the clip as it is,
+    of Meep's 2BIK + 1BSA recipe and of the adapted frame (``Adaptation()``).  Returns the
+    three :class:`~meep_ik.adaptation.ContactQuality`."""
+    from meep_ik import Adaptation, Terrain
+    from meep_ik.adaptation import contact_quality
+    from meep_ik.skeleton import humanoid_skeleton
+
+    terrain = Terrain.from_heightfield(heights, spacing=spacing)
+    sk = humanoid_skeleton()
+    fps = 60.0
+    lp, lr, travel = walk_clip(sk, frames + 120, fps)
+    size = spacing * (min(heights.shape) - 1)
+    extent = (10.0, size - 10.0)
+    ankle = float(sk.rest_world()[0][sk.bone_by_type("foot-left"), 1])
+    out(f"terrain adaptation: {characters} humanoids walking a procedural clip ({frames} "
+        f"frames at {fps:.0f} fps) over the procedural hills")
+    figures = []
+    for label, ad, opts in (("clip as it is (no IK)", Adaptation.off(),
+                             dict(two_bone=False, one_bone=False)),
+                            ("Meep's 2BIK + 1BSA", None, dict(offset=ankle)),
+                            ("adapted (Adaptation())", Adaptation(), {})):
+        src, res, floors, dt = play_on_terrain(sk, lp, lr, travel, terrain, characters, frames,
+                                               ad, fps, extent, **opts)
+        q = contact_quality(terrain, src, res, floors, 1 / fps)
+        out(f"  {label:<24s} {q}")
+        figures.append(q)
+    out(f"  adapted frame: {dt * 1e3:.2f} ms for the {characters} characters")
+    return figures
+
+
 def procedural_heights(nx=240, nz=240, spacing=0.5):
     """Rolling hills, float32 (nx, nz): slopes up to ~20 degrees, no data needed."""
     x = np.arange(nx)[:, None] * spacing
@@ -208,7 +329,7 @@ def legs_ok(err, tilt, n_legs, limb=0.9):
 
 
 def main(argv=None, out=print):
-    """Run the four parts; returns 0, or 1 (and says which) when a check by forward
+    """Run the five parts; returns 0, or 1 (and says which) when a check by forward
     kinematics fails.  ``argv``: no options (ignored)."""
     checks = {"FABRIK arm": _arm_demo(out), "FABRIK crowd": _crowd_demo(out)}
     err, tilt, _, _ = legs_on_terrain(procedural_heights(), 0.5, 1000, out)
@@ -216,6 +337,9 @@ def main(argv=None, out=print):
     err, written = ecs_crowd(procedural_heights(120, 120), 0.5, 200, out)
     checks["ECS crowd"] = (written >= 0.9 * 400 and len(err) >= 0.3 * 400
                            and float(err.max()) < 1e-4 * 0.9)
+    _, _, adapted = adapted_walk(procedural_heights(), 0.5, out=out)
+    checks["terrain adaptation"] = (adapted.sole_p95 < 0.01 and adapted.placed >= 0.99
+                                    and adapted.slide <= adapted.source_slide + 1e-4)
     failed = [k for k, ok in checks.items() if not ok]
     for k in failed:
         out(f"CHECK FAILED: {k}")

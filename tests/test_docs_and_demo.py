@@ -130,7 +130,7 @@ def test_crowd_on_terrain_example_places_feet():
     assert tilt.max() < np.degrees(1e-4)   # feet on the ground normal
 
 
-def test_mocap_crowd_example_places_and_aligns_feet():
+def test_mocap_crowd_example_adapts_feet_to_the_ground():
     import importlib.util
     import os
 
@@ -142,10 +142,12 @@ def test_mocap_crowd_example_places_and_aligns_feet():
     ex = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(ex)
     lines = []
-    err, tilt = ex.main(12, 12, out=lines.append)
-    assert len(err) > 20 and len(tilt) > 20, lines
-    assert err.max() < 1e-4 * 0.9                # placed ankles on their contact points
-    assert tilt.max() < np.degrees(1e-3)         # aligned feet on the ground normal
+    figs = ex.main(8, 120, out=lines.append)
+    before, meep, after = figs.values()
+    assert after.planted > 300, lines
+    assert after.sole_p95 < 0.01 and after.placed >= 0.99, lines
+    assert after.slide < 0.1 * after.source_slide, lines          # locks hold planted feet
+    assert before.sole_p95 > 0.02 and meep.sole_p95 > 0.01, lines   # what the IK fixes
 
 
 def test_crowd_in_processes_example_gives_the_same_poses_in_workers():

@@ -599,3 +599,72 @@ def test_dataclass_replace_and_repr():
     a = dataclasses.replace(Adaptation(), lock=None)
     assert a.lock is None and "lock=None" in repr(a)
     assert Adaptation.off() == Adaptation(hips=False, lock=None, feet=None, knee_soften=0.0)
+
+
+# ------------------------------------------------------------------ the pure-Python reference
+
+def assert_matches_reference(c, dt, ref):
+    """``ref`` (the reference of the frame ``c.update(dt)`` just ran) against the crowd
+    (results of characters out of view keep older values in the crowd: not compared)."""
+    r = c.results
+    st = c._t["state"]
+    v = np.asarray(c.in_view)
+    np.testing.assert_allclose(c.pose_rotations, ref.rotations, atol=5e-5)
+    np.testing.assert_allclose(c.pose_positions, ref.positions, atol=1e-5)
+    assert np.array_equal(r.hit[v], ref.hit[v])
+    np.testing.assert_allclose(r.point[v], ref.point[v], atol=1e-9)
+    np.testing.assert_allclose(r.hip_drop, ref.hip_drop, atol=1e-9)
+    assert np.array_equal(r.two_bone_written[v], ref.two_bone_written[v])
+    assert np.array_equal(r.one_bone_written[v], ref.one_bone_written[v])
+    for k, x in ref.state.items():
+        np.testing.assert_allclose(getattr(st, k)[:len(c)], x, atol=1e-9, err_msg=k)
+
+
+@needs_cmu
+@pytest.mark.parametrize("options", [{}, dict(feet="align", lock="channels"),
+                                     dict(hip_smoothing=0.0, knee_soften=0.0, feet=None)])
+def test_equals_the_reference_frame_on_the_walk(options):
+    from meep_ik.reference.adaptation import adapted_frame
+
+    terrain, extent = dem()
+    clip = cmu()
+    rig = clip.skeleton
+    m = 4
+    c = Crowd(rig, m, terrain=terrain, adaptation=Adaptation(**options))
+    rng = np.random.default_rng(2)
+    start = rng.integers(0, clip.n_frames - 400, m)
+    xz = rng.uniform(extent[0], extent[1], (m, 2))
+    for f in range(40):
+        k = start + STEP * f
+        lp = clip.local_positions[k].copy()
+        d = lp[:, 0, [0, 2]] - clip.local_positions[start, 0][:, [0, 2]]
+        lp[:, 0, [0, 2]] = 0.0
+        g, _ = ground_under(terrain, np.c_[xz[:, 0] + d[:, 0], np.zeros(m), xz[:, 1] + d[:, 1]])
+        c.animated_positions[:] = lp
+        c.animated_rotations[:] = clip.local_rotations[k]
+        c.root_positions[:] = g
+        c.plant_channels[:] = rng.random((m, 2)) < 0.8
+        c.in_view[:] = f % 17 != 5 or np.arange(m) != 1
+        dt = None if f == 20 else DT
+        ref = adapted_frame(c, dt)
+        c.update(dt)
+        assert_matches_reference(c, dt, ref)
+
+
+@settings(max_examples=10, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), feet=st.sampled_from(["ground", "align"]))
+def test_equals_the_reference_on_rough_ground(seed, feet):
+    from meep_ik.reference.adaptation import adapted_frame
+
+    terrain = kinked(30.0)
+    c, sk, rng, xz = adapted_scene(6, terrain, seed=seed % 1000,
+                                   adaptation=Adaptation(feet=feet, foot_rate=3.0))
+    xz[:] = rng.uniform(48.0, 52.0, xz.shape)
+    c.one_bone.strength = rng.uniform(0.0, 1.0, (6, 2))
+    c.two_bone.limit = rng.uniform(0.1, 3.5, (6, 2))
+    for f in range(5):
+        step_scene(c, rng, xz, terrain, f)
+        c.root_positions[:, 1] += rng.uniform(-0.2, 0.2, 6)
+        ref = adapted_frame(c, DT)
+        c.update(DT)
+        assert_matches_reference(c, DT, ref)

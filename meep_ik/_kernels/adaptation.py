@@ -337,7 +337,7 @@ def stage_d(k0, k1, w, active, lp, lr, root_r, rig, p2, p1, st, op, axis, defaul
         drop = st.drop[i]
         for leg in range(L):
             s = kk * L + leg
-            ja, jb, jc = fk_legs[leg, 0], fk_legs[leg, 1], fk_legs[leg, 2]
+            ja, jc = fk_legs[leg, 0], fk_legs[leg, 2]
             wrote = False
             if has2[leg]:
                 x0, y0, z0, q0, ca = _clamp_delta(alr0[s, 0], alr0[s, 1], alr0[s, 2], alr0[s, 3],

@@ -668,3 +668,85 @@ def test_equals_the_reference_on_rough_ground(seed, feet):
         ref = adapted_frame(c, DT)
         c.update(DT)
         assert_matches_reference(c, DT, ref)
+
+
+# ------------------------------------------------------------------ the ECS layer
+
+def ecs_scene(m, terrain, adaptation, seed=3):
+    from meep_ik.ecs import IKConstraint, InverseKinematics, InverseKinematicsSystem, Mesh, World
+
+    world = World(terrain=terrain)
+    system = world.add_system(InverseKinematicsSystem(adaptation=adaptation))
+    sk = humanoid_skeleton()
+    meshes = []
+    for _ in range(m):
+        ik = InverseKinematics([IKConstraint(f"foot-{side}", solver)
+                                for side in ("left", "right") for solver in ("2BIK", "1BSA")])
+        mesh = Mesh(sk)
+        meshes.append(mesh)
+        world.create_entity(mesh, ik)
+    return world, system, meshes, sk
+
+
+def test_ecs_with_adaptation_equals_the_crowd_and_keeps_state_over_a_replan():
+    from meep_ik.ecs import IKConstraint, InverseKinematics, Mesh
+
+    terrain, _ = dem()
+    ad = Adaptation()
+    m = 5
+    world, system, meshes, sk = ecs_scene(m, terrain, ad)
+    c = Crowd(sk, m, terrain=terrain, adaptation=ad)
+    rng = np.random.default_rng(9)
+    xz = rng.uniform(30.0, 120.0, (m, 2))
+    q = np.tile(sk.rest_rotations, (m, 1, 1))
+    q[..., :3] += rng.normal(0, 0.05, q[..., :3].shape).astype(np.float32)
+    c.animated_rotations[:] = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    for f in range(12):
+        xz[:, 0] += 0.002                                   # slow: the feet plant and lock
+        g, _ = ground_under(terrain, np.c_[xz[:, 0], np.zeros(m), xz[:, 1]])
+        c.root_positions[:] = g
+        for i, mesh in enumerate(meshes):
+            mesh.animated.local_rotations[:] = c.animated_rotations[i]
+            mesh.position = tuple(g[i])
+        world.update(DT)
+        c.update(DT)
+        for i, mesh in enumerate(meshes):
+            assert np.array_equal(mesh.pose.local_rotations, c.pose_rotations[i])
+            assert np.array_equal(mesh.pose.local_positions, c.pose_positions[i])
+        if f == 7:
+            # a structural change (a new entity): the system plans again; the others keep
+            # their hips and locks (a restart would blend the locks in again: other poses)
+            assert (c.results.lock_weight == 1.0).all()
+            extra = Mesh(sk, position=(60.0, 0.0, 60.0))
+            world.create_entity(extra, InverseKinematics([IKConstraint("foot-left", "2BIK")]))
+    assert system.frame.reports["2BIK"].written[:-1].all()
+
+
+def test_ecs_adaptation_errors():
+    from meep_ik.ecs import (IKConstraint, InverseKinematics, InverseKinematicsSystem, Mesh,
+                             SolverRegistry, TwoBoneInverseKinematicsSolver, World)
+
+    with pytest.raises(TypeError, match="adaptation"):
+        InverseKinematicsSystem(adaptation=True)
+    terrain = slope(0)[0]
+    world, system, meshes, sk = ecs_scene(2, terrain, Adaptation())
+    with pytest.raises(ValueError, match="dt"):
+        world.update(-1.0)
+
+    class Custom(TwoBoneInverseKinematicsSolver):
+        pass
+
+    reg = SolverRegistry()
+    reg.register("2BIK", Custom())
+    w2 = World(terrain=terrain)
+    w2.add_system(InverseKinematicsSystem(registry=reg, adaptation=Adaptation()))
+    w2.create_entity(Mesh(sk), InverseKinematics([IKConstraint("foot-left", "2BIK")]))
+    with pytest.raises(ValueError, match="adaptation"):
+        w2.update(DT)
+    reg2 = SolverRegistry()
+    reg2.register("2BIK", TwoBoneInverseKinematicsSolver(soften=0.1))
+    w3 = World(terrain=terrain)
+    w3.add_system(InverseKinematicsSystem(registry=reg2, adaptation=Adaptation()))
+    w3.create_entity(Mesh(sk), InverseKinematics([IKConstraint("foot-left", "2BIK")]))
+    with pytest.raises(ValueError, match="knee_soften"):
+        w3.update(DT)

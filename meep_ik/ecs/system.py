@@ -135,9 +135,10 @@ class InverseKinematicsSystem:
     new array instead.
     """
 
-    def __init__(self, registry=None, up=(0.0, 1.0, 0.0)):
+    def __init__(self, registry=None, up=(0.0, 1.0, 0.0), adaptation=None):
         self.registry = registry
         self.up = up
+        self.adaptation = adaptation
         self.world = None
         self.queues = {}
         self.frame = None
@@ -145,6 +146,26 @@ class InverseKinematicsSystem:
         self._last = None         # the last plan made (even one with a conflict): its blocks
         self._topology_key = None
         self._topology = None
+        self._prev_tables = None  # the crowd tables of the last plan: adaptation state
+
+    @property
+    def adaptation(self):
+        """A :class:`~meep_ik.Adaptation` to run the built-in 2BIK / 1BSA constraints as the
+        terrain-adapted crowd frame (``docs/adaptation.md``; the constraints' strength and
+        limit apply, their offset lifts the sole, their distance windows do not enter), or
+        None (the default): Meep's frame.  Per-entity adaptation state (hips, locks, foot
+        tilt) is kept while the entity stays visible, across other entities' changes."""
+        return self._adaptation
+
+    @adaptation.setter
+    def adaptation(self, a):
+        from ..adaptation import Adaptation
+        if a is not None and not isinstance(a, Adaptation):
+            raise TypeError(f"adaptation: expected a meep_ik.Adaptation or None, got "
+                            f"{type(a).__name__}")
+        self._adaptation = a
+        self._state = None                   # plan (and build the tables) again
+        self._prev_tables = None
 
     @property
     def registry(self):
@@ -178,7 +199,8 @@ class InverseKinematicsSystem:
         u = u / big              # (its norm may overflow float64: 1e308 twice gave zeros)
         self._up = tuple(float(x) for x in u / np.linalg.norm(u))
 
-    _CACHES = dict(_state=None, _last=None, _topology_key=None, _topology=None)
+    _CACHES = dict(_state=None, _last=None, _topology_key=None, _topology=None,
+                   _prev_tables=None)
 
     def __getstate__(self):
         # the caches are current while this process's change counters (_epoch) and object
@@ -196,6 +218,7 @@ class InverseKinematicsSystem:
         for old in ("registry", "up"):       # pickles made before these were properties
             if old in d:
                 d["_" + old] = d.pop(old)
+        d.setdefault("_adaptation", None)
         d.update(self._CACHES)               # (older pickles carried the caches too)
         self.__dict__.update(d)
         for k, v in (slots or {}).items():
@@ -271,8 +294,9 @@ class InverseKinematicsSystem:
 
     # ------------------------------------------------------------------ update
     def update(self, dt):
-        """Run one frame (``dt`` seconds, finite; IK is stateless, so it is not used)."""
-        V.real("dt", dt)
+        """Run one frame (``dt`` seconds, finite; Meep's frame is stateless and does not use
+        it; with an ``adaptation``, ``dt >= 0`` drives its smoothing and rates, 0 a cut)."""
+        V.real("dt", dt, minimum=None if self._adaptation is None else 0.0)
         world = self.world
         if world is None:
             raise RuntimeError("InverseKinematicsSystem.update: the system has no world; add it "
@@ -295,10 +319,17 @@ class InverseKinematicsSystem:
             return
         if terrain is not None and plan.error is None:
             if plan.tables is None:
-                plan.tables = CrowdTables.build(plan, solvers, terrain, self.up) or False
+                plan.tables = CrowdTables.build(plan, solvers, terrain, self.up,
+                                                self._adaptation, self._prev_tables) or False
             if plan.tables:
-                self._update_tables(plan, plan.tables, terrain)
+                self._prev_tables = plan.tables
+                self._update_tables(plan, plan.tables, terrain, dt)
                 return
+            if self._adaptation is not None:
+                raise ValueError("adaptation: the terrain-adapted frame runs the built-in 2BIK "
+                                 "/ 1BSA solvers only (2BIK first, no constraint depending on "
+                                 "another, independent legs); this world's constraints need "
+                                 "the registry: set system.adaptation = None")
         lp = np.concatenate(plan.anim_positions)
         lr = np.concatenate(plan.anim_rotations)
         self._check_finite(plan.entities, plan.bases, lp, lr)
@@ -343,7 +374,7 @@ class InverseKinematicsSystem:
                       flat[start:stop].reshape(-1, n, 4)), 0)
         self.frame = frame
 
-    def _update_tables(self, plan, tables, terrain):
+    def _update_tables(self, plan, tables, terrain, dt):
         """A frame on the crowd tables (``ecs.tables``): gather, check, solve, report."""
         if tables.params_at != EPOCH.params:
             tables.refresh_params(plan)
@@ -351,7 +382,7 @@ class InverseKinematicsSystem:
         if not tables.finite():
             self._check_finite(plan.entities, plan.bases, np.concatenate(plan.anim_positions),
                                np.concatenate(plan.anim_rotations))
-        tables.solve()
+        tables.solve(dt)
         self.queues = {k: list(q) for k, q in plan.queues.items()}
         if len(tables.groups) == 1:      # rows in visible order: the tables as they are
             crowd = tables.groups[0][0]

@@ -43,8 +43,10 @@ class CrowdTables:
         self.params_at = None
 
     @classmethod
-    def build(cls, plan, solvers, terrain, up):
-        """The tables for ``plan``, or None when it does not take this path."""
+    def build(cls, plan, solvers, terrain, up, adaptation=None, previous=None):
+        """The tables for ``plan``, or None when it does not take this path.  With an
+        ``adaptation``, the crowds run the adapted frame, and each entity that had a row in
+        the ``previous`` tables (same rig and legs) keeps its adaptation state."""
         keys = {k for k, q in plan.queues.items() if q}
         if terrain is None or not keys or not keys <= set(_KINDS):
             return None
@@ -70,7 +72,13 @@ class CrowdTables:
             groups.setdefault((id(plan.meshes[j].skeleton), layout), []).append(j)
         self = cls()
         # the 2BIK solver's options (no 2BIK queue: no leg reads them)
-        opts = {} if tb is None else dict(eps=tb.eps, soften=tb.soften, parallel=tb.parallel)
+        opts = {} if tb is None else dict(eps=tb.eps, parallel=tb.parallel)
+        if tb is not None and adaptation is None:
+            opts["soften"] = tb.soften
+        elif tb is not None and tb.soften != 0.0:
+            raise ValueError("soften: the 2BIK solver's soften does not apply to the adapted "
+                             "frame; damp the knee with Adaptation(knee_soften=...) and pass "
+                             "soften=0")
         where = {k: {} for k in keys}
         for (_, layout), rows in groups.items():
             sk = plan.meshes[rows[0]].skeleton
@@ -78,8 +86,10 @@ class CrowdTables:
                 crowd = Crowd(sk, len(rows), legs=[f for f, _, _ in layout],
                               two_bone=[a for _, a, _ in layout],
                               one_bone=[b for _, _, b in layout], terrain=terrain, up=up,
-                              adaptation=None, **opts)
+                              adaptation=adaptation, **opts)
             except ValueError:
+                if adaptation is not None:
+                    raise
                 return None
             g = len(self.groups)
             for r, j in enumerate(rows):
@@ -96,7 +106,29 @@ class CrowdTables:
                       for k in keys}
         self.refresh_params(plan)
         self._adopt(plan)
+        if adaptation is not None and previous:
+            self._carry_state(previous)
         return self
+
+    def _carry_state(self, previous):
+        """Adaptation state rows of the entities that had one in ``previous``."""
+        old = {}
+        for crowd, _, meshes, _, _ in previous.groups:
+            for r, mesh in enumerate(meshes):
+                old[id(mesh)] = (crowd, r)
+        for crowd, _, meshes, _, _ in self.groups:
+            new = crowd._t["state"]
+            for r, mesh in enumerate(meshes):
+                hit = old.get(id(mesh))
+                if hit is None:
+                    continue
+                was, r0 = hit
+                if (was.skeleton is not crowd.skeleton or was.legs != crowd.legs
+                        or not np.array_equal(was._rig.has2, crowd._rig.has2)
+                        or not np.array_equal(was._rig.has1, crowd._rig.has1)):
+                    continue
+                for a, b in zip(new, was._t["state"]):
+                    a[r] = b[r0]
 
     def refresh_params(self, plan):
         """Parameter tables from the constraints (their offset, distance, strength, limit,
@@ -162,9 +194,9 @@ class CrowdTables:
             np.concatenate(list(map(_ROTATION, meshes)), out=t["root_rotations"][:m].reshape(-1))
             crowd.terrain = terrain
 
-    def solve(self):
+    def solve(self, dt=None):
         for crowd, *_ in self.groups:
-            crowd.update()
+            crowd.update(dt)
 
     def reports(self, plan):
         """Per key, a :class:`SolveReport` in queue order from the crowd results."""

@@ -8,7 +8,8 @@ pure-Python reference frame for the ratio; the split per stage; table memory per
 Targets (the crowd-frame issue): <= 200 ns per character on one core on the height grid;
 ``parallel=True`` >= 1.7x serial on 2 cores; <= 1 us per character on the mesh.  The
 terrain-adapted frame (``Crowd(adaptation=Adaptation())``) with every option on costs
-<= 1.5x the same frame with them off (the terrain-adaptation issue).
+<= 1.5x the crowd frame without them, Meep's (the terrain-adaptation issue); the line
+against ``Adaptation.off()`` (the placement alone) is reported too.
 """
 import os
 import sys
@@ -85,11 +86,13 @@ def test_crowd_frame_adapted(benchmark, record, options):
     assert cr.results.two_bone_written.mean() > 0.5
     if options == "all":
         assert cr.results.planted.any() and cr.results.hip_drop.any()
-    ratio("adapted frame, options off / all on (target: all on <= 1.5x)",
-          f"adapted crowd frame, options off, {m} chars (ns/char)",
-          f"adapted crowd frame, options all, {m} chars (ns/char)", 1 / 1.5)
-    ratio("Meep's crowd frame / adapted frame, all options on",
+    # the crowd frame without the options is Meep's (the target's line); Adaptation.off()
+    # keeps one of them, the ground-relative placement with its one vertical ray per foot
+    ratio("crowd frame without adaptation / with every option (target: <= 1.5x slower)",
           f"crowd frame, heightfield, {m} chars (ns/char)",
+          f"adapted crowd frame, options all, {m} chars (ns/char)", 1 / 1.5)
+    ratio("adapted frame, placement only / every option",
+          f"adapted crowd frame, options off, {m} chars (ns/char)",
           f"adapted crowd frame, options all, {m} chars (ns/char)")
 
 

@@ -16,7 +16,9 @@ make animated characters walk on terrain the clip was not captured on:
   from up to the ground normal (the clip's heel-toe roll is kept), rate-limited; Meep's
   1BSA axis-to-normal alignment stays available;
 * **knee damping**: a target near full extension is approached softly (soft IK), above
-  the animation's own extension only.
+  the animation's own extension only;
+* **heel and toe contacts**: a second ray under the toe; the foot lies along the ground
+  from the heel's contact to the toe's.
 
 Every option can be turned off; the defaults are what a walking crowd needs.
 """
@@ -56,7 +58,11 @@ class Adaptation:
     normal), ``"align"`` (Meep's 1BSA: the foot's axis turned onto the normal) or None (the
     foot's local rotation as animated); ``foot_rate`` (rad/s): the most the ground tilt turns
     per second.  ``knee_soften``: the fraction of the leg's reach over which a target beyond
-    the animation's own extension is approached softly (0: none).
+    the animation's own extension is approached softly (0: none).  ``toes``: a second
+    vertical ray under each foot's toe (its child bone tagged as a toe, or its only child;
+    legs without one keep the single contact): the foot's ground is then the ankle's normal
+    across the foot and the chord from the heel's ground to the toe's along it, so a foot
+    across a crease rests on both (on planar ground nothing changes).
     """
 
     hips: bool = True
@@ -71,9 +77,11 @@ class Adaptation:
     feet: str | None = "ground"
     foot_rate: float = 10.0
     knee_soften: float = 0.02
+    toes: bool = True
 
     def __post_init__(self):
         V.flag("hips", self.hips)
+        V.flag("toes", self.toes)
         for name in ("hip_speed", "hip_smoothing", "plant_height", "plant_speed",
                      "release_height", "release_speed", "lock_blend", "foot_rate"):
             V.real(name, getattr(self, name), minimum=0.0)
@@ -96,12 +104,12 @@ class Adaptation:
                     _LOCK[self.lock], float(self.plant_height), float(self.plant_speed),
                     float(self.release_height), float(self.release_speed),
                     float(self.lock_blend), _FEET[self.feet], float(self.foot_rate),
-                    float(self.knee_soften), float(dt), int(pelvis))
+                    float(self.knee_soften), bool(self.toes), float(dt), int(pelvis))
 
     @classmethod
     def off(cls):
         """Every option off: ground-relative placement alone (feet left as animated)."""
-        return cls(hips=False, lock=None, feet=None, knee_soften=0.0)
+        return cls(hips=False, lock=None, feet=None, knee_soften=0.0, toes=False)
 
     def __repr__(self):
         d = {f.name: getattr(self, f.name) for f in fields(self)}

@@ -202,8 +202,9 @@ class Crowd:
         self._up = _up_axis(up, terrain)
         rest_axis = np.ascontiguousarray(skeleton.rest_local_axes(self._up)[legs_arr[:, 2]])
         rest_foot = np.ascontiguousarray(skeleton.rest_world()[1][legs_arr[:, 2]])
+        toes = np.array([_toe(skeleton, f) for f in legs_arr[:, 2]], np.int64)
         self._rig = _K.Rig(fk_bones, fk_parent, legs_arr, fk_legs, has2, has1, rest_axis,
-                           rest_foot)
+                           rest_foot, toes)
         self.terrain = terrain
         self.eps = V.real("eps", eps, minimum=0.0)
         self.soften = V.real("soften", soften, minimum=0.0, maximum=1.0)
@@ -512,8 +513,10 @@ class Crowd:
                 _K.stage_e(k0, k1, 0, active, lp, lr, rig, sc, pp, pr, res)
             else:
                 rig, p2, p1, axis, default_axis, st, op, up, eps = args
-                _A.stage_a(k0, k1, 0, active, rp, rig, st, op, up, sc)
+                _A.stage_a(k0, k1, 0, active, lp, rp, rig, st, op, up, sc)
                 cast("r1", n)
+                if op.toes:
+                    cast("r2", n)
                 _A.stage_c(k0, k1, 0, active, lr, rig, p2, p1, st, op, up, eps, sc, res)
                 _A.stage_d(k0, k1, 0, active, lp, lr, rr, rig, p2, p1, st, op, axis,
                            default_axis, up, sc, res)
@@ -538,6 +541,17 @@ class Crowd:
                _K.LIMIT: "limit: expected finite radians >= 0 (pi or more: no limit)",
                _K.AXIS: "axis: expected a finite non-zero direction (or default_axis True)"}
         return f"character {i}, {leg}: {fix[code]}"
+
+
+def _toe(skeleton, foot):
+    """The foot's toe: its child tagged as a toe, else its only child; -1 when it has none
+    (or several, none tagged)."""
+    kids = [b for b in range(len(skeleton)) if int(skeleton.parents[b]) == foot]
+    toes = {skeleton.bone_by_type("toe-left"), skeleton.bone_by_type("toe-right")}
+    tagged = [b for b in kids if b in toes]
+    if tagged:
+        return tagged[0]
+    return kids[0] if len(kids) == 1 else -1
 
 
 def _pelvis(skeleton, thighs, where):

@@ -598,7 +598,8 @@ def test_bad_options_raise():
 def test_dataclass_replace_and_repr():
     a = dataclasses.replace(Adaptation(), lock=None)
     assert a.lock is None and "lock=None" in repr(a)
-    assert Adaptation.off() == Adaptation(hips=False, lock=None, feet=None, knee_soften=0.0)
+    assert Adaptation.off() == Adaptation(hips=False, lock=None, feet=None, knee_soften=0.0,
+                                          toes=False)
 
 
 # ------------------------------------------------------------------ the pure-Python reference
@@ -750,3 +751,38 @@ def test_ecs_adaptation_errors():
     w3.create_entity(Mesh(sk), InverseKinematics([IKConstraint("foot-left", "2BIK")]))
     with pytest.raises(ValueError, match="knee_soften"):
         w3.update(DT)
+
+
+def crease(deg=30.0, x0=10.0):
+    """Flat ground up to x = x0, rising at ``deg`` beyond: a crease across +x, 20 m square,
+    5 cm cells."""
+    n, sp = 401, 0.05
+    x = np.arange(n)[:, None] * sp + 0.0 * np.arange(n)[None, :]
+    h = math.tan(math.radians(deg)) * np.maximum(x - x0, 0.0)
+    return Terrain.from_heightfield(h.astype(np.float32), spacing=sp)
+
+
+@pytest.mark.parametrize("toes", [True, False])
+def test_heel_and_toe_contacts_rest_a_foot_across_a_crease(toes):
+    """A foot facing +x with its heel before a crease and its toe beyond it: with toe
+    contacts the foot lies on both (the toe at its rest height over the rising ground);
+    without, it lies on the ankle's flat ground and the toe sinks into the slope."""
+    terrain = crease(30.0)
+    yaw = math.pi / 2                                     # the humanoid faces +z: turned to +x
+    sk = humanoid_skeleton()
+    c = Crowd(sk, 1, terrain=terrain, adaptation=Adaptation(lock=None, hips=False, toes=toes))
+    c.root_rotations[:] = [0.0, math.sin(yaw / 2), 0.0, math.cos(yaw / 2)]
+    c.root_positions[:] = [9.96, 0.0, 10.0]               # ankles 4 cm before the crease
+    c.update(DT)
+    p, q = world(c, sk)
+    heel, toe = p[0, sk.index("LeftFoot")], p[0, sk.index("LeftToeBase")]
+    g_heel, _ = ground_under(terrain, heel[None])
+    g_toe, _ = ground_under(terrain, toe[None])
+    rest_p, _ = sk.forward_kinematics()
+    toe_height = rest_p[sk.index("LeftToeBase"), 1]
+    assert toe[0] > 10.05                                 # the toe is beyond the crease
+    if toes:
+        assert abs((toe - g_toe[0])[1] - toe_height) < 0.01
+        assert (heel - g_heel[0])[1] > 0.9 * rest_p[sk.index("LeftFoot"), 1]
+    else:
+        assert (toe - g_toe[0])[1] < toe_height - 0.02   # sinks into the rising ground

@@ -42,11 +42,12 @@ from .two_bone import NON_FINITE, two_bone_batch
 #: thresholds that release it (hysteresis); ``lock_blend`` (s): the lock weight's ramp
 #: time; ``feet``: 0 the foot's local rotation untouched, 1 ground-relative tilt, 2 Meep's
 #: axis-to-normal (1BSA); ``foot_rate`` (rad/s): the most the tilt changes per second;
-#: ``soften``: the knee's damping zone, as a fraction of the leg's reach; ``dt``: seconds
+#: ``soften``: the knee's damping zone, as a fraction of the leg's reach; ``toes``: a
+#: second contact under each foot's toe (``Rig.toes``), the foot's ground from both; ``dt``: seconds
 #: since the last frame (0: a cut, every state starts again); ``pelvis``: the place in the
 #: FK bone list of the bone the hip drop moves (-1: none, no hip drop).
 Opts = namedtuple("Opts", "hips hip_speed hip_tau lock plant_height plant_speed release_height "
-                          "release_speed lock_blend feet foot_rate soften dt pelvis")
+                          "release_speed lock_blend feet foot_rate soften toes dt pelvis")
 #: Per character (m,) / per character and leg (m, L): ``valid`` the state continues from the
 #: last frame; ``drop`` the hip drop (m, along -up) and ``rate`` its velocity
 #: (m/s); ``prev`` the animated ankle last frame
@@ -68,12 +69,14 @@ def begin(in_view, count, valid, dt):
 
 
 @jit
-def stage_a(k0, k1, w, active, root_p, rig, st, op, up, sc):
-    """Ankle heights, plant detection and lock weights, and one vertical ray per leg."""
-    fkp = sc.fkp[w]
+def stage_a(k0, k1, w, active, lp, root_p, rig, st, op, up, sc):
+    """Ankle heights, plant detection and lock weights, one vertical ray per leg under the
+    ankle (``r1*``) and, with ``toes``, one under the toe (``r2*``)."""
+    fkp, fkr = sc.fkp[w], sc.fkr[w]
     climb, hgt, gx, fresh = sc.climb[w], sc.ad_h[w], sc.ad_x[w], sc.ad_new[w]
     o1, d1, m1 = sc.r1o[w], sc.r1d[w], sc.r1m[w]
-    fk_legs = rig.fk_legs
+    o2, d2, m2 = sc.r2o[w], sc.r2d[w], sc.r2m[w]
+    fk_legs, toes = rig.fk_legs, rig.toes
     L = fk_legs.shape[0]
     ux, uy, uz = up[0], up[1], up[2]
     dt = op.dt
@@ -137,6 +140,19 @@ def stage_a(k0, k1, w, active, root_p, rig, st, op, up, sc):
             o1[s, 0], o1[s, 1], o1[s, 2] = px + 2.0 * limb * ux, py + 2.0 * limb * uy, pz + 2.0 * limb * uz
             d1[s, 0], d1[s, 1], d1[s, 2] = -ux, -uy, -uz
             m1[s] = 3.0 * limb
+            if op.toes:
+                # the toe, moved as the ankle is (a zero-length ray where there is none)
+                t = toes[leg]
+                if t >= 0:
+                    x, y, z = q_rotate(fkr[kk, jc, 0], fkr[kk, jc, 1], fkr[kk, jc, 2],
+                                       fkr[kk, jc, 3], np.float64(lp[i, t, 0]),
+                                       np.float64(lp[i, t, 1]), np.float64(lp[i, t, 2]))
+                    m2[s] = 3.0 * limb
+                else:
+                    x, y, z = 0.0, 0.0, 0.0
+                    m2[s] = 0.0
+                o2[s, 0], o2[s, 1], o2[s, 2] = o1[s, 0] + x, o1[s, 1] + y, o1[s, 2] + z
+                d2[s, 0], d2[s, 1], d2[s, 2] = -ux, -uy, -uz
         st.valid[i] = True
 
 
@@ -161,6 +177,28 @@ def _follow(x, v, goal, dt, tau, speed):
 
 
 @jit
+def _heel_toe_normal(nx, ny, nz, fx, fy, fz, gx, gy, gz, ux, uy, uz):
+    """The foot's ground normal from two contacts: the ankle's ground normal ``n`` across the
+    foot, and along it the chord from the ground under the ankle to the ground under the toe
+    (``f``: ankle to toe, ``g``: ground point to ground point; both rays are vertical, so
+    ``g`` is ``f`` in the ground plane plus the height change).  On planar ground: ``n``."""
+    e = fx * ux + fy * uy + fz * uz
+    fx, fy, fz = fx - e * ux, fy - e * uy, fz - e * uz          # along the foot, level
+    f2 = fx * fx + fy * fy + fz * fz
+    if not f2 > 1e-12:
+        return nx, ny, nz
+    rise = gx * ux + gy * uy + gz * uz
+    tx, ty, tz = fx + rise * ux, fy + rise * uy, fz + rise * uz   # the chord
+    lx, ly, lz = uy * fz - uz * fy, uz * fx - ux * fz, ux * fy - uy * fx   # across, level
+    k = -(nx * lx + ny * ly + nz * lz) / (nx * ux + ny * uy + nz * uz)
+    lx, ly, lz = lx + k * ux, ly + k * uy, lz + k * uz          # across, on the ankle's plane
+    # n = chord x across (up x f = l, so f x l points up)
+    mx, my, mz = ty * lz - tz * ly, tz * lx - tx * lz, tx * ly - ty * lx
+    ln = math.sqrt(mx * mx + my * my + mz * mz)
+    return mx / ln, my / ln, mz / ln
+
+
+@jit
 def _soft_reach(d, da, hi):
     """The damped distance for a target ``d`` from the hip: ``d`` up to ``da``, then
     ``da + ds x / (ds + x)`` (``x = d - da``, ``ds = hi - da``): it approaches ``hi``
@@ -179,7 +217,8 @@ def stage_c(k0, k1, w, active, lr, rig, p2, p1, st, op, up, eps, sc, res):
     off1_ = p1.offset
     fkp, fkr = sc.fkp[w], sc.fkr[w]
     climb, hgt, gx, fresh = sc.climb[w], sc.ad_h[w], sc.ad_x[w], sc.ad_new[w]
-    h1, q1, n1 = sc.r1hit[w], sc.r1pt[w], sc.r1n[w]
+    h1, q1, n1, o1 = sc.r1hit[w], sc.r1pt[w], sc.r1n[w], sc.r1o[w]
+    h2, q2, n2, o2 = sc.r2hit[w], sc.r2pt[w], sc.r2n[w], sc.r2o[w]
     cs, cn = sc.cs[w], sc.cn[w]
     a32, b32, c32, t32 = sc.tb_a[w], sc.tb_b[w], sc.tb_c[w], sc.tb_t[w]
     agr, bgr, alr, blr = sc.tb_agr[w], sc.tb_bgr[w], sc.tb_alr[w], sc.tb_blr[w]
@@ -203,6 +242,11 @@ def stage_c(k0, k1, w, active, lr, rig, p2, p1, st, op, up, eps, sc, res):
             if hit:
                 sx, sy, sz = q1[s, 0], q1[s, 1], q1[s, 2]
                 nx, ny, nz = n1[s, 0], n1[s, 1], n1[s, 2]
+                if op.toes and ground_contact(h2, n2, s, ux, uy, uz):
+                    nx, ny, nz = _heel_toe_normal(nx, ny, nz, o2[s, 0] - o1[s, 0],
+                                                  o2[s, 1] - o1[s, 1], o2[s, 2] - o1[s, 2],
+                                                  q2[s, 0] - sx, q2[s, 1] - sy, q2[s, 2] - sz,
+                                                  ux, uy, uz)
                 cos = max(nx * ux + ny * uy + nz * uz, _MIN_COS)
                 off = off2_[i, leg] if has2[leg] else off1_[i, leg]
                 # straight above the ground point, the animated height along the normal
@@ -463,9 +507,12 @@ def _chunk_hf(k0, k1, w, heights, grid, active, lp, lr, root_p, root_r, rig, p2,
     """One chunk on a height grid: every stage, the rays by ``hf_raycast``."""
     n = (k1 - k0) * rig.legs.shape[0]
     stage_fk(k0, k1, w, active, lp, lr, root_p, root_r, rig, sc)
-    stage_a(k0, k1, w, active, root_p, rig, st, op, up, sc)
+    stage_a(k0, k1, w, active, lp, root_p, rig, st, op, up, sc)
     hf_raycast(heights, grid, sc.r1o[w][:n], sc.r1d[w][:n], sc.r1m[w][:n], sc.r1hit[w][:n],
                sc.r1pt[w][:n], sc.r1n[w][:n], sc.r1t[w][:n])
+    if op.toes:
+        hf_raycast(heights, grid, sc.r2o[w][:n], sc.r2d[w][:n], sc.r2m[w][:n],
+                   sc.r2hit[w][:n], sc.r2pt[w][:n], sc.r2n[w][:n], sc.r2t[w][:n])
     stage_c(k0, k1, w, active, lr, rig, p2, p1, st, op, up, eps, sc, res)
     stage_d(k0, k1, w, active, lp, lr, root_r, rig, p2, p1, st, op, axis, default_axis, up,
             sc, res)

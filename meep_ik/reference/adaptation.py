@@ -164,6 +164,19 @@ def adapted_frame(crowd, dt=None):
             X = add(C, scale(_flat(sub(tuple(state["lock"][i, k]), C), up), lw))
             got, g, n = _ray(terrain, add(X, scale(up, 2.0 * limb)), scale(up, -1.0), 3.0 * limb)
             ok = got and dot(n, up) > 0.0
+            toe = int(crowd._rig.toes[k])
+            if ok and ad.toes and toe >= 0:
+                # the toe moved as the ankle is; the ground along the foot from both contacts
+                Xt = add(X, _rotate(wr[ic], lp[toe]))
+                got_t, gt, nt = _ray(terrain, add(Xt, scale(up, 2.0 * limb)), scale(up, -1.0),
+                                     3.0 * limb)
+                along = _flat(sub(Xt, X), up)
+                if got_t and dot(nt, up) > 0.0 and dot(along, along) > 1e-12:
+                    chord = add(along, scale(up, dot(sub(gt, g), up)))
+                    across = cross(up, along)
+                    across = add(across, scale(up, -dot(n, across) / dot(n, up)))
+                    m_ = cross(chord, across)
+                    n = scale(m_, 1.0 / _length(m_))
             if ok:
                 off = float((crowd.two_bone if has2[k] else crowd.one_bone).offset[i, k])
                 lift = dot(sub(g, X), up) + (h + off) / max(dot(n, up), _MIN_COS)

@@ -18,7 +18,8 @@ make animated characters walk on terrain the clip was not captured on:
 * **knee damping**: a target near full extension is approached softly (soft IK), above
   the animation's own extension only;
 * **heel and toe contacts**: a second ray under the toe; the foot lies along the ground
-  from the heel's contact to the toe's.
+  from the heel's contact to the toe's;
+* **leaning** (off by default): the upper body leans into the slope.
 
 Every option can be turned off; the defaults are what a walking crowd needs.
 """
@@ -62,7 +63,9 @@ class Adaptation:
     vertical ray under each foot's toe (its child bone tagged as a toe, or its only child;
     legs without one keep the single contact): the foot's ground is then the ankle's normal
     across the foot and the chord from the heel's ground to the toe's along it, so a foot
-    across a crease rests on both (on planar ground nothing changes).
+    across a crease rests on both (on planar ground nothing changes).  ``lean`` (0 to 1,
+    default 0: off): the upper body (the pelvis's children on no leg) leans into the slope
+    by that fraction of the feet's ground slope, turning at most ``foot_rate``.
     """
 
     hips: bool = True
@@ -78,6 +81,7 @@ class Adaptation:
     foot_rate: float = 10.0
     knee_soften: float = 0.02
     toes: bool = True
+    lean: float = 0.0
 
     def __post_init__(self):
         V.flag("hips", self.hips)
@@ -86,6 +90,7 @@ class Adaptation:
                      "release_height", "release_speed", "lock_blend", "foot_rate"):
             V.real(name, getattr(self, name), minimum=0.0)
         V.real("knee_soften", self.knee_soften, minimum=0.0, maximum=1.0)
+        V.real("lean", self.lean, minimum=0.0, maximum=1.0)
         if self.lock not in _LOCK:
             raise ValueError(f"lock: expected 'auto', 'channels' or None, got {self.lock!r}")
         if self.feet not in _FEET:
@@ -104,7 +109,8 @@ class Adaptation:
                     _LOCK[self.lock], float(self.plant_height), float(self.plant_speed),
                     float(self.release_height), float(self.release_speed),
                     float(self.lock_blend), _FEET[self.feet], float(self.foot_rate),
-                    float(self.knee_soften), bool(self.toes), float(dt), int(pelvis))
+                    float(self.knee_soften), bool(self.toes), float(self.lean), float(dt),
+                    int(pelvis))
 
     @classmethod
     def off(cls):

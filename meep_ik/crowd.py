@@ -203,8 +203,18 @@ class Crowd:
         rest_axis = np.ascontiguousarray(skeleton.rest_local_axes(self._up)[legs_arr[:, 2]])
         rest_foot = np.ascontiguousarray(skeleton.rest_world()[1][legs_arr[:, 2]])
         toes = np.array([_toe(skeleton, f) for f in legs_arr[:, 2]], np.int64)
+        pelvis = _pelvis(skeleton, legs_arr[:, 0], where)
+        on_legs = set()
+        for ch in chains:
+            b = ch[0]
+            while b >= 0:
+                on_legs.add(b)
+                b = int(skeleton.parents[b])
+        lean = np.array([b for b in range(len(skeleton)) if pelvis >= 0
+                         and int(skeleton.parents[b]) == fk_bones[pelvis] and b not in on_legs],
+                        np.int64)
         self._rig = _K.Rig(fk_bones, fk_parent, legs_arr, fk_legs, has2, has1, rest_axis,
-                           rest_foot, toes)
+                           rest_foot, toes, lean)
         self.terrain = terrain
         self.eps = V.real("eps", eps, minimum=0.0)
         self.soften = V.real("soften", soften, minimum=0.0, maximum=1.0)
@@ -215,7 +225,7 @@ class Crowd:
             raise ValueError("soften: the adapted frame damps the knee by "
                              "Adaptation(knee_soften=...); pass soften=0 (or adaptation=None)")
         self._adaptation = adaptation
-        self._pelvis = _pelvis(skeleton, legs_arr[:, 0], where)
+        self._pelvis = pelvis
         if adaptation is not None and adaptation.hips and self._pelvis < 0:
             raise ValueError("adaptation: hips=True needs a bone above every thigh (the pelvis) "
                              "to lower; these legs have none: pass Adaptation(hips=False)")
@@ -261,7 +271,7 @@ class Crowd:
                               z((cap, L), np.float32), z((cap, L), np.bool_))
         t["state"] = _A.State(z(cap, np.bool_), z(cap), z(cap), z((cap, L, 3)), z((cap, L)),
                               z((cap, L), np.bool_), z((cap, L, 3)), z((cap, L)),
-                              z((cap, L, 4)), z((cap, L), np.bool_))
+                              z((cap, L, 4)), z((cap, L), np.bool_), z((cap, 4)))
         t["active"] = np.zeros(cap, np.int64)
         c = self._count
         for k, a in self._t.items():
@@ -307,6 +317,7 @@ class Crowd:
         for a in t["res"] + t["state"]:
             a[rows] = 0
         t["state"].tilt[rows, :, 3] = 1.0
+        t["state"].lean[rows, 3] = 1.0
         self._count = c + n
         return np.arange(c, c + n)
 

@@ -622,8 +622,9 @@ def assert_matches_reference(c, dt, ref):
 
 
 @needs_cmu
-@pytest.mark.parametrize("options", [{}, dict(feet="align", lock="channels"),
-                                     dict(hip_smoothing=0.0, knee_soften=0.0, feet=None)])
+@pytest.mark.parametrize("options", [{}, dict(feet="align", lock="channels", lean=0.5),
+                                     dict(hip_smoothing=0.0, knee_soften=0.0, feet=None,
+                                          toes=False)])
 def test_equals_the_reference_frame_on_the_walk(options):
     from meep_ik.reference.adaptation import adapted_frame
 
@@ -659,7 +660,7 @@ def test_equals_the_reference_on_rough_ground(seed, feet):
 
     terrain = kinked(30.0)
     c, sk, rng, xz = adapted_scene(6, terrain, seed=seed % 1000,
-                                   adaptation=Adaptation(feet=feet, foot_rate=3.0))
+                                   adaptation=Adaptation(feet=feet, foot_rate=3.0, lean=0.7))
     xz[:] = rng.uniform(48.0, 52.0, xz.shape)
     c.one_bone.strength = rng.uniform(0.0, 1.0, (6, 2))
     c.two_bone.limit = rng.uniform(0.1, 3.5, (6, 2))
@@ -786,3 +787,32 @@ def test_heel_and_toe_contacts_rest_a_foot_across_a_crease(toes):
         assert (heel - g_heel[0])[1] > 0.9 * rest_p[sk.index("LeftFoot"), 1]
     else:
         assert (toe - g_toe[0])[1] < toe_height - 0.02   # sinks into the rising ground
+
+
+@pytest.mark.parametrize("lean", [0.0, 0.5])
+def test_lean_into_the_slope(lean):
+    """Uphill the upper body leans forward into the slope by ``lean`` x its angle (the
+    humanoid faces +z; the slope rises along +x: turned to face +x)."""
+    terrain, _ = slope(20)
+    sk = humanoid_skeleton()
+    c = Crowd(sk, 1, terrain=terrain, adaptation=Adaptation(lock=None, lean=lean, foot_rate=1e3))
+    yaw = math.pi / 2
+    c.root_rotations[:] = [0.0, math.sin(yaw / 2), 0.0, math.cos(yaw / 2)]
+    g, _ = ground_under(terrain, np.array([[50.0, 0.0, 50.0]]))
+    c.root_positions[:] = g
+    for _ in range(3):
+        c.update(DT)
+    spine, head = sk.index("Spine"), sk.index("Head")
+    p_out, _ = world(c, sk)
+    p_in, _ = world(c, sk, pose=False)
+    d_out = p_out[0, head] - p_out[0, spine]
+    d_in = p_in[0, head] - p_in[0, spine]
+    tilt = math.degrees(math.atan2(d_out[0], d_out[1]) - math.atan2(d_in[0], d_in[1]))
+    assert tilt == pytest.approx(20.0 * lean, abs=0.05)    # forward (+x) = uphill
+    # the legs do not move with the upper body
+    feet = [sk.index("LeftFoot"), sk.index("RightFoot")]
+    ref = Crowd(sk, 1, terrain=terrain, adaptation=Adaptation(lock=None))
+    ref.root_rotations[:], ref.root_positions[:] = c.root_rotations, c.root_positions
+    for _ in range(3):
+        ref.update(DT)
+    np.testing.assert_allclose(world(ref, sk)[0][0, feet], p_out[0, feet], atol=1e-6)

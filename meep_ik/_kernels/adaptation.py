@@ -43,19 +43,22 @@ from .two_bone import NON_FINITE, two_bone_batch
 #: time; ``feet``: 0 the foot's local rotation untouched, 1 ground-relative tilt, 2 Meep's
 #: axis-to-normal (1BSA); ``foot_rate`` (rad/s): the most the tilt changes per second;
 #: ``soften``: the knee's damping zone, as a fraction of the leg's reach; ``toes``: a
-#: second contact under each foot's toe (``Rig.toes``), the foot's ground from both; ``dt``: seconds
+#: second contact under each foot's toe (``Rig.toes``), the foot's ground from both;
+#: ``lean``: the fraction of the ground's slope the upper body (``Rig.lean``) leans into
+#: (0: none), turning at most ``foot_rate``; ``dt``: seconds
 #: since the last frame (0: a cut, every state starts again); ``pelvis``: the place in the
 #: FK bone list of the bone the hip drop moves (-1: none, no hip drop).
 Opts = namedtuple("Opts", "hips hip_speed hip_tau lock plant_height plant_speed release_height "
-                          "release_speed lock_blend feet foot_rate soften toes dt pelvis")
+                          "release_speed lock_blend feet foot_rate soften toes lean dt pelvis")
 #: Per character (m,) / per character and leg (m, L): ``valid`` the state continues from the
 #: last frame; ``drop`` the hip drop (m, along -up) and ``rate`` its velocity
 #: (m/s); ``prev`` the animated ankle last frame
 #: (world, (m, L, 3)); ``low`` its lowest height above the floor so far; ``planted`` the
 #: plant detector's state; ``lock`` the locked ankle position ((m, L, 3) world); ``lockw``
 #: the lock weight in [0, 1]; ``tilt`` the foot tilt last frame ((m, L, 4)); ``channel``
-#: the caller's plant channels (``lock`` 2).
-State = namedtuple("State", "valid drop rate prev low planted lock lockw tilt channel")
+#: the caller's plant channels (``lock`` 2); ``lean`` the upper body's lean last frame
+#: ((m, 4)).
+State = namedtuple("State", "valid drop rate prev low planted lock lockw tilt channel lean")
 
 _MIN_COS = 0.2       # ground steeper than ~78 degrees is measured as if it were that steep
 
@@ -476,18 +479,52 @@ def _axis_angle(x, y, z, angle):
 
 @jit
 def stage_e(k0, k1, w, active, lp, lr, root_r, rig, st, op, up, sc, pose_p, pose_r, res):
-    """The output pose (``crowd.stage_e``), the pelvis lowered by the hip drop (its local
-    position moved by the drop, turned into its parent's frame)."""
+    """The output pose (``crowd.stage_e``), the upper body leaned into the slope, the
+    pelvis lowered by the hip drop (its local position moved by the drop, turned into its
+    parent's frame)."""
     crowd_stage_e(k0, k1, w, active, lp, lr, rig, sc, pose_p, pose_r, res)
     if op.pelvis < 0:
         return
-    fkr = sc.fkr[w]
+    fkr, cn, fresh = sc.fkr[w], sc.cn[w], sc.ad_new[w]
     j = op.pelvis
     b = rig.fk_bones[j]
     pj = rig.fk_parent[j]
+    L = rig.legs.shape[0]
     ux, uy, uz = up[0], up[1], up[2]
+    lean_on = op.lean > 0.0 and rig.lean.shape[0] > 0
+    turn = op.foot_rate * op.dt
     for kk in range(k1 - k0):
         i = active[k0 + kk]
+        if lean_on:
+            # the upper body leans into the slope: up turned toward the uphill side of the
+            # feet's mean ground normal by lean x its slope angle, at most foot_rate
+            nx = ny = nz = 0.0
+            for leg in range(L):
+                if res.hit[i, leg]:
+                    s = kk * L + leg
+                    nx, ny, nz = nx + cn[s, 0], ny + cn[s, 1], nz + cn[s, 2]
+            e = nx * ux + ny * uy + nz * uz
+            hx, hy, hz = nx - e * ux, ny - e * uy, nz - e * uz       # downhill, level
+            sh = math.sqrt(hx * hx + hy * hy + hz * hz)
+            ang = op.lean * math.atan2(sh, e) if sh > 0.0 and e > 0.0 else 0.0
+            qx, qy, qz, qw = _axis_angle(hy * uz - hz * uy, hz * ux - hx * uz, hx * uy - hy * ux,
+                                         ang)
+            if not fresh[kk] and turn < math.pi:
+                qx, qy, qz, qw = _limit_turn(st.lean[i, 0], st.lean[i, 1], st.lean[i, 2],
+                                             st.lean[i, 3], qx, qy, qz, qw,
+                                             math.cos(0.5 * turn), math.sin(0.5 * turn))
+            st.lean[i, 0], st.lean[i, 1], st.lean[i, 2], st.lean[i, 3] = qx, qy, qz, qw
+            # in the pelvis's frame: local' = P^-1 Q P local
+            px, py, pz, pw = fkr[kk, j, 0], fkr[kk, j, 1], fkr[kk, j, 2], fkr[kk, j, 3]
+            bx, by, bz, bw = q_mul(qx, qy, qz, qw, px, py, pz, pw)
+            ax, ay, az, aw = q_mul(-px, -py, -pz, pw, bx, by, bz, bw)
+            for c in rig.lean:
+                x0, y0, z0, w0 = _used32(lr[i, c, 0], lr[i, c, 1], lr[i, c, 2], lr[i, c, 3])
+                x, y, z, ww = q_mul(ax, ay, az, aw, np.float64(x0), np.float64(y0),
+                                    np.float64(z0), np.float64(w0))
+                n = math.sqrt(x * x + y * y + z * z + ww * ww)
+                pose_r[i, c, 0], pose_r[i, c, 1] = np.float32(x / n), np.float32(y / n)
+                pose_r[i, c, 2], pose_r[i, c, 3] = np.float32(z / n), np.float32(ww / n)
         d = st.drop[i]
         if d == 0.0:
             continue

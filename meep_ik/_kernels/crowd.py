@@ -41,9 +41,11 @@ CHUNK = 256          # characters per chunk: ~0.2 MB of scratch per worker (L2-r
 #: after its parent; ``fk_parent``: the parent's place in that list, -1 for a root), each
 #: leg's thigh / shin / foot as bone indices (``legs`` (L, 3)) and as places in the list
 #: (``fk_legs``), which solvers each leg has, each foot's rest-pose up axis (float32,
-#: bone-local) and rest world rotation, and each foot's toe bone (``toes`` (L,), -1: none;
-#: read by the terrain adaptation only).
-Rig = namedtuple("Rig", "fk_bones fk_parent legs fk_legs has2 has1 rest_axis rest_foot toes")
+#: bone-local) and rest world rotation, each foot's toe bone (``toes`` (L,), -1: none) and
+#: the pelvis's children that are on no leg (``lean``: the upper body), the last two read by
+#: the terrain adaptation only.
+Rig = namedtuple("Rig", "fk_bones fk_parent legs fk_legs has2 has1 rest_axis rest_foot toes "
+                        "lean")
 #: One solver's per-leg parameters, each (m, L) float64.
 Params = namedtuple("Params", "offset dmin dmax strength limit")
 #: Per-leg results of the last frame, (m, L) (``point`` / ``normal`` (m, L, 3)).

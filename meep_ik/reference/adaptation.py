@@ -96,7 +96,9 @@ def adapted_frame(crowd, dt=None):
     m, L = len(crowd), len(legs)
     st0 = crowd._t["state"]
     state = {k: np.array(getattr(st0, k)[:m]) for k in
-             ("valid", "drop", "rate", "prev", "low", "planted", "lock", "lockw", "tilt")}
+             ("valid", "drop", "rate", "prev", "low", "planted", "lock", "lockw", "tilt",
+              "lean")}
+    lean_bones = [int(b) for b in crowd._rig.lean]
     channel = st0.channel[:m]
     rotations = np.array(crowd.pose_rotations, np.float64)
     positions = np.array(crowd.pose_positions, np.float64)
@@ -277,6 +279,24 @@ def adapted_frame(crowd, dt=None):
                     out_rot[ic] = align_bone(c_old, axis, n, strength, min(limit1, math.pi),
                                              b_world)
                     written1[i, k] = True
+        if pelvis >= 0 and ad.lean > 0.0 and lean_bones:
+            nsum = (0.0, 0.0, 0.0)
+            for k in range(L):
+                if per[k][3]:
+                    nsum = add(nsum, per[k][2])
+            level = _flat(nsum, up)
+            sh, e = _length(level), dot(nsum, up)
+            q = (0.0, 0.0, 0.0, 1.0)
+            if sh > 0.0 and e > 0.0:
+                q = _tilt(up, scale(add(scale(up, e), scale(level, -1.0)), 1.0 / _length(nsum)),
+                          ad.lean)
+            if not fresh and turn < math.pi:
+                q = _toward(tuple(state["lean"][i]), q, turn)
+            state["lean"][i] = q
+            P = wr[pelvis]
+            a = qmul(qconj(P), qmul(q, P))
+            for c in lean_bones:
+                out_rot[c] = qnormalize(qmul(a, qnormalize(lr[c])))
         if pelvis >= 0 and drop != 0.0:
             pp = parents[pelvis]
             par = wr[pp] if pp >= 0 else qnormalize(root_r)

@@ -465,6 +465,11 @@ class Crowd:
             raise ValueError(self._message(code, i, where, solver))
         st = t["state"]
         if ad is not None:
+            code, i, where, solver = _A.unused_settings(
+                t["in_view"], c, rig, self._p2, self._p1, _DEFAULTS["distance_min"],
+                _DEFAULTS["distance_max"])
+            if code:
+                raise ValueError(self._unused_message(code, i, where, solver))
             _A.begin(t["in_view"], c, st.valid, 0.0 if dt is None else dt)
         if na == 0:
             return
@@ -532,6 +537,18 @@ class Crowd:
                 _A.stage_d(k0, k1, 0, active, lp, lr, rr, rig, p2, p1, st, op, axis,
                            default_axis, up, sc, res)
                 _A.stage_e(k0, k1, 0, active, lp, lr, rr, rig, st, op, up, sc, pp, pr, res)
+
+    def _unused_message(self, code, i, where, solver):
+        table = ("two_bone", "one_bone")[solver]
+        leg = f"leg {where} ({self._legs[where]!r}), {table} ({_SOLVER_NAME[solver]})"
+        if code == _A.UNUSED_WINDOW:
+            return (f"character {i}, {leg}: distance_min / distance_max are not read by the "
+                    "terrain-adapted frame (it places every foot over the ground, no hover "
+                    f"window): leave them at ({_DEFAULTS['distance_min']}, "
+                    f"{_DEFAULTS['distance_max']}), or use Crowd(adaptation=None)")
+        return (f"character {i}, {leg}: offset differs from the leg's two_bone.offset; the "
+                "adapted frame places the foot by its leg's (the sole's lift): set both to the "
+                "same value, or use Crowd(adaptation=None)")
 
     def _message(self, code, i, where, solver):
         sk = self._skeleton

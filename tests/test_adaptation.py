@@ -816,3 +816,21 @@ def test_lean_into_the_slope(lean):
     for _ in range(3):
         ref.update(DT)
     np.testing.assert_allclose(world(ref, sk)[0][0, feet], p_out[0, feet], atol=1e-6)
+
+
+def test_settings_the_adapted_frame_does_not_read_raise():
+    sk = humanoid_skeleton()
+    c = Crowd(sk, 3, terrain=slope(0)[0])
+    c.update(DT)
+    c.two_bone.distance_max[1, 0] = 0.3
+    with pytest.raises(ValueError, match=r"character 1, leg 0 .*two_bone.*distance_min"):
+        c.update(DT)
+    c.two_bone.distance_max = 0.1
+    c.one_bone.offset[2, 1] = 0.06
+    with pytest.raises(ValueError, match=r"character 2, leg 1 .*one_bone.*offset differs"):
+        c.update(DT)
+    c.two_bone.offset[2, 1] = 0.06                        # the same lift on both: fine
+    c.update(DT)
+    c.in_view[1] = False
+    c.two_bone.distance_min[1, 1] = 0.05                  # out of view: not read
+    c.update(DT)

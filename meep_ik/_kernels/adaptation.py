@@ -63,6 +63,31 @@ State = namedtuple("State", "valid drop rate prev low planted lock lockw tilt ch
 _MIN_COS = 0.2       # ground steeper than ~78 degrees is measured as if it were that steep
 
 
+UNUSED_WINDOW = 1   # a distance window set: the adapted frame has none
+UNUSED_OFFSET = 2   # a 1BSA offset other than its leg's 2BIK offset: the leg's is used
+
+
+@jit
+def unused_settings(in_view, count, rig, p2, p1, dmin0, dmax0):
+    """The first setting of an in-view character that the adapted frame would not read:
+    ``(code, character, leg, solver)`` (code 0: none; solver 0: 2BIK, 1: 1BSA)."""
+    has2, has1 = rig.has2, rig.has1
+    L = has2.shape[0]
+    for i in range(count):
+        if not in_view[i]:
+            continue
+        for leg in range(L):
+            for solver in range(2):
+                if not (has2[leg] if solver == 0 else has1[leg]):
+                    continue
+                p = p2 if solver == 0 else p1
+                if p.dmin[i, leg] != dmin0 or p.dmax[i, leg] != dmax0:
+                    return UNUSED_WINDOW, i, leg, solver
+            if has2[leg] and has1[leg] and p1.offset[i, leg] != p2.offset[i, leg]:
+                return UNUSED_OFFSET, i, leg, 1
+    return 0, 0, 0, 0
+
+
 @jit
 def begin(in_view, count, valid, dt):
     """Before a frame: a character out of view (or every one, for a cut, ``dt`` 0) starts

@@ -72,18 +72,18 @@ def unused_settings(in_view, count, rig, p2, p1, dmin0, dmax0):
     """The first setting of an in-view character that the adapted frame would not read:
     ``(code, character, leg, solver)`` (code 0: none; solver 0: 2BIK, 1: 1BSA)."""
     has2, has1 = rig.has2, rig.has1
+    lo2, hi2, off2 = p2.dmin, p2.dmax, p2.offset
+    lo1, hi1, off1 = p1.dmin, p1.dmax, p1.offset
     L = has2.shape[0]
     for i in range(count):
         if not in_view[i]:
             continue
         for leg in range(L):
-            for solver in range(2):
-                if not (has2[leg] if solver == 0 else has1[leg]):
-                    continue
-                p = p2 if solver == 0 else p1
-                if p.dmin[i, leg] != dmin0 or p.dmax[i, leg] != dmax0:
-                    return UNUSED_WINDOW, i, leg, solver
-            if has2[leg] and has1[leg] and p1.offset[i, leg] != p2.offset[i, leg]:
+            if has2[leg] and (lo2[i, leg] != dmin0 or hi2[i, leg] != dmax0):
+                return UNUSED_WINDOW, i, leg, 0
+            if has1[leg] and (lo1[i, leg] != dmin0 or hi1[i, leg] != dmax0):
+                return UNUSED_WINDOW, i, leg, 1
+            if has2[leg] and has1[leg] and off1[i, leg] != off2[i, leg]:
                 return UNUSED_OFFSET, i, leg, 1
     return 0, 0, 0, 0
 

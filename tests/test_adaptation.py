@@ -834,3 +834,42 @@ def test_settings_the_adapted_frame_does_not_read_raise():
     c.in_view[1] = False
     c.two_bone.distance_min[1, 1] = 0.05                  # out of view: not read
     c.update(DT)
+
+
+@pytest.mark.parametrize("deg", [15, 30])
+def test_placement_moves_feet_straight_up_or_down(deg):
+    """A foot below or above a slope is moved to it with no sideways component (Meep's frame
+    moves a penetrating foot along the normal: downhill by d sin cos)."""
+    terrain, _ = slope(deg)
+    sk = humanoid_skeleton()
+    c = Crowd(sk, 5, terrain=terrain, adaptation=Adaptation(lock=None, hips=False, toes=False))
+    x = np.linspace(48.0, 52.0, 5)
+    g, _ = ground_under(terrain, np.c_[x, np.zeros(5), np.full(5, 50.0)])
+    c.root_positions[:] = g + [0.0, 0.0, 0.0]
+    c.root_positions[:, 1] += np.linspace(-0.15, 0.15, 5)          # floors off the ground
+    c.update(DT)
+    feet = [sk.index("LeftFoot"), sk.index("RightFoot")]
+    p_out, _ = world(c, sk)
+    p_in, _ = world(c, sk, pose=False)
+    moved = p_out[:, feet] - p_in[:, feet]
+    assert np.abs(moved[..., 1]).max() > 0.05                      # they did move
+    assert np.abs(moved[..., [0, 2]]).max() <= 1e-5               # straight up or down
+
+
+def test_plant_thresholds_decide_which_feet_lock():
+    """A foot slower than plant_speed and low enough plants; one faster does not, nor one
+    higher than plant_height above its lowest."""
+    terrain, _ = slope(0)
+    sk = humanoid_skeleton()
+    c = Crowd(sk, 3, terrain=terrain, adaptation=Adaptation(plant_height=0.03, plant_speed=0.3))
+    c.root_positions[:] = [[10.0, 0.0, 10.0], [20.0, 0.0, 10.0], [30.0, 0.0, 10.0]]
+    c.update(DT)
+    lift = np.zeros(3, np.float32)
+    for f in range(4):
+        c.root_positions[1, 0] += 0.4 * DT                          # 0.4 m/s: too fast
+        c.root_positions[0, 0] += 0.2 * DT                          # 0.2 m/s: plants
+        if f == 0:
+            lift[2] = 0.05                                          # 5 cm up: too high
+        c.animated_positions[2, 0, 1] = sk.rest_positions[0, 1] + lift[2]
+        c.update(DT)
+    assert c.results.planted.tolist() == [[True, True], [False, False], [False, False]]

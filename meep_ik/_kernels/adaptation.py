@@ -28,11 +28,12 @@ from numba import prange
 from ._jit import jit, jit_parallel
 from ._llvm import flush_denormals, restore_fp_mode
 from .crowd import CHUNK, _clamp_delta, _default_axis, _unit_root, _used32, leg_fk, stage_fk
+from .crowd import stage_two_bone
 from .crowd import stage_e as crowd_stage_e
 from .heightfield import hf_raycast
 from .one_bone import align_serial, ground_contact
 from .quat import q_from_unit_vectors, q_mul, q_rotate
-from .two_bone import NON_FINITE, two_bone_batch
+from .two_bone import NON_FINITE
 
 #: Options, scalars.  ``hips``: lower the pelvis; ``hip_speed`` (m/s) its most change per
 #: second, ``hip_tau`` (s) its smoothing time constant; ``lock``: 0 off, 1 plants detected
@@ -243,17 +244,14 @@ def stage_c(k0, k1, w, active, lr, rig, p2, p1, st, op, up, eps, sc, res):
     """Targets, the hip drop, the knee damping and the two-bone batch."""
     off2_, lo2_, hi2_, st2_, lim2_ = p2
     off1_ = p1.offset
-    fkp, fkr = sc.fkp[w], sc.fkr[w]
+    fkp = sc.fkp[w]
     climb, hgt, gx, fresh = sc.climb[w], sc.ad_h[w], sc.ad_x[w], sc.ad_new[w]
     h1, q1, n1, o1 = sc.r1hit[w], sc.r1pt[w], sc.r1n[w], sc.r1o[w]
     h2, q2, n2, o2 = sc.r2hit[w], sc.r2pt[w], sc.r2n[w], sc.r2o[w]
     cs, cn = sc.cs[w], sc.cn[w]
-    a32, b32, c32, t32 = sc.tb_a[w], sc.tb_b[w], sc.tb_c[w], sc.tb_t[w]
-    agr, bgr, alr, blr = sc.tb_agr[w], sc.tb_bgr[w], sc.tb_alr[w], sc.tb_blr[w]
-    alr0, blr0, w2, st_ = sc.tb_alr0[w], sc.tb_blr0[w], sc.tb_w[w], sc.tb_st[w]
+    t32, w2 = sc.tb_t[w], sc.tb_w[w]
     legs, fk_legs, has2 = rig.legs, rig.fk_legs, rig.has2
     L = legs.shape[0]
-    n = (k1 - k0) * L
     ux, uy, uz = up[0], up[1], up[2]
     f32 = np.float32
     dt = op.dt
@@ -324,9 +322,8 @@ def stage_c(k0, k1, w, active, lr, rig, p2, p1, st, op, up, eps, sc, res):
         st.drop[i] = drop
         for leg in range(L):
             s = kk * L + leg
-            ja, jb, jc = fk_legs[leg, 0], fk_legs[leg, 1], fk_legs[leg, 2]
+            ja, jc = fk_legs[leg, 0], fk_legs[leg, 2]
             ax, ay, az = fkp[kk, ja, 0], fkp[kk, ja, 1], fkp[kk, ja, 2]
-            bx, by, bz = fkp[kk, jb, 0], fkp[kk, jb, 1], fkp[kk, jb, 2]
             cx, cy, cz = fkp[kk, jc, 0], fkp[kk, jc, 1], fkp[kk, jc, 2]
             # the target from the lowered hip, damped near full extension
             ex, ey, ez = cs[s, 0] - ax + drop * ux, cs[s, 1] - ay + drop * uy, cs[s, 2] - az + drop * uz
@@ -351,24 +348,8 @@ def stage_c(k0, k1, w, active, lr, rig, p2, p1, st, op, up, eps, sc, res):
                 if st.planted[i, leg] and d > hi + 1e-4 and op.lock == 1:
                     st.planted[i, leg] = False
             w2[s] = f32(st2_[i, leg] * res.inf2[i, leg]) if has2[leg] else f32(0.0)
-            a32[s, 0], a32[s, 1], a32[s, 2] = f32(0.0), f32(0.0), f32(0.0)
-            b32[s, 0], b32[s, 1], b32[s, 2] = f32(bx - ax), f32(by - ay), f32(bz - az)
-            c32[s, 0], c32[s, 1], c32[s, 2] = f32(cx - ax), f32(cy - ay), f32(cz - az)
             t32[s, 0], t32[s, 1], t32[s, 2] = f32(ex), f32(ey), f32(ez)
-            for c in range(4):
-                agr[s, c] = f32(fkr[kk, ja, c])
-                bgr[s, c] = f32(fkr[kk, jb, c])
-            a = legs[leg, 0]
-            qa = _used32(lr[i, a, 0], lr[i, a, 1], lr[i, a, 2], lr[i, a, 3])
-            b = legs[leg, 1]
-            qb = _used32(lr[i, b, 0], lr[i, b, 1], lr[i, b, 2], lr[i, b, 3])
-            for c in range(4):
-                alr0[s, c] = qa[c]
-                alr[s, c] = qa[c]
-                blr0[s, c] = qb[c]
-                blr[s, c] = qb[c]
-    two_bone_batch(a32[:n], b32[:n], c32[:n], t32[:n], a32[:n], False, eps, f32(0.0), w2[:n],
-                   agr[:n], bgr[:n], alr[:n], blr[:n], st_[:n], None)
+    stage_two_bone(k0, k1, w, active, lr, rig, eps, f32(0.0), sc)
 
 
 @jit

@@ -349,17 +349,14 @@ def stage_c(k0, k1, w, active, lr, rig, p1, p2, up, eps, soften, sc, res):
     """The contacts (contact_finish) and the two-bone batch for active characters ``k0:k1``."""
     off2_, lo2_, hi2_, st2_, lim2_ = p2
     off1_, lo1_, hi1_, st1_, lim1_ = p1
-    fkp, fkr = sc.fkp[w], sc.fkr[w]
+    fkp = sc.fkp[w]
     climb, inf1 = sc.climb[w], sc.inf1[w]
     h1, q1, n1 = sc.r1hit[w], sc.r1pt[w], sc.r1n[w]
     h2, q2, n2 = sc.r2hit[w], sc.r2pt[w], sc.r2n[w]
     cs, cn = sc.cs[w], sc.cn[w]
-    a32, b32, c32, t32 = sc.tb_a[w], sc.tb_b[w], sc.tb_c[w], sc.tb_t[w]
-    agr, bgr, alr, blr = sc.tb_agr[w], sc.tb_bgr[w], sc.tb_alr[w], sc.tb_blr[w]
-    alr0, blr0, w2, st = sc.tb_alr0[w], sc.tb_blr0[w], sc.tb_w[w], sc.tb_st[w]
+    t32, w2 = sc.tb_t[w], sc.tb_w[w]
     legs, fk_legs, has2 = rig.legs, rig.fk_legs, rig.has2
     L = legs.shape[0]
-    n = (k1 - k0) * L
     ux, uy, uz = up[0], up[1], up[2]
     f32 = np.float32
     # C: contacts (contact_finish) and the two-bone inputs, recentred on the hip so a
@@ -405,10 +402,35 @@ def stage_c(k0, k1, w, active, lr, rig, p1, p2, up, eps, soften, sc, res):
                     + math.sqrt(e2x * e2x + e2y * e2y + e2z * e2z))
             ok = 1.0 if limb > 1e-6 else 0.0
             w2[s] = f32(st2_[i, leg] * infl * ok) if has2[leg] else f32(0.0)
-            a32[s, 0], a32[s, 1], a32[s, 2] = f32(0.0), f32(0.0), f32(0.0)
-            b32[s, 0], b32[s, 1], b32[s, 2] = f32(e1x), f32(e1y), f32(e1z)
-            c32[s, 0], c32[s, 1], c32[s, 2] = f32(cx - ax_), f32(cy - ay_), f32(cz - az_)
             t32[s, 0], t32[s, 1], t32[s, 2] = f32(tx - ax_), f32(ty - ay_), f32(tz - az_)
+    stage_two_bone(k0, k1, w, active, lr, rig, eps, soften, sc)
+
+
+@jit
+def stage_two_bone(k0, k1, w, active, lr, rig, eps, soften, sc):
+    """The two-bone batch of active characters ``k0:k1``, each leg recentred on its hip A
+    (``tb_t`` / ``tb_w``, its target and weight, written before): the bones from forward
+    kinematics, the animated local rotations (kept in ``tb_alr0`` / ``tb_blr0`` for the
+    limits)."""
+    fkp, fkr = sc.fkp[w], sc.fkr[w]
+    a32, b32, c32, t32 = sc.tb_a[w], sc.tb_b[w], sc.tb_c[w], sc.tb_t[w]
+    agr, bgr, alr, blr = sc.tb_agr[w], sc.tb_bgr[w], sc.tb_alr[w], sc.tb_blr[w]
+    alr0, blr0, w2, st = sc.tb_alr0[w], sc.tb_blr0[w], sc.tb_w[w], sc.tb_st[w]
+    legs, fk_legs = rig.legs, rig.fk_legs
+    L = legs.shape[0]
+    n = (k1 - k0) * L
+    f32 = np.float32
+    for kk in range(k1 - k0):
+        i = active[k0 + kk]
+        for leg in range(L):
+            s = kk * L + leg
+            ja, jb, jc = fk_legs[leg, 0], fk_legs[leg, 1], fk_legs[leg, 2]
+            ax, ay, az = fkp[kk, ja, 0], fkp[kk, ja, 1], fkp[kk, ja, 2]
+            a32[s, 0], a32[s, 1], a32[s, 2] = f32(0.0), f32(0.0), f32(0.0)
+            b32[s, 0], b32[s, 1], b32[s, 2] = (f32(fkp[kk, jb, 0] - ax), f32(fkp[kk, jb, 1] - ay),
+                                               f32(fkp[kk, jb, 2] - az))
+            c32[s, 0], c32[s, 1], c32[s, 2] = (f32(fkp[kk, jc, 0] - ax), f32(fkp[kk, jc, 1] - ay),
+                                               f32(fkp[kk, jc, 2] - az))
             for c in range(4):
                 agr[s, c] = f32(fkr[kk, ja, c])
                 bgr[s, c] = f32(fkr[kk, jb, c])

@@ -18,20 +18,23 @@ process running several worlds pays it in each for edits made in any).
   constraint also keeps the value in ``_gen``, so only the entities holding it are redone.
 * ``params``: a constraint's ``offset``, ``distance``, ``strength`` or ``limit`` (only the
   per-problem parameter arrays are rebuilt).
+* ``lists``: an ``InverseKinematics.constraints`` list changed (appended to, an item set or
+  deleted, sorted, ... or the attribute assigned): the system compares the lists' contents
+  with what it cached, element by element, only then.
 
 What is not counted is read every update: the animated pose values, ``Mesh.position`` /
-``rotation``, ``World.terrain``, and the contents of ``InverseKinematics.constraints`` (a plain
-list: the system compares it with what it cached, element by element).
+``rotation``, ``World.terrain``.
 """
 
-__all__ = ["EPOCH", "touch_world", "touch_view", "touch_buffers", "touch_fields", "touch_params"]
+__all__ = ["EPOCH", "touch_world", "touch_view", "touch_buffers", "touch_fields", "touch_params",
+           "touch_lists"]
 
 
 class _Counters:
-    __slots__ = ("world", "view", "buffers", "fields", "params")
+    __slots__ = ("world", "view", "buffers", "fields", "params", "lists")
 
     def __init__(self):
-        self.world = self.view = self.buffers = self.fields = self.params = 0
+        self.world = self.view = self.buffers = self.fields = self.params = self.lists = 0
 
 
 EPOCH = _Counters()
@@ -57,3 +60,7 @@ def touch_fields():
 
 def touch_params():
     EPOCH.params += 1
+
+
+def touch_lists():
+    EPOCH.lists += 1

@@ -15,7 +15,7 @@ import numpy as np
 
 from .. import _validate as V
 from ..skeleton import HumanoidBoneType, Skeleton
-from ._epoch import touch_buffers, touch_fields, touch_params, touch_view
+from ._epoch import touch_buffers, touch_fields, touch_lists, touch_params, touch_view
 from .solvers import default_registry
 
 __all__ = ["IKConstraint", "InverseKinematics", "Pose", "Mesh"]
@@ -230,22 +230,73 @@ class IKConstraint(metaclass=_IdentityEquality):
                                             if not (k == "axis" and v is None)) + ")")
 
 
+def _touching(name):
+    method = getattr(list, name)
+
+    def f(self, *args):
+        out = method(self, *args)
+        touch_lists()
+        return out
+    f.__name__ = name
+    f.__doc__ = method.__doc__
+    return f
+
+
+class ConstraintList(list):
+    """``InverseKinematics.constraints``: a list that tells the IK system's cache when it
+    changes (every mutating method counts a change), so a steady frame does not compare
+    every entity's constraints."""
+
+    __slots__ = ()
+
+    def __reduce_ex__(self, protocol):
+        return (ConstraintList, (list(self),))
+
+
+for _name in ("append", "extend", "insert", "remove", "pop", "clear", "sort", "reverse",
+              "__setitem__", "__delitem__", "__iadd__", "__imul__"):
+    setattr(ConstraintList, _name, _touching(_name))
+del _name
+
+
 class InverseKinematics:
-    """Component: the IK constraints of one entity (``constraints``, a list, in add order;
-    edit it freely, :class:`~meep_ik.ecs.InverseKinematicsSystem` compares its contents each
-    update).
+    """Component: the IK constraints of one entity (``constraints``, a
+    :class:`ConstraintList` in add order; edit it freely or assign any iterable of
+    constraints: its items are copied into a new list).
 
     ``registry``: the solver registry ``add`` checks solver keys against (default: the
     global :data:`~meep_ik.ecs.solvers.default_registry`).
     """
 
-    __slots__ = ("constraints", "_registry")
+    __slots__ = ("_constraints", "_registry")
 
     def __init__(self, constraints=(), *, registry=None):
         self._registry = default_registry if registry is None else registry
         self.constraints = []
         for c in constraints:
             self.add(c)
+
+    @property
+    def constraints(self):
+        return self._constraints
+
+    @constraints.setter
+    def constraints(self, cons):
+        # an iterable is copied into a ConstraintList; anything else is kept as it is and
+        # named by the next IK update (a TypeError), as an item that is not a constraint is
+        try:
+            self._constraints = ConstraintList(cons)
+        except TypeError:
+            self._constraints = cons
+        touch_lists()
+
+    def __getstate__(self):
+        return (None, {"constraints": self._constraints, "_registry": self._registry})
+
+    def __setstate__(self, state):
+        _, slots = state if isinstance(state, tuple) else (None, state)
+        self._registry = slots["_registry"]
+        self.constraints = slots["constraints"]
 
     def add(self, spec=None, /, **fields):
         """Create an :class:`IKConstraint` from a dict and/or keywords, append it, return it.

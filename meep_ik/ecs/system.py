@@ -711,6 +711,7 @@ class _Plan:
         self.basis = basis
         self.world_at, self.view_at = EPOCH.world, EPOCH.view
         self.buffers_at, self.fields_at = EPOCH.buffers, EPOCH.fields
+        self.lists_at = EPOCH.lists
         self.params_at = None
         # every IK entity of the world (for the next plan), then the visible ones
         self.eids, self.all_iks, self.all_meshes = eids, iks, meshes
@@ -726,17 +727,21 @@ class _Plan:
                 and self.fields_at == EPOCH.fields and self.world_at == EPOCH.world
                 and type(world) is World
                 and _same_basis(self.basis, (world, registry, solvers, up))
-                # a plain list, changed without notice: compared element by element (identity)
-                and self._same_constraints())
+                # a constraint list changed (somewhere): compared element by element
+                # (identity); the same contents keep the plan
+                and (self.lists_at == EPOCH.lists or self._same_constraints()))
 
     def _same_constraints(self):
         # == on tuples is identity for constraints (IKConstraint has no __eq__, nor may its
         # subclasses get one: see components._IdentityEquality): the C-level compare, twice
         # as fast as an explicit identity walk
         try:
-            return list(map(tuple, map(_CONSTRAINTS, self.iks))) == self.cons
+            same = list(map(tuple, map(_CONSTRAINTS, self.iks))) == self.cons
         except Exception:            # not a list any more, or an item whose == raises (an
             return False             # array's): the new plan's checks name it
+        if same:
+            self.lists_at = EPOCH.lists
+        return same
 
     def refresh_params(self):
         """(5, N) parameter arrays of every batch from its constraints (after one was set):

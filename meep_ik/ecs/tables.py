@@ -40,6 +40,7 @@ class CrowdTables:
     def __init__(self):
         self.groups = []        # (Crowd, visible indices, meshes, anim positions, anim rotations)
         self.where = {}         # key -> (group, row, leg) int arrays in queue order
+        self.whole = set()      # keys whose queue is every leg of the one table, in row order
         self.params_at = None
 
     @classmethod
@@ -104,6 +105,14 @@ class CrowdTables:
         self.where = {k: tuple(np.array(x, np.int64) for x in zip(*(where[k][id(p)]
                                                                     for p in plan.queues[k])))
                       for k in keys}
+        # a key whose queue is every leg of one table in row order reads the results whole
+        self.whole = set()
+        if len(self.groups) == 1:
+            crowd = self.groups[0][0]
+            L = len(crowd.legs)
+            for k, (g, r, leg) in self.where.items():
+                if np.array_equal(r * L + leg, np.arange(len(crowd) * L)):
+                    self.whole.add(k)
         self.refresh_params(plan)
         self._adopt(plan)
         if adaptation is not None and previous:
@@ -203,7 +212,12 @@ class CrowdTables:
         out = {}
         res = [c.results for c, *_ in self.groups]
         for key, (g, r, leg) in self.where.items():
+            whole = key in self.whole
+
             def take(arrays):
+                if whole:                  # one table, its legs in row order: one copy
+                    a = arrays[0]
+                    return a.reshape((-1,) + a.shape[2:]).copy()
                 if len(arrays) == 1:
                     return arrays[0][r, leg]
                 o = np.empty((g.shape[0],) + arrays[0].shape[2:], arrays[0].dtype)
@@ -223,7 +237,7 @@ class CrowdTables:
                 # the leg's contact point carries its 2BIK offset (its own for a 1BSA-only
                 # leg): moved along the normal to the 1BSA offset
                 crowds = [c for c, *_ in self.groups]
-                shift = take([np.where(c._rig.has2, c._t["offset1"] - c._t["offset2"], 0.0)
+                shift = take([np.where(c._rig.has2, c.one_bone.offset - c.two_bone.offset, 0.0)
                               for c in crowds])
                 out[key] = SolveReport(Contacts(point + shift[:, None] * normal, normal, hit,
                                                 field("one_bone_influence")),

@@ -11,7 +11,7 @@ first use and cached on disk; call :func:`warmup` to pay that before the first f
 * One-bone surface alignment: :func:`align_bones`, :func:`align_bones_to_terrain`.
 * Skeletons: :class:`HumanoidBoneType`, :class:`BoneMapping`, :class:`Skeleton`,
   :func:`forward_kinematics`, :func:`find_skeleton_bone_by_type` (``meep_ik.skeleton``).
-* Motion capture: ``meep_ik.bvh.read_bvh``.
+* Motion capture: ``meep_ik.bvh.read_bvh`` / ``write_bvh``.
 * Crowds: :class:`Crowd` (one rig's characters as numpy tables, a whole frame per call) with
   :class:`Adaptation` (hips, foot locking, ground-relative feet on terrain).
 * The ECS layer (``meep_ik.ecs``): :class:`InverseKinematics` of :class:`IKConstraint`s,
@@ -41,6 +41,7 @@ from .skeleton import (  # noqa: F401
 from .ecs import IKConstraint, InverseKinematics, InverseKinematicsSystem  # noqa: F401
 from .adaptation import Adaptation  # noqa: F401
 from .crowd import Crowd  # noqa: F401
+from . import bvh  # noqa: F401
 
 
 def warmup(chain_lengths=()):

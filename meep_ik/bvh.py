@@ -1,4 +1,4 @@
-"""A small BVH (Biovision Hierarchy) motion-capture reader, pure numpy.
+"""A small BVH (Biovision Hierarchy) motion-capture reader and writer, pure numpy.
 
     >>> from meep_ik.bvh import read_bvh
     >>> clip = read_bvh("/usr/share/assimp/models/BVH/01_01.bvh", scale=0.0564)  # CMU: metres
@@ -25,6 +25,11 @@ What is read, and how:
 The rest pose has identity rotations (BVH offsets carry the rig's shape), so the local
 rotations of a frame are the channel rotations themselves.  Malformed input raises
 ValueError naming the line and what is wrong.
+
+:func:`write_bvh` (and :meth:`BVH.write`) writes a skeleton and frames back, with the
+channels a file was read with, so a round trip keeps its layout; rotations become Euler
+angles of each joint's channel order (:func:`quaternions_to_euler`), continuous from frame
+to frame.
 """
 from __future__ import annotations
 
@@ -36,7 +41,7 @@ import numpy as np
 
 from .skeleton import BoneMapping, Skeleton
 
-__all__ = ["BVH", "read_bvh", "euler_to_quaternions"]
+__all__ = ["BVH", "read_bvh", "write_bvh", "euler_to_quaternions", "quaternions_to_euler"]
 
 _AXES = {"X": 0, "Y": 1, "Z": 2}
 _ROT = {f"{a}rotation": a for a in "XYZ"}
@@ -86,11 +91,13 @@ class BVH:
     * ``values``: (F, total channels) float64, the raw MOTION numbers.
     * ``local_positions``: (F, n, 3) float32, per frame the scaled offsets plus any position
       channels; ``local_rotations``: (F, n, 4) float32 unit quaternions (x, y, z, w).
+    * ``scale``: the ``scale`` it was read with (:meth:`write` divides by it again).
     """
 
     def __init__(self, skeleton, channels, end_sites, frame_time, values, local_positions,
-                 local_rotations):
+                 local_rotations, scale=1.0):
         self.skeleton = skeleton
+        self.scale = scale
         self.channels = channels
         self.end_sites = end_sites
         self.frame_time = frame_time
@@ -114,6 +121,16 @@ class BVH:
 
     def __repr__(self):
         return (f"BVH({self.skeleton!r}, {self.n_frames} frames at {self.fps:.6g} fps)")
+
+    def write(self, path, local_positions=None, local_rotations=None):
+        """Write this clip, or other frames of its skeleton (e.g. IK's output poses, (F, n, 3)
+        / (F, n, 4)), as BVH with the channels, End Sites, frame time and scale it was read
+        with: a file read and written again keeps its layout (see :func:`write_bvh`)."""
+        write_bvh(path, self.skeleton,
+                  self.local_positions if local_positions is None else local_positions,
+                  self.local_rotations if local_rotations is None else local_rotations,
+                  self.frame_time, channels=self.channels, end_sites=self.end_sites,
+                  scale=self.scale)
 
 
 def _tokens(text):
@@ -344,7 +361,7 @@ def read_bvh(path_or_text, scale=1.0) -> BVH:
                         mapping=BoneMapping.from_names(names))
     ends = {j: (o * scale).astype(np.float32) for j, o in end_sites.items()}
     return BVH(skeleton, tuple(channels), ends, float(frame_time), values,
-               lp.astype(np.float32), lr.astype(np.float32))
+               lp.astype(np.float32), lr.astype(np.float32), scale)
 
 
 def _float_ok(t):
@@ -353,3 +370,185 @@ def _float_ok(t):
         return True
     except ValueError:
         return False
+
+
+def quaternions_to_euler(axes, quaternions):
+    """Degrees (..., 3) of the intrinsic rotations ``axes`` (three distinct letters of
+    ``"XYZ"``, applied left to right) that make the unit quaternions (..., 4) (x, y, z, w):
+    the inverse of :func:`euler_to_quaternions`.  The middle angle is in [-90, 90]; at
+    +-90 (gimbal lock) the last angle is 0."""
+    if not isinstance(axes, str) or len(axes) != 3 or sorted(axes.upper()) != ["X", "Y", "Z"]:
+        raise ValueError(f"axes: expected three distinct letters of XYZ such as 'ZYX', got "
+                         f"{axes!r}")
+    q = np.asarray(quaternions, np.float64)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    R = np.empty(q.shape[:-1] + (3, 3))
+    R[..., 0, 0] = 1 - 2 * (y * y + z * z)
+    R[..., 0, 1] = 2 * (x * y - z * w)
+    R[..., 0, 2] = 2 * (x * z + y * w)
+    R[..., 1, 0] = 2 * (x * y + z * w)
+    R[..., 1, 1] = 1 - 2 * (x * x + z * z)
+    R[..., 1, 2] = 2 * (y * z - x * w)
+    R[..., 2, 0] = 2 * (x * z - y * w)
+    R[..., 2, 1] = 2 * (y * z + x * w)
+    R[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    i, j, k = (_AXES[a] for a in axes.upper())
+    s = 1.0 if (j - i) % 3 == 1 else -1.0          # cyclic order (XYZ, YZX, ZXY) or not
+    # R = Ri(a) Rj(b) Rk(c): R[i, k] = s sin b, and a, c from the i-row and k-column
+    sb = np.clip(s * R[..., i, k], -1.0, 1.0)
+    b = np.arcsin(sb)
+    a = np.arctan2(-s * R[..., j, k], R[..., k, k])
+    c = np.arctan2(-s * R[..., i, j], R[..., i, i])
+    lock = np.abs(sb) > 1.0 - 1e-12
+    if lock.any():
+        # Rk(c) = I: Ri(a) = R Rj(b)^-1, its angle from the rows after i (cyclically)
+        j2, k2 = (i + 1) % 3, (i + 2) % 3
+        half = 0.5 * b[lock]
+        qb = np.zeros(half.shape + (4,))
+        qb[..., j] = -np.sin(half)
+        qb[..., 3] = np.cos(half)
+        M = _matrix(_qmul(q[lock], qb))
+        a[lock] = np.arctan2(M[..., k2, j2], M[..., j2, j2])
+        c[lock] = 0.0
+    return np.degrees(np.stack([a, b, c], axis=-1))
+
+
+def _qmul(a, b):
+    av, aw = a[..., :3], a[..., 3:]
+    bv, bw = b[..., :3], b[..., 3:]
+    return np.concatenate([aw * bv + bw * av + np.cross(av, bv),
+                           aw * bw - np.sum(av * bv, -1, keepdims=True)], -1)
+
+
+def _matrix(q):
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.stack([np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+                     np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+                     np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1)],
+                    -2)
+
+
+_DEFAULT_ROOT = ("Xposition", "Yposition", "Zposition", "Zrotation", "Yrotation", "Xrotation")
+_DEFAULT_JOINT = ("Zrotation", "Yrotation", "Xrotation")
+
+
+def write_bvh(path, skeleton, local_positions, local_rotations, frame_time, *, channels=None,
+              end_sites=None, scale=1.0):
+    """Write a skeleton and its frames as a BVH file.
+
+    ``skeleton``: a :class:`~meep_ik.skeleton.Skeleton` (its rest local positions are the
+    OFFSETs; its rest rotations must be identity, as BVH has none).  ``local_positions`` /
+    ``local_rotations``: (F, n, 3) / (F, n, 4) (x, y, z, w) local poses.  ``frame_time``:
+    seconds per frame.  ``channels``: per joint its channel names (default: roots
+    ``Xposition Yposition Zposition Zrotation Yrotation Xrotation``, others
+    ``Zrotation Yrotation Xrotation``); each joint's rotation channels are all three axes or
+    none, and a joint without position channels must keep its OFFSET.  ``end_sites``:
+    {joint: (3,) offset} for leaves (default: zero).  ``scale``: the unit (offsets and
+    positions are divided by it, as :func:`read_bvh` multiplies).  Joints are written
+    depth first, children in index order (the order :func:`read_bvh` reads them in).
+    Raises ValueError naming the joint and frame that cannot be written.
+    """
+    if not isinstance(skeleton, Skeleton):
+        raise TypeError(f"skeleton: expected a meep_ik.skeleton.Skeleton, got "
+                        f"{type(skeleton).__name__}")
+    n = len(skeleton)
+    lp = np.asarray(local_positions, np.float64)
+    lr = np.asarray(local_rotations, np.float64)
+    if lp.ndim != 3 or lp.shape[1:] != (n, 3) or lr.shape != lp.shape[:2] + (4,):
+        raise ValueError(f"local_positions / local_rotations: expected (F, {n}, 3) and "
+                         f"(F, {n}, 4), got {lp.shape} and {lr.shape}")
+    if not (np.isfinite(lp).all() and np.isfinite(lr).all()):
+        raise ValueError("local_positions / local_rotations: contain NaN or inf")
+    frame_time = float(frame_time)
+    if not (frame_time > 0 and np.isfinite(frame_time)):
+        raise ValueError(f"frame_time: expected seconds > 0, got {frame_time}")
+    scale = float(scale)
+    if not (scale > 0 and np.isfinite(scale)):
+        raise ValueError(f"scale: expected a finite number > 0, got {scale}")
+    if not np.allclose(skeleton.rest_rotations, [0.0, 0.0, 0.0, 1.0], atol=1e-6):
+        raise ValueError("skeleton: BVH has no rest rotations; its rest local rotations must "
+                         "be identity")
+    parents = [int(p) for p in skeleton.parents]
+    if channels is None:
+        channels = [_DEFAULT_ROOT if p < 0 else _DEFAULT_JOINT for p in parents]
+    channels = [tuple(c) for c in channels]
+    if len(channels) != n:
+        raise ValueError(f"channels: expected one tuple per joint ({n}), got {len(channels)}")
+    offsets = skeleton.rest_positions.astype(np.float64)
+    F = lp.shape[0]
+    cols = {}
+    for jnt, chs in enumerate(channels):
+        unknown = [c for c in chs if c not in _ROT and c not in _POS]
+        if unknown:
+            raise ValueError(f"channels: joint {skeleton.names[jnt]!r}: unknown {unknown}")
+        rot = "".join(_ROT[c] for c in chs if c in _ROT)
+        if rot and len(rot) != 3:
+            raise ValueError(f"channels: joint {skeleton.names[jnt]!r} has rotation channels "
+                             f"{rot!r}; write all three axes (or none)")
+        # continuous from frame to frame (no jump of 360 degrees between neighbours)
+        deg = (np.degrees(np.unwrap(np.radians(quaternions_to_euler(rot, lr[:, jnt])), axis=0))
+               if rot else None)
+        if not rot:
+            angle = 2 * np.arccos(np.clip(np.abs(lr[:, jnt, 3]) /
+                                          np.linalg.norm(lr[:, jnt], axis=-1), 0, 1))
+            if (angle > 1e-5).any():
+                f = int(np.argmax(angle > 1e-5))
+                raise ValueError(f"joint {skeleton.names[jnt]!r}, frame {f}: rotated, but it "
+                                 "has no rotation channels")
+        pos = lp[:, jnt] - offsets[jnt]
+        moved = [a for a in range(3) if f"{'XYZ'[a]}position" not in chs]
+        if moved and (np.abs(pos[:, moved]) > 1e-5 * max(1.0, np.abs(offsets[jnt]).max())).any():
+            f = int(np.argmax((np.abs(pos[:, moved]) > 1e-5).any(axis=1)))
+            raise ValueError(f"joint {skeleton.names[jnt]!r}, frame {f}: moved off its OFFSET "
+                             "along an axis it has no position channel for")
+        out = []
+        r = 0
+        for c in chs:
+            if c in _POS:
+                out.append(pos[:, _AXES[_POS[c]]] / scale)
+            else:
+                out.append(deg[:, r])
+                r += 1
+        cols[jnt] = out
+    children = [[] for _ in range(n)]
+    for b, p in enumerate(parents):
+        if p >= 0:
+            children[p].append(b)
+    ends = {} if end_sites is None else {int(k): np.asarray(v, np.float64)
+                                         for k, v in end_sites.items()}
+    lines, order = ["HIERARCHY"], []
+
+    def num(v):
+        return f"{v:.9g}"
+
+    def block(b, depth):
+        pad = "  " * depth
+        kind = "ROOT" if parents[b] < 0 else "JOINT"
+        lines.append(f"{pad}{kind} {skeleton.names[b]}")
+        lines.append(pad + "{")
+        o = offsets[b] / scale
+        lines.append(f"{pad}  OFFSET {num(o[0])} {num(o[1])} {num(o[2])}")
+        chs = channels[b]
+        lines.append(f"{pad}  CHANNELS {len(chs)}" + "".join(" " + c for c in chs))
+        order.append(b)
+        for ch in children[b]:
+            block(ch, depth + 1)
+        if not children[b]:
+            e = ends.get(b, np.zeros(3)) / scale
+            lines.append(f"{pad}  End Site")
+            lines.append(pad + "  {")
+            lines.append(f"{pad}    OFFSET {num(e[0])} {num(e[1])} {num(e[2])}")
+            lines.append(pad + "  }")
+        lines.append(pad + "}")
+
+    for b in range(n):
+        if parents[b] < 0:
+            block(b, 0)
+    lines += ["MOTION", f"Frames: {F}", f"Frame Time: {num(frame_time)}"]
+    table = [c for b in order for c in cols[b]]
+    values = np.stack(table, axis=1) if table else np.zeros((F, 0))
+    for row in values:
+        lines.append(" ".join(num(v) for v in row))
+    with open(path, "w", encoding="utf-8") as fh:
+        fh.write("\n".join(lines) + "\n")

@@ -6,7 +6,26 @@ not part of any per-frame kernel.
 """
 import numpy as np
 
-__all__ = ["q_mul", "q_conj", "q_rotate"]
+__all__ = ["q_mul", "q_conj", "q_rotate", "from_wxyz", "to_wxyz"]
+
+
+def _order(q, name, idx):
+    a = np.asarray(q)
+    if a.shape[-1:] != (4,):
+        raise ValueError(f"{name}: expected quaternions of shape (..., 4), got {a.shape}")
+    return a[..., idx]
+
+
+def from_wxyz(q):
+    """Quaternions ``w, x, y, z`` (Blender, trimesh.transformations, MuJoCo, pytorch3d) as
+    meep_ik's ``x, y, z, w`` (glTF, scipy, Unity, Unreal): a new (..., 4) array, the dtype
+    kept."""
+    return _order(q, "q", [1, 2, 3, 0])
+
+
+def to_wxyz(q):
+    """meep_ik's ``x, y, z, w`` quaternions as ``w, x, y, z``: a new (..., 4) array."""
+    return _order(q, "q", [3, 0, 1, 2])
 
 
 def q_mul(a, b):

@@ -338,3 +338,113 @@ def test_read_bvh_byte_order_mark_glued_colons_and_a_second_end_site(tmp_path):
     with pytest.raises(ValueError, match="line 14: joint .LeftUpLeg. has a second End Site"):
         read_bvh(two)
 
+
+
+# ------------------------------------------------------------------ writing
+
+def _angle(q, r):
+    q, r = np.asarray(q, np.float64), np.asarray(r, np.float64)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    r = r / np.linalg.norm(r, axis=-1, keepdims=True)
+    return 2 * np.arccos(np.clip(np.abs(np.sum(q * r, axis=-1)), 0.0, 1.0))
+
+
+@pytest.mark.skipif(not os.path.exists(CMU_BVH), reason="assimp-testmodels not installed")
+def test_write_round_trip_keeps_the_layout_and_the_motion(tmp_path):
+    clip = read_bvh(CMU_BVH, scale=0.0564)
+    out = tmp_path / "rt.bvh"
+    clip.write(out)
+    back = read_bvh(out, scale=0.0564)
+    assert back.names == clip.names and (back.parents == clip.parents).all()
+    assert back.channels == clip.channels and back.frame_time == pytest.approx(clip.frame_time)
+    assert set(back.end_sites) == set(clip.end_sites)
+    for j, e in clip.end_sites.items():
+        np.testing.assert_allclose(back.end_sites[j], e, atol=1e-6)
+    np.testing.assert_allclose(back.skeleton.rest_positions, clip.skeleton.rest_positions,
+                               atol=1e-6)
+    np.testing.assert_allclose(back.local_positions, clip.local_positions, atol=1e-5)
+    assert _angle(back.local_rotations, clip.local_rotations).max() < 1e-5
+    # the angles come back as continuous from frame to frame as the capture's (unwrapped,
+    # no 360-degree jumps)
+    assert (np.abs(np.diff(back.values, axis=0)).max()
+            <= np.abs(np.diff(clip.values, axis=0)).max() + 1e-3)
+
+
+@pytest.mark.parametrize("order", ["XYZ", "ZXY", "YZX", "XZY", "YXZ", "ZYX"])
+def test_quaternions_to_euler_inverts_euler_to_quaternions(order):
+    from meep_ik.bvh import euler_to_quaternions, quaternions_to_euler
+
+    rng = np.random.default_rng(1)
+    d = rng.uniform(-179, 179, (500, 3))
+    d[:, 1] = rng.uniform(-89.5, 89.5, 500)
+    np.testing.assert_allclose(quaternions_to_euler(order, euler_to_quaternions(order, d)), d,
+                               atol=1e-9)
+    d[:, 1] = 90.0                                        # gimbal lock: the same rotation
+    q = euler_to_quaternions(order, d)
+    assert _angle(euler_to_quaternions(order, quaternions_to_euler(order, q)), q).max() < 1e-7
+
+
+def test_write_ik_output_and_other_orders(tmp_path):
+    from meep_ik.bvh import write_bvh
+
+    text = """HIERARCHY
+ROOT Hips
+{
+  OFFSET 0 10 0
+  CHANNELS 6 Xposition Yposition Zposition Xrotation Yrotation Zrotation
+  JOINT Leg
+  {
+    OFFSET 1 -5 0
+    CHANNELS 3 Yrotation Xrotation Zrotation
+    End Site
+    {
+      OFFSET 0 -4 0
+    }
+  }
+}
+ROOT Prop
+{
+  OFFSET 3 0 0
+  CHANNELS 3 Zrotation Xrotation Yrotation
+  End Site
+  {
+    OFFSET 0 1 0
+  }
+}
+MOTION
+Frames: 3
+Frame Time: 0.04
+0 0 0 10 20 30 5 -5 15 1 2 3
+1 -0.5 0 11 21 31 6 -6 16 4 5 6
+2 -1 0 12 22 32 7 -7 17 7 8 9
+"""
+    clip = read_bvh(text, scale=0.5)
+    lp, lr = clip.local_positions.copy(), clip.local_rotations.copy()
+    lp[:, 0, 1] -= 0.25                                   # the hips lowered (as IK does)
+    lr[:, 1] = lr[:, 1, [1, 2, 3, 0]] * [1, 1, 1, 1]      # another rotation
+    lr[:, 1] /= np.linalg.norm(lr[:, 1], axis=-1, keepdims=True)
+    out = tmp_path / "ik.bvh"
+    clip.write(out, lp, lr)
+    back = read_bvh(out, scale=0.5)
+    assert back.channels == clip.channels and back.names == ("Hips", "Leg", "Prop")
+    np.testing.assert_allclose(back.local_positions, lp, atol=1e-6)
+    assert _angle(back.local_rotations, lr).max() < 1e-6
+    np.testing.assert_allclose(back.end_sites[1], clip.end_sites[1])
+    # errors name the joint and what cannot be written
+    with pytest.raises(ValueError, match="'Leg', frame 0: moved off its OFFSET"):
+        bad = lp.copy()
+        bad[:, 1, 0] += 1.0
+        clip.write(tmp_path / "x.bvh", bad, lr)
+    with pytest.raises(ValueError, match="all three axes"):
+        write_bvh(tmp_path / "x.bvh", clip.skeleton, lp, lr, 0.04,
+                  channels=[clip.channels[0], ("Xrotation", "Yrotation"), clip.channels[2]])
+    with pytest.raises(ValueError, match="no rotation channels"):
+        write_bvh(tmp_path / "x.bvh", clip.skeleton, lp, lr, 0.04,
+                  channels=[clip.channels[0], (), clip.channels[2]])
+    with pytest.raises(ValueError, match=r"\(F, 3, 3\)"):
+        write_bvh(tmp_path / "x.bvh", clip.skeleton, lp[:, :2], lr, 0.04)
+    # default channels for a skeleton of another source
+    write_bvh(tmp_path / "d.bvh", clip.skeleton, lp, lr, 0.04)
+    d = read_bvh(tmp_path / "d.bvh")
+    assert d.channels[1] == ("Zrotation", "Yrotation", "Xrotation")
+    assert _angle(d.local_rotations, lr).max() < 1e-6

@@ -167,3 +167,19 @@ def test_numpy_q_rotate_is_the_cross_product_form_bit_for_bit(dq, dv):
         got, want = NQ.q_rotate(q, v), with_cross(q, v)
         assert got.shape == want.shape and got.dtype == want.dtype
         assert np.array_equal(got, want)
+
+
+def test_quaternion_order_helpers():
+    from scipy.spatial.transform import Rotation
+
+    from meep_ik.quat import from_wxyz, to_wxyz
+
+    rng = np.random.default_rng(3)
+    xyzw = Rotation.random(50, random_state=rng).as_quat().astype(np.float32)   # scipy: x y z w
+    wxyz = to_wxyz(xyzw)
+    assert wxyz.dtype == np.float32 and (wxyz[:, 0] == xyzw[:, 3]).all()
+    assert (wxyz[:, 1:] == xyzw[:, :3]).all()
+    assert (from_wxyz(wxyz) == xyzw).all()
+    assert from_wxyz([1.0, 0.0, 0.0, 0.0]).tolist() == [0.0, 0.0, 0.0, 1.0]   # identity
+    with pytest.raises(ValueError, match=r"\(\.\.\., 4\)"):
+        to_wxyz(np.zeros((3, 3)))

@@ -232,7 +232,8 @@ def walk_clip(skeleton, frames, fps=60.0, period=1.0, stride=0.4, hip=0.9):
 
 
 def play_on_terrain(skeleton, lp, lr, travel, terrain, characters, frames, adaptation, fps,
-                    extent, seed=7, step=1, offset=0.0, **crowd_options):
+                    extent, seed=7, step=1, offset=0.0, keep=False, progress=None,
+                    **crowd_options):
     """A :class:`~meep_ik.Crowd` of ``characters`` playing one clip (local poses ``lp`` /
     ``lr`` (F, n, ·), root ``travel`` (F, 2) in the clip's x z or (F,) along +Z) over
     ``terrain``, each from its own start frame, heading and place in ``extent`` (lo, hi of
@@ -257,6 +258,7 @@ def play_on_terrain(skeleton, lp, lr, travel, terrain, characters, frames, adapt
     down = np.tile([0.0, -1.0, 0.0], (characters, 1))
     top = 1e4
     src, res, floors, times = [], [], [], []
+    kept = {k: [] for k in ("lp", "lr", "out_p", "out_r", "root_p", "root_r")}
     for f in range(frames):
         k = start + step * f
         d = travel[k] - travel[start]
@@ -277,39 +279,163 @@ def play_on_terrain(skeleton, lp, lr, travel, terrain, characters, frames, adapt
         src.append(ps[:, feet])
         res.append(po[:, feet])
         floors.append(rp[:, 1].copy())
-    return np.array(src), np.array(res), np.array(floors), float(np.median(times[1:]))
+        if keep:
+            for k, a in (("lp", c.animated_positions), ("lr", c.animated_rotations),
+                         ("out_p", c.pose_positions), ("out_r", c.pose_rotations),
+                         ("root_p", rp), ("root_r", rr)):
+                kept[k].append(a.copy())
+        if progress is not None:
+            progress(f)
+    out = (np.array(src), np.array(res), np.array(floors),
+           float(np.median(times[1:])) if len(times) > 1 else float(times[0]))
+    return out + ({k: np.array(v) for k, v in kept.items()},) if keep else out
 
 
-def adapted_walk(heights, spacing, characters=24, frames=240, out=print):
-    """The terrain adaptation on the embedded default: ``characters`` humanoids walking
-    ``walk_clip`` over the ground ``heights``; the contact figures of the clip as it is,
-    of Meep's 2BIK + 1BSA recipe and of the adapted frame (``Adaptation()``).  Returns the
-    three :class:`~meep_ik.adaptation.ContactQuality`."""
-    from meep_ik import Adaptation, Terrain
-    from meep_ik.adaptation import contact_quality
+def load_motion(bvh=None, gltf=None, scale=None, fps=60.0):
+    """The clip a crowd plays: ``(skeleton, local positions (F, n, 3), local rotations
+    (F, n, 4), root travel (F, 2) in the clip's x z, frames per second, label)``.
+
+    From a BVH file (``scale``: metres per unit; None: guessed so the legs are ~0.9 m), a
+    glTF file (its first animation) or, with neither, ``walk_clip`` on ``humanoid_skeleton``.
+    A clip faster than ``fps`` is played at about ``fps`` (every k-th frame).  The root
+    joint's horizontal travel moves into the returned travel (the root position), its
+    height stays.  ValueError for a file whose rig has no legs or that has no motion.
+    """
     from meep_ik.skeleton import humanoid_skeleton
 
-    terrain = Terrain.from_heightfield(heights, spacing=spacing)
-    sk = humanoid_skeleton()
-    fps = 60.0
-    lp, lr, travel = walk_clip(sk, frames + 120, fps)
-    size = spacing * (min(heights.shape) - 1)
-    extent = (10.0, size - 10.0)
+    if bvh is not None and gltf is not None:
+        raise ValueError("give --bvh or --gltf, not both")
+    if bvh is None and gltf is None:
+        sk = humanoid_skeleton()
+        lp, lr, z = walk_clip(sk, 600, fps)
+        return sk, lp, lr, np.c_[np.zeros_like(z), z], fps, "a procedural walk"
+    if bvh is not None:
+        from meep_ik.bvh import read_bvh
+
+        clip = read_bvh(bvh, scale=1.0 if scale is None else scale)
+        if scale is None:
+            s = 0.9 / max(_leg_length(clip.skeleton, bvh), 1e-9)
+            if not 0.5 < s < 2.0:
+                clip = read_bvh(bvh, scale=s)
+        sk, lp, lr, rate, label = (clip.skeleton, clip.local_positions, clip.local_rotations,
+                                   clip.fps, f"BVH {bvh}")
+    else:
+        from meep_ik.gltf import load_gltf
+
+        asset = load_gltf(gltf)
+        if not asset.clips:
+            raise ValueError(f"{gltf}: no animation to play")
+        c = asset.clips[0]
+        sk, lp, lr, rate, label = asset.skeleton, c.local_positions, c.local_rotations, c.fps, \
+            f"glTF {gltf}"
+        _leg_length(sk, gltf)
+    step = max(1, round(rate / fps)) if rate > 0 else 1
+    lp, lr = lp[::step].copy(), lr[::step].copy()
+    root = int(np.flatnonzero(sk.parents < 0)[0])
+    travel = lp[:, root, [0, 2]].astype(np.float64)
+    lp[:, root, [0, 2]] = 0.0
+    return sk, lp, lr, travel, (rate / step if rate > 0 else fps), label
+
+
+def _leg_length(sk, source):
+    """Thigh + shin of the left leg (rest pose), or ValueError naming ``source``."""
+    foot = sk.bone_by_type("foot-left")
+    right = sk.bone_by_type("foot-right")
+    if foot is None or right is None:
+        raise ValueError(f"{source}: no legs found (no bones tagged foot-left / foot-right by "
+                         "BoneMapping); a humanoid rig is needed")
+    a, b, c = sk.chain(foot, 3)
+    p = sk.rest_world()[0]
+    return float(np.linalg.norm(p[b] - p[a]) + np.linalg.norm(p[c] - p[b]))
+
+
+def adapted_walk(heights=None, spacing=0.5, characters=24, frames=240, out=print, *,
+                 terrain=None, motion=None, outdir=None, seed=7, progress=None):
+    """The terrain adaptation: ``characters`` playing ``motion`` (``load_motion``'s tuple;
+    default the procedural walk) over ``terrain`` (default: the height grid ``heights``);
+    the contact figures of the clip as it is, of Meep's 2BIK + 1BSA recipe and of the
+    adapted frame (``Adaptation()``).  With ``outdir``, writes ``frame.png``, ``crowd.gif``
+    and ``crowd.glb`` there (pictures need matplotlib).  Returns the three
+    :class:`~meep_ik.adaptation.ContactQuality`."""
+    from meep_ik import Adaptation, Terrain
+    from meep_ik.adaptation import contact_quality
+
+    if terrain is None:
+        terrain = Terrain.from_heightfield(heights, spacing=spacing)
+    sk, lp, lr, travel, fps, label = motion if motion is not None else load_motion()
+    frames = min(frames, len(lp) - 1)
+    base = terrain.bounds[0, [0, 2]]
+    size = terrain.bounds[1, [0, 2]] - base
+    reach = float(np.abs(travel).max()) + 2.0
+    if np.any(size <= 2 * reach):
+        raise ValueError(f"terrain: {size.tolist()} m is too small for this clip's travel of "
+                         f"{reach - 2.0:.1f} m each way")
+    extent = (base + reach, base + size - reach)
     ankle = float(sk.rest_world()[0][sk.bone_by_type("foot-left"), 1])
-    out(f"terrain adaptation: {characters} humanoids walking a procedural clip ({frames} "
-        f"frames at {fps:.0f} fps) over the procedural hills")
-    figures = []
-    for label, ad, opts in (("clip as it is (no IK)", Adaptation.off(),
-                             dict(two_bone=False, one_bone=False)),
-                            ("Meep's 2BIK + 1BSA", None, dict(offset=ankle)),
-                            ("adapted (Adaptation())", Adaptation(), {})):
-        src, res, floors, dt = play_on_terrain(sk, lp, lr, travel, terrain, characters, frames,
-                                               ad, fps, extent, **opts)
+    out(f"terrain adaptation: {characters} characters playing {label} ({frames} frames at "
+        f"{fps:.0f} fps) over the ground")
+    figures, kept = [], None
+    for label_, ad, opts in (("clip as it is (no IK)", Adaptation.off(),
+                              dict(two_bone=False, one_bone=False)),
+                             ("Meep's 2BIK + 1BSA", None, dict(offset=ankle)),
+                             ("adapted (Adaptation())", Adaptation(),
+                              dict(keep=outdir is not None, progress=progress))):
+        r = play_on_terrain(sk, lp, lr, travel, terrain, characters, frames, ad, fps,
+                            (extent[0], extent[1]), seed=seed, **opts)
+        src, res, floors, dt = r[:4]
         q = contact_quality(terrain, src, res, floors, 1 / fps)
-        out(f"  {label:<24s} {q}")
+        out(f"  {label_:<24s} {q}")
         figures.append(q)
+        if len(r) > 4:
+            kept = r[4]
     out(f"  adapted frame: {dt * 1e3:.2f} ms for the {characters} characters")
+    if outdir is not None:
+        _write_outputs(outdir, terrain, sk, kept, fps, out)
     return figures
+
+
+def _write_outputs(outdir, terrain, sk, kept, fps, out):
+    """``frame.png``, ``crowd.gif`` (pictures of a few characters) and ``crowd.glb`` (the
+    baked crowd and its ground) into ``outdir``."""
+    import os
+
+    os.makedirs(outdir, exist_ok=True)
+    feet = [sk.bone_by_type("foot-left"), sk.bone_by_type("foot-right")]
+    show = slice(0, 1)                   # one character, close up
+    F = len(kept["lp"])
+
+    def world(p, r, f):
+        wp, _ = sk.forward_kinematics(p[f, show], r[f, show], kept["root_p"][f, show],
+                                      kept["root_r"][f, show], dtype=np.float64)
+        return wp
+    written = []
+    try:
+        from meep_ik import render
+        mid = F // 2
+        png = os.path.join(outdir, "frame.png")
+        render.frame_png(png, terrain, sk, world(kept["lp"], kept["lr"], mid),
+                         world(kept["out_p"], kept["out_r"], mid), feet,
+                         title=f"frame {mid}: animation (grey) and IK (blue)")
+        written.append(png)
+        gif = os.path.join(outdir, "crowd.gif")
+        picks = range(0, min(F, int(3 * fps)), max(1, int(fps // 15)))
+        before = np.array([world(kept["lp"], kept["lr"], f) for f in picks])
+        after = np.array([world(kept["out_p"], kept["out_r"], f) for f in picks])
+        render.animation_gif(gif, terrain, sk, before[:, :1], after[:, :1], feet,
+                             fps / max(1, int(fps // 15)), title="terrain adaptation")
+        written.append(gif)
+    except ImportError as e:
+        out(f"  pictures skipped: {e}")
+    try:
+        from meep_ik.gltf import save_gltf
+        glb = os.path.join(outdir, "crowd.glb")
+        save_gltf(glb, sk, kept["out_p"], kept["out_r"], fps, root_positions=kept["root_p"],
+                  root_rotations=kept["root_r"], terrain=terrain)
+        written.append(glb)
+    except ImportError as e:
+        out(f"  .glb skipped: {e}")
+    for w in written:
+        out(f"  wrote {w}")
 
 
 def procedural_heights(nx=240, nz=240, spacing=0.5):
@@ -328,16 +454,90 @@ def legs_ok(err, tilt, n_legs, limb=0.9):
             and float(tilt.max()) < np.degrees(1e-4))
 
 
+def _parser():
+    import argparse
+
+    p = argparse.ArgumentParser(
+        prog="python -m meep_ik",
+        description="meep_ik's main job: the solvers checked by forward kinematics on an "
+                    "embedded scene, then a crowd playing a clip over terrain with the "
+                    "terrain adaptation, its contact figures before and after IK, a PNG, "
+                    "an animated GIF and a .glb of the baked crowd.")
+    p.add_argument("--out", default="meep_ik_out", metavar="DIR",
+                   help="folder for frame.png, crowd.gif, crowd.glb (default: %(default)s)")
+    p.add_argument("--characters", type=int, default=24, metavar="N",
+                   help="characters in the crowd (default: %(default)s)")
+    p.add_argument("--frames", type=int, default=240, metavar="N",
+                   help="frames played, at about 60 fps (default: %(default)s)")
+    p.add_argument("--bvh", metavar="FILE", help="motion from a BVH file (a humanoid rig)")
+    p.add_argument("--gltf", metavar="FILE", help="motion from a glTF / GLB file (its first "
+                   "animation; needs pygltflib)")
+    p.add_argument("--scale", type=float, metavar="M",
+                   help="metres per BVH unit (default: guessed from the legs)")
+    p.add_argument("--dem", action="store_true",
+                   help="the real elevation model (matplotlib's Jacksboro DEM at 0.5 m cells) "
+                        "instead of the procedural hills")
+    p.add_argument("--seed", type=int, default=7, help="random seed of the crowd's starts, "
+                   "headings and places (default: %(default)s)")
+    p.add_argument("--no-files", action="store_true", help="write nothing, print only")
+    return p
+
+
+def _progress(total, out):
+    """A progress callback for ``total`` frames: tqdm's bar when tqdm is installed."""
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        def tick(f):
+            if f == 0 or (f + 1) % max(1, total // 4) == 0:
+                out(f"  frame {f + 1} of {total}")
+        return tick, lambda: None
+    bar = tqdm(total=total, desc="  adapted crowd", unit="frame", leave=False)
+    return (lambda f: bar.update(1)), bar.close
+
+
 def main(argv=None, out=print):
-    """Run the five parts; returns 0, or 1 (and says which) when a check by forward
-    kinematics fails.  ``argv``: no options (ignored)."""
+    """The main job (``python -m meep_ik --help``).  Returns 0, 1 when a check by forward
+    kinematics fails (and says which), 2 for a bad argument or input file (a one-line
+    error on stderr)."""
+    import sys
+
+    args = _parser().parse_args(argv)          # None: sys.argv (the console script)
+    if args.characters < 1 or args.frames < 2:
+        print("meep_ik: error: --characters must be >= 1 and --frames >= 2", file=sys.stderr)
+        return 2
+    try:
+        motion = load_motion(args.bvh, args.gltf, args.scale)
+        terrain = None
+        if args.dem:
+            from matplotlib import cbook
+
+            from meep_ik import Terrain
+            dem = cbook.get_sample_data("jacksboro_fault_dem.npz")["elevation"].astype(np.float32)
+            terrain = Terrain.from_heightfield((dem - dem.min()) * np.float32(0.5 / 74.5),
+                                               spacing=0.5)
+    except (OSError, ValueError, ImportError) as e:
+        print(f"meep_ik: error: {e}", file=sys.stderr)
+        return 2
+    out("loading the kernels (the first run after an install compiles them, a few minutes; "
+        "numba caches them on disk for the next runs)")
     checks = {"FABRIK arm": _arm_demo(out), "FABRIK crowd": _crowd_demo(out)}
     err, tilt, _, _ = legs_on_terrain(procedural_heights(), 0.5, 1000, out)
     checks["feet on procedural ground"] = legs_ok(err, tilt, 2000)
     err, written = ecs_crowd(procedural_heights(120, 120), 0.5, 200, out)
     checks["ECS crowd"] = (written >= 0.9 * 400 and len(err) >= 0.3 * 400
                            and float(err.max()) < 1e-4 * 0.9)
-    _, _, adapted = adapted_walk(procedural_heights(), 0.5, out=out)
+    tick, done = _progress(min(args.frames, len(motion[1]) - 1), out)
+    try:
+        _, _, adapted = adapted_walk(procedural_heights(), 0.5, args.characters, args.frames,
+                                     out, terrain=terrain, motion=motion, seed=args.seed,
+                                     outdir=None if args.no_files else args.out,
+                                     progress=tick)
+    except ValueError as e:
+        done()
+        print(f"meep_ik: error: {e}", file=sys.stderr)
+        return 2
+    done()
     checks["terrain adaptation"] = (adapted.sole_p95 < 0.01 and adapted.placed >= 0.99
                                     and adapted.slide <= adapted.source_slide + 1e-4)
     failed = [k for k, ok in checks.items() if not ok]

@@ -20,11 +20,12 @@ def test_readme_python_blocks_run():
         exec(compile(code, "README.md", "exec"), {"__name__": "readme"})
 
 
-def test_main_job_reports_reach_and_kept_lengths():
+def test_main_job_reports_reach_and_kept_lengths(tmp_path):
     from meep_ik.demo import main
 
     lines = []
-    assert main([], out=lines.append) == 0
+    assert main(["--out", str(tmp_path), "--characters", "6", "--frames", "60"],
+                out=lines.append) == 0
     text = "\n".join(lines)
     assert "FABRIK arm" in text and "(kept: True)" in text
     err_mm = float(re.search(r"tip error ([0-9.]+) mm", text).group(1))
@@ -35,6 +36,49 @@ def test_main_job_reports_reach_and_kept_lengths():
     ecs = re.search(r"feet placed: (\d+) of (\d+); ankle-to-contact error by forward kinematics "
                     r"of the output pose: max ([0-9.]+) mm", text)
     assert ecs and int(ecs.group(1)) > 0.9 * int(ecs.group(2)) and float(ecs.group(3)) < 0.09
+    # the crowd's pictures and its .glb, and the contact figures before and after
+    for name in ("frame.png", "crowd.gif", "crowd.glb"):
+        assert (tmp_path / name).stat().st_size > 1000 and f"wrote {tmp_path / name}" in text
+    assert (tmp_path / "frame.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (tmp_path / "crowd.gif").read_bytes()[:6] == b"GIF89a"
+    assert (tmp_path / "crowd.glb").read_bytes()[:4] == b"glTF"
+    assert "clip as it is (no IK)" in text and "adapted (Adaptation())" in text
+
+
+def test_main_job_help_and_bad_input_files(tmp_path, capsys):
+    from meep_ik.demo import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["--help"])
+    assert e.value.code == 0 and "--bvh FILE" in capsys.readouterr().out
+    bad = tmp_path / "bad.bvh"
+    bad.write_text("HIERARCHY\nROOT Hips\n{\n  OFFSET 0 0\n")
+    cases = [(["--bvh", str(tmp_path / "missing.bvh")], "No such file"),
+             (["--bvh", str(bad)], "BVH line"),
+             (["--gltf", str(tmp_path / "missing.glb")], "no such file"),
+             (["--characters", "0"], "--characters")]
+    simple = "/usr/share/assimp/models/glTF2/simple_skin/simple_skin.gltf"
+    import os
+    if os.path.exists(simple):
+        cases.append((["--gltf", simple], "no legs found"))
+    for argv, what in cases:
+        assert main(argv + ["--no-files"], out=lambda *_: None) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("meep_ik: error:") and what in err[0], err
+
+
+def test_main_job_plays_a_bvh_clip():
+    import os
+
+    from meep_ik.demo import main
+
+    cmu = "/usr/share/assimp/models/BVH/01_01.bvh"
+    if not os.path.exists(cmu):
+        pytest.skip("CMU motion capture (Debian package assimp-testmodels) not installed")
+    lines = []
+    assert main(["--bvh", cmu, "--no-files", "--characters", "4", "--frames", "90"],
+                out=lines.append) == 0
+    assert any("BVH " + cmu in x for x in lines)
 
 
 def test_main_job_fails_when_a_solver_is_broken(monkeypatch):
@@ -48,7 +92,7 @@ def test_main_job_fails_when_a_solver_is_broken(monkeypatch):
 
     monkeypatch.setattr(meep_ik, "two_bone_ik_batch", no_op)
     lines = []
-    assert main([], out=lines.append) == 1
+    assert main(["--no-files", "--characters", "2", "--frames", "10"], out=lines.append) == 1
     assert "CHECK FAILED: feet on procedural ground" in lines
 
 

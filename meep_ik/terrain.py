@@ -82,6 +82,7 @@ import math
 import numbers
 import os
 import threading
+import warnings
 import weakref
 from typing import NamedTuple
 
@@ -306,13 +307,50 @@ class Terrain:
         return t
 
     @classmethod
+    def from_image(cls, image, spacing, height_scale=1.0, origin=(0.0, 0.0, 0.0),
+                   backend="auto"):
+        """Terrain from a heightmap in image order: ``image`` a file (a greyscale PNG, 8 or
+        16 bit, read with Pillow) or a 2-D array whose **row is z and column is x** (row 0
+        at ``origin[2]``, column 0 at ``origin[0]``): the transpose of
+        :meth:`from_heightfield`'s ``heights[x, z]``.  Heights are the pixel values times
+        ``height_scale`` (metres per unit; a 16-bit PNG of a DEM, say 0.01).  ``spacing``
+        and ``origin`` as for :meth:`from_heightfield`."""
+        if isinstance(image, (str, os.PathLike)):
+            try:
+                from PIL import Image
+            except ImportError:
+                raise ImportError("Terrain.from_image reads image files with Pillow: "
+                                  "pip install pillow (or pass an array)") from None
+            with Image.open(image) as im:
+                if im.mode not in ("L", "I", "I;16", "I;16B", "I;16L", "F"):
+                    im = im.convert("L")
+                a = np.asarray(im, np.float64)
+        else:
+            a = _float_array("image", image, "(rows = z, columns = x)", 2)
+        if a.ndim != 2:
+            raise ValueError(f"image: expected a greyscale (2-D) heightmap, got shape {a.shape}")
+        scale = V.real("height_scale", height_scale)
+        return cls.from_heightfield(np.ascontiguousarray(a.T) * scale, spacing, origin, backend)
+
+    @classmethod
     def from_mesh(cls, vertices, faces=None, backend="auto"):
         """Terrain from a triangle mesh: ``vertices`` (v, 3), ``faces`` (f, 3) vertex indices.
 
-        A ``trimesh.Trimesh`` (or anything with ``.vertices`` and ``.faces``) may be passed as
-        ``vertices`` alone.  Degenerate (zero-area) triangles can never be hit and are dropped
+        A ``trimesh.Trimesh`` (or anything with ``.vertices`` and ``.faces``) or a
+        ``trimesh.Scene`` (its meshes placed by the scene graph) may be passed as ``vertices``
+        alone.  Degenerate (zero-area) triangles can never be hit and are dropped
         (``Terrain.faces`` holds the kept ones); a mesh with no proper triangle is an error.
         """
+        if faces is None and hasattr(vertices, "geometry") and hasattr(vertices, "graph"):
+            # a trimesh.Scene: every mesh placed by the scene graph, one triangle soup
+            meshes = vertices.dump() if hasattr(vertices, "dump") else []
+            meshes = [m for m in (meshes if isinstance(meshes, list) else [meshes])
+                      if hasattr(m, "faces") and len(m.faces)]
+            if not meshes:
+                raise ValueError("vertices: the trimesh.Scene holds no triangle mesh")
+            at = np.cumsum([0] + [len(m.vertices) for m in meshes])
+            vertices = np.concatenate([np.asarray(m.vertices, np.float64) for m in meshes])
+            faces = np.concatenate([np.asarray(m.faces) + o for m, o in zip(meshes, at)])
         if faces is None and hasattr(vertices, "vertices") and hasattr(vertices, "faces"):
             vertices, faces = vertices.vertices, vertices.faces
         if faces is None:
@@ -525,6 +563,15 @@ class Terrain:
             raise ValueError(f"backend: expected one of {BACKENDS}, got {backend!r}")
         if be == "heightfield" and self._heights is None:
             raise ValueError("backend: 'heightfield' needs a terrain built with Terrain.from_heightfield")
+        if be == "heightfield" and n and not bool((directions[:, 1] < 0).all()):
+            up = (directions[:, 1] >= 0) & (np.abs(directions).max(axis=1) > 1e-15)
+            k = int(np.argmax(up)) if up.any() else -1     # (a zero direction: a miss)
+        else:
+            k = -1
+        if k >= 0:
+            warnings.warn(f"directions: ray {k} has no downward component (y >= 0): a height "
+                          "grid's y is up, so it meets the ground only on its way up a slope; "
+                          "for ground probes pass y < 0 (e.g. (0, -1, 0))", stacklevel=2)
         if out is None:
             out = RayHits(np.empty(n, np.bool_), np.empty((n, 3), dt), np.empty((n, 3), dt),
                           np.empty(n, dt))

@@ -8,6 +8,9 @@ import pytest
 
 from meep_ik.terrain import RayHits, Terrain, warmup
 
+# random rays here go up as well as down on purpose (the warning has its own test)
+pytestmark = pytest.mark.filterwarnings("ignore:directions. ray .* no downward")
+
 F = np.float32
 
 
@@ -1002,3 +1005,46 @@ def test_values_beyond_float32_are_a_clear_error():
         np.testing.assert_array_equal(b, s)
     r = t.raycast(o, d, backend="heightfield")              # float64 throughout: fine
     assert r.hit.all() and r.distance[0] == 1e39
+
+
+# ------------------------------------------------------------------ conveniences
+
+def test_from_image_is_row_z_column_x(tmp_path):
+    from PIL import Image
+
+    img = np.arange(20, dtype=np.uint16).reshape(4, 5) * 100     # rows: z, columns: x
+    t = Terrain.from_image(img, 0.5, height_scale=0.01, origin=(1.0, 2.0, 3.0))
+    assert t.heights.shape == (5, 4)
+    hit = t.raycast(np.array([[1.0 + 0.5 * 3, 50.0, 3.0 + 0.5 * 2]]), np.array([[0.0, -1.0, 0.0]]))
+    assert hit.point[0, 1] == pytest.approx(2.0 + 0.01 * img[2, 3], abs=1e-4)
+    path = tmp_path / "dem.png"
+    Image.fromarray(img.astype(np.uint16)).save(path)
+    f = Terrain.from_image(path, 0.5, height_scale=0.01, origin=(1.0, 2.0, 3.0))
+    np.testing.assert_allclose(f.heights, t.heights, atol=1e-5)
+    with pytest.raises(ValueError, match="image"):
+        Terrain.from_image(np.zeros((3, 3, 3)), 1.0)
+
+
+def test_a_heightfield_ray_without_a_downward_component_warns():
+    t = Terrain.from_heightfield(np.zeros((4, 4), np.float32), 1.0)
+    with pytest.warns(UserWarning, match="ray 1 has no downward component"):
+        t.raycast(np.array([[1.0, 1, 1], [1.0, 1, 1]]), np.array([[0.0, -1, 0], [1.0, 0, 0]]))
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        t.raycast(np.array([[1.0, 1, 1]]), np.array([[0.3, -1, 0]]))      # downward: quiet
+
+
+def test_a_trimesh_scene_is_a_terrain():
+    import trimesh
+
+    sc = trimesh.Scene()
+    sc.add_geometry(trimesh.creation.box((10, 1, 10)),
+                    transform=trimesh.transformations.translation_matrix([0, -0.5, 0]))
+    sc.add_geometry(trimesh.creation.box((1, 1, 1)),
+                    transform=trimesh.transformations.translation_matrix([20, 3, 0]))
+    t = Terrain.from_mesh(sc)
+    h = t.raycast(np.array([[0.0, 10, 0], [20.0, 10, 0]]), np.array([[0.0, -1, 0], [0, -1, 0]]))
+    np.testing.assert_allclose(h.point, [[0, 0, 0], [20, 3.5, 0]], atol=1e-5)
+    with pytest.raises(ValueError, match="Scene holds no triangle mesh"):
+        Terrain.from_mesh(trimesh.Scene())

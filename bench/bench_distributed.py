@@ -1,7 +1,7 @@
 """Distributed crowd speed: ``meep_ik.distributed.DistributedCrowd`` on 2 local Ray workers
 against the same crowd in this process (``Crowd.update``, one core and ``parallel=True``),
 humanoids playing a clip (clip mode: each frame sends clip frames, roots and in-view flags,
-and fetches the output poses of the 1% of characters in view), the DEM as a height grid,
+and fetches the output poses of 1% of the characters), the DEM as a height grid,
 terrain adaptation on.
 
     pytest bench/bench_distributed.py --benchmark-only -s
@@ -50,17 +50,18 @@ def scene(m):
 
 
 def fill(c, m, rp, rr, clip):
+    """Every character solved; (distributed) the poses of 1% come back."""
     frames = np.arange(m) % len(LP)
     if clip:
         c.clip_frames[:] = frames
+        mask = np.zeros(m, bool)
+        mask[::100] = True
+        c.fetch = mask
     else:
         c.animated_positions[:] = LP[frames]
         c.animated_rotations[:] = LR[frames]
     c.root_positions[:] = rp
     c.root_rotations[:] = rr
-    c.in_view[:] = False
-    c.in_view[::100] = True                      # the 1% in view get their poses back
-    c.in_view[:] = True                          # (every character is solved)
 
 
 @pytest.mark.parametrize("m", SIZES)
@@ -76,11 +77,8 @@ def test_in_process(benchmark, record, m):
 @pytest.mark.parametrize("m", SIZES)
 def test_distributed(benchmark, record, m):
     rp, rr, _ = scene(m)
-    with DistributedCrowd(SK, m, shards=2, terrain=ground(), clip=(LP, LR),
-                          fetch="in_view") as dc:
+    with DistributedCrowd(SK, m, shards=2, terrain=ground(), clip=(LP, LR)) as dc:
         fill(dc, m, rp, rr, True)
-        dc.in_view[:] = False
-        dc.in_view[::100] = True
         dc.update(1 / 60)
         benchmark.pedantic(dc.update, args=(1 / 60,), rounds=5, iterations=1)
     record(f"distributed frame, 2 workers, {m} chars (ns/char)", benchmark, m)

@@ -103,7 +103,10 @@ def _shard_class(ray):
                 raise type(e)(msg) from None
             if fetch is None:
                 return None
-            rows = np.flatnonzero(c.in_view) if fetch == "in_view" else np.arange(len(c))
+            if isinstance(fetch, np.ndarray):
+                rows = np.flatnonzero(fetch)
+            else:
+                rows = np.flatnonzero(c.in_view) if fetch == "in_view" else np.arange(len(c))
             return rows, c.pose_positions[rows], c.pose_rotations[rows]
 
         def ping(self):
@@ -120,8 +123,8 @@ class DistributedCrowd:
     ``one_bone``, ``up``, ``eps``, ``soften``, ``parallel``, ``adaptation``) mean what they
     mean for ``Crowd``.  ``clip``: ``(local_positions (K, n, 3), local_rotations (K, n, 4))``
     held by every worker: the caller then sets ``clip_frames`` (m,) instead of the animated
-    poses.  ``fetch``: ``"in_view"`` (default), ``"all"`` or None: which output poses come
-    back each frame (the others keep their last values on the driver).  ``address``: a Ray
+    poses.  ``fetch``: ``"in_view"`` (default), ``"all"``, None or an (m,) bool mask: which
+    output poses come back each frame (the others keep their last values on the driver).  ``address``: a Ray
     cluster's address (None: this machine, started on the loopback address unless Ray is
     running already); ``ray_init``: more ``ray.init`` keywords.  Close it with
     :meth:`close` (or use it as a context manager): its actors go, and a Ray it started
@@ -137,6 +140,7 @@ class DistributedCrowd:
         if isinstance(shards, bool) or not isinstance(shards, (int, np.integer)) or shards < 1:
             raise ValueError(f"shards: expected an int >= 1, got {shards!r}")
         self.fetch = fetch
+        self._fetch_now = None if fetch is None or not isinstance(fetch, str) else fetch
         # a local crowd of one character checks the options and holds the table layout
         self._local = Crowd(skeleton, 1, terrain=terrain, **crowd_options)
         self._skeleton, self._options, self._terrain = skeleton, crowd_options, terrain
@@ -292,12 +296,17 @@ class DistributedCrowd:
             try:
                 ray.get(act.load.remote(a, self._rows(a, b), self._all_params(a, b)))
                 if what == "step":
-                    return ray.get(act.step.remote(dt, self._inputs(a, b), self.fetch))
+                    return ray.get(act.step.remote(dt, self._inputs(a, b),
+                                                   self._shard_fetch(a, b)))
                 return b - a
             except ray.exceptions.RayActorError:
                 continue
         raise RuntimeError(f"shard {s} (characters {a} .. {b - 1}): its actor died twice; the "
                            "frame was not completed and no output was written")
+
+    def _shard_fetch(self, a, b):
+        f = self._fetch_now
+        return f[a:b] if isinstance(f, np.ndarray) else f
 
     def _inputs(self, a, b):
         rows = {k: self._t[k][a:b] for k in ("root_positions", "root_rotations", "in_view")}
@@ -328,7 +337,17 @@ class DistributedCrowd:
                 refs.append(act.params.remote({key: self._t[key][a:b] for key in self._params}))
             self._get_all(refs, "params")
             self._params.clear()
-        refs = [act.step.remote(dt, self._inputs(a, b), self.fetch)
+        fetch = self.fetch
+        if not (fetch is None or isinstance(fetch, str)):
+            fetch = np.asarray(fetch, np.bool_)
+            if fetch.shape != (self._m,):
+                raise ValueError(f"fetch: expected 'in_view', 'all', None or a ({self._m},) bool "
+                                 f"mask, got shape {fetch.shape}")
+        elif fetch not in (None, "in_view", "all"):
+            raise ValueError(f"fetch: expected 'in_view', 'all', None or a bool mask, got "
+                             f"{fetch!r}")
+        self._fetch_now = fetch
+        refs = [act.step.remote(dt, self._inputs(a, b), self._shard_fetch(a, b))
                 for act, a, b in zip(self._actors, self._bounds[:-1], self._bounds[1:])]
         results = []
         for s, ref in enumerate(refs):
@@ -341,7 +360,7 @@ class DistributedCrowd:
                 if isinstance(cause, (TypeError, ValueError)):
                     raise type(cause)(str(cause)) from None
                 raise
-        if self.fetch is None:
+        if fetch is None:
             return
         pp, pr = self._t["pose_positions"], self._t["pose_rotations"]
         for a, r in zip(self._bounds[:-1], results):

@@ -109,6 +109,17 @@ def test_add_remove_params_rebalance_and_fetch():
         keep = dc.pose_rotations.copy()
         step_both(dc, local, 2, False, rp2, rr2)
         assert np.array_equal(dc.pose_rotations, keep)
+        dc.in_view[:] = True
+        local.in_view[:] = True
+        mask = np.zeros(len(local), bool)
+        mask[[3, 50, len(local) - 1]] = True
+        dc.fetch = mask                                   # only these come back
+        step_both(dc, local, 3, False, rp2, rr2)
+        assert np.array_equal(dc.pose_rotations[mask], local.pose_rotations[mask])
+        assert np.array_equal(dc.pose_rotations[~mask], keep[~mask])
+        with pytest.raises(ValueError, match="fetch"):
+            dc.fetch = mask[:-1]
+            dc.update(1 / 60)
 
 
 def test_errors_name_the_character_in_the_whole_crowd():

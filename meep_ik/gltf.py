@@ -10,8 +10,10 @@ meep_ik's convention: Y up, metres, quaternions x, y, z, w.
   embedded): one node hierarchy and skin per character, their animation (local poses and
   root transforms per frame, linear keys) and, optionally, the terrain as a mesh.
 
-What is read: a joint's ``translation`` / ``rotation`` (or ``matrix``), the transforms of
-the non-joint nodes above the skeleton (composed into its roots), ``translation`` /
+What is read: a joint's ``translation`` / ``rotation`` (or ``matrix``), the nodes between
+the skin's joints and their lowest common ancestor (bones too: exporters may leave an
+unweighted pelvis out of a skin), the transforms of the nodes above that (composed into the
+skeleton's roots), ``translation`` /
 ``rotation`` animation channels with ``STEP``, ``LINEAR`` (rotations: shortest-path slerp)
 or ``CUBICSPLINE`` interpolation.  Joint scales are not part of a meep_ik skeleton: a
 non-unit scale is dropped with a warning; scale and morph-weight channels are ignored, as
@@ -227,6 +229,29 @@ def load_gltf(path, skin=0):
     else:
         joints = list(range(len(g.nodes)))
     joint_set = set(joints)
+
+    def up_chain(j):
+        """``j`` and its ancestors, nearest first."""
+        out, p = [j], parent_of.get(j)
+        while p is not None:
+            out.append(p)
+            p = parent_of.get(p)
+        return out
+    # the nodes between the joints and their lowest common ancestor are bones too (an
+    # exporter may leave an unweighted pelvis, or a node between two joints, out of a skin)
+    chains = [up_chain(j) for j in joints]
+    common = set(chains[0]).intersection(*map(set, chains[1:])) if chains else set()
+    if common:
+        lca = next(p for p in chains[0] if p in common)
+        extra = []
+        for ch in chains:
+            for p in ch[1:] if ch[0] != lca else ():
+                if p not in joint_set and p not in extra:
+                    extra.append(p)
+                if p == lca:
+                    break
+        joints = extra[::-1] + joints
+        joint_set = set(joints)
 
     def depth(j):
         d, p = 0, parent_of.get(j)

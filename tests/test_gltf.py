@@ -151,3 +151,37 @@ def test_errors(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "pygltflib", None)
     with pytest.raises(ImportError, match=r"meep_ik\[gltf\]"):
         load_gltf(tmp_path / "ok.glb")
+
+
+ASSIMP_MODELS = "/usr/share/assimp/models"
+CONVERTED = [("BVH/01_01.bvh", True), ("BVH/Boxing_Toes.bvh", True),
+             ("X/BCN_Epileptic.X", True), ("FBX/animation_with_skeleton.fbx", False),
+             ("FBX/huesitos.fbx", False), ("X/Testwuson.X", False)]
+
+
+@pytest.mark.parametrize("model, humanoid", CONVERTED)
+def test_rigs_converted_by_assimp_load(tmp_path, model, humanoid):
+    """The rigged models of assimp-testmodels, converted to .glb by the ``assimp`` tool
+    (Debian package assimp-utils), load with their skeleton and animation; the humanoids
+    among them have both legs tagged (their feet get IK)."""
+    import shutil
+    import subprocess
+    import warnings
+
+    src = os.path.join(ASSIMP_MODELS, model)
+    if shutil.which("assimp") is None or not os.path.exists(src):
+        pytest.skip("the assimp tool (assimp-utils) or assimp-testmodels is not installed")
+    out = tmp_path / "model.glb"
+    subprocess.run(["assimp", "export", src, str(out)], check=True, capture_output=True,
+                   timeout=120)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")                  # dropped joint scales
+        a = load_gltf(out)
+    assert len(a.skeleton) >= 2 and a.clips and len(a.clips[0].times) > 1
+    assert np.isfinite(a.clips[0].local_rotations).all()
+    if humanoid:
+        for side in ("left", "right"):
+            foot = a.skeleton.bone_by_type(f"foot-{side}")
+            assert foot is not None and len(a.skeleton.chain(foot, 3)) == 3
+        from meep_ik import Crowd
+        Crowd(a.skeleton, 2)                              # a crowd of it can be made

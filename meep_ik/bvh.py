@@ -84,7 +84,7 @@ class BVH:
     """A parsed BVH clip (see :func:`read_bvh`).  Fields:
 
     * ``skeleton``: :class:`~meep_ik.skeleton.Skeleton` (names, parents, scaled rest offsets,
-      identity rest rotations, humanoid tags by :meth:`BoneMapping.from_names`).
+      identity rest rotations, humanoid tags by :meth:`BoneMapping.from_hierarchy`).
     * ``channels``: per joint a tuple of its channel names, in file order.
     * ``end_sites``: {joint index: (3,) float32 scaled End Site offset}.
     * ``frame_time``: seconds per frame (float); ``fps``: its inverse.
@@ -358,7 +358,7 @@ def read_bvh(path_or_text, scale=1.0) -> BVH:
             lr[:, j] = euler_to_quaternions(rot_axes, values[:, rot_cols])
         col += len(chs)
     skeleton = Skeleton(names, parents, off.astype(np.float32),
-                        mapping=BoneMapping.from_names(names))
+                        mapping=BoneMapping.from_hierarchy(names, parents))
     ends = {j: (o * scale).astype(np.float32) for j, o in end_sites.items()}
     return BVH(skeleton, tuple(channels), ends, float(frame_time), values,
                lp.astype(np.float32), lr.astype(np.float32), scale)

@@ -4,7 +4,7 @@ glTF is what Blender, Unity, Unreal and three.js export (FBX converts to it); it
 meep_ik's convention: Y up, metres, quaternions x, y, z, w.
 
 * :func:`load_gltf` reads a skin's joints as a :class:`~meep_ik.skeleton.Skeleton` (tagged by
-  :meth:`~meep_ik.skeleton.BoneMapping.from_names`) and each animation as a
+  :meth:`~meep_ik.skeleton.BoneMapping.from_hierarchy`) and each animation as a
   :class:`GltfClip` of local poses at its key times.
 * :func:`save_gltf` writes a baked result as ``.glb`` (or ``.gltf`` with the buffer
   embedded): one node hierarchy and skin per character, their animation (local poses and
@@ -315,7 +315,7 @@ def load_gltf(path, skin=0):
                           "and is dropped", stacklevel=2)
         rest_t[k], rest_r[k] = to_model(k, t, r)
     skeleton = Skeleton(names, parents, rest_t.astype(np.float32), rest_r.astype(np.float32),
-                        mapping=BoneMapping.from_names(names))
+                        mapping=BoneMapping.from_hierarchy(names, parents))
     cache = {}
     clips = []
     for a_i, anim in enumerate(g.animations or ()):

@@ -103,25 +103,35 @@ _SIDED = {
     "arm": "upper-arm", "upperarm": "upper-arm", "uparm": "upper-arm", "humerus": "upper-arm",
     "forearm": "forearm", "lowerarm": "forearm", "elbow": "forearm", "forearmbend": "forearm",
     "hand": "hand", "wrist": "hand",
+    # German (3ds Max Biped exported in German, umlauts and sharp s spelled out first)
+    "oberschenkel": "thigh", "unterschenkel": "shin", "fuss": "foot", "fu": "foot",
+    "zeh": "toe", "zeh0": "toe", "zehen": "toe", "schluesselbein": "shoulder",
+    "schulter": "shoulder?", "oberarm": "upper-arm", "unterarm": "forearm",
 }
 _UNSIDED = {
-    "hips": "hips", "hip": "hips", "pelvis": "hips", "lowerpelvis": "hips",
-    "chest": "chest",
-    "ab": "spine", "abdomen": "spine",
-    "head": "head",
+    "hips": "hips", "hip": "hips", "pelvis": "hips", "lowerpelvis": "hips", "becken": "hips",
+    "chest": "chest", "brust": "chest",
+    "ab": "spine", "abdomen": "spine", "lwaist": "spine", "waist": "spine",
+    "head": "head", "kopf": "head", "hals": "neck",
 }
-_SPINE_RE = re.compile(r"spine(\d*)")      # spine, spine1, spine01, spine_02 ...: in rig order
+# spine, spine1, spine01, spine_02, Wirbelsaeule2 ...: in rig order
+_SPINE_RE = re.compile(r"(?:spine|wirbelsaeule)(\d*)")
 _NECK_RE = re.compile(r"neck(\d*)")
 _SIDES = {"left": "left", "l": "left", "right": "right", "r": "right"}
+_CENTRE = {"c", "center", "centre", "mid"}       # VRoid's J_Bip_C_Hips: no side
 _TOKEN_RE = re.compile(r"[A-Z]+(?=[A-Z][a-z])|[A-Z]?[a-z]+|[A-Z]+|\d+")
-_PREFIX_RE = re.compile(r"^(?:bip\d*[\s_]+|def[-_]|b_)", re.IGNORECASE)
+_PREFIX_RE = re.compile(r"^(?:bip\d*[\s_]+|def[-_]|org[-_]|b_|j_bip_|j_)", re.IGNORECASE)
+_SPELL = (("ß", "ss"), ("ä", "ae"), ("ö", "oe"), ("ü", "ue"), ("Ä", "Ae"), ("Ö", "Oe"),
+          ("Ü", "Ue"))
 
 
 def _split(name):
     """``(side or None, part key)`` of one bone name; side 'ambiguous' when it names two."""
     s = name.rsplit(":", 1)[-1].rsplit("|", 1)[-1].strip()   # namespaces: mixamorig:, Armature|
+    for a, b in _SPELL:
+        s = s.replace(a, b)
     s = _PREFIX_RE.sub("", s, count=1)
-    tokens = _TOKEN_RE.findall(s)
+    tokens = [t for t in _TOKEN_RE.findall(s) if t.lower() not in _CENTRE]
     sides = [t for t in tokens if t.lower() in _SIDES]
     rest = [t.lower() for t in tokens if t.lower() not in _SIDES]
     if len(sides) > 1 or not rest:
@@ -155,7 +165,7 @@ class BoneMapping:
     ``overrides`` (a dict like the explicit form) wins over what was recognised.
     """
 
-    __slots__ = ("_by_name",)
+    __slots__ = ("_by_name", "_how", "_unmapped")
 
     def __init__(self, mapping: Mapping[str, HumanoidBoneType | str] | None = None):
         if mapping is None:
@@ -222,6 +232,138 @@ class BoneMapping:
             by_name = {n: t for n, t in by_name.items() if t not in taken and n not in over}
             by_name.update(over)
         return cls(by_name)
+
+    @classmethod
+    def from_hierarchy(cls, names, parents, overrides=None) -> "BoneMapping":
+        """Recognise the humanoid bones of a rig from its names **and its hierarchy**
+        (``parents``: (n,) parent indices, -1 for a root): :meth:`from_names` first, then
+        the structure settles what names leave open or get wrong:
+
+        * the hips are the lowest common ancestor of the two thighs (Rigify's ``spine`` that
+          is the pelvis, a robot's ``root``); the spine and chest are the spine-named bones
+          after it;
+        * each leg is a chain: the foot's parent is the shin and the shin's parent the thigh
+          when those are leg-named bones (``Hip.L`` before ``Thigh.L``: the thigh is the one
+          above the shin; a lone ``LeftLeg`` above a ``LeftShin`` is the thigh); a shin with
+          one child and no foot gives the foot, a foot with one child and no toe the toe
+          (``UpperFoot.L`` / ``LowerFoot.L``);
+        * a shoulder-named bone whose child is the forearm is the upper arm.
+
+        :attr:`report` says for each mapped bone how it was found and how sure that is.
+        ``overrides`` win over everything."""
+        names = _names_list(names)
+        par = [int(p) for p in np.asarray(parents).reshape(-1)]
+        if len(par) != len(names):
+            raise ValueError(f"parents: expected {len(names)} parent indices, got {len(par)}")
+        base = cls.from_names(names)
+        by_name = dict(base._by_name)
+        how = {n: ("name", 0.9) for n in by_name}
+        index = {n: i for i, n in enumerate(names)}
+        split = [_split(n) for n in names]
+        T = HumanoidBoneType
+        children = [[] for _ in names]
+        for b, p in enumerate(par):
+            if 0 <= p < len(names):
+                children[p].append(b)
+
+        def named_as(b):                     # the leg part a name claims, if any
+            side, key = split[b]
+            return _SIDED.get(key) if side in ("left", "right") else None
+
+        def bone_of(t):
+            for n, u in by_name.items():
+                if u is t:
+                    return index[n]
+            return None
+
+        def put(b, t, why, conf):
+            for n in [n for n, u in by_name.items() if u is t]:
+                del by_name[n]
+                how.pop(n, None)
+            by_name.pop(names[b], None)
+            by_name[names[b]] = t
+            how[names[b]] = (why, conf)
+
+        def ancestors(b):
+            out = []
+            while 0 <= par[b]:
+                b = par[b]
+                out.append(b)
+            return out
+
+        for side in ("left", "right"):
+            foot, shin, thigh = (bone_of(T(f"{k}-{side}")) for k in ("foot", "shin", "thigh"))
+            if foot is None and shin is not None:
+                kids = [c for c in children[shin] if not names[c].lower().startswith("end")]
+                if len(kids) == 1:
+                    foot = kids[0]
+                    put(foot, T(f"foot-{side}"), "structure (the shin's child)", 0.6)
+            if foot is None:
+                continue
+            p = par[foot]
+            if p >= 0 and named_as(p) in ("shin", "thigh") and p != shin:
+                put(p, T(f"shin-{side}"), "name and structure (the foot's parent)", 0.8)
+                shin = p
+            elif shin is not None and p == shin:
+                how[names[shin]] = ("name and structure", 1.0)
+            if shin is not None:
+                q = par[shin]
+                if q >= 0 and named_as(q) in ("shin", "thigh") and q != thigh:
+                    put(q, T(f"thigh-{side}"), "name and structure (the shin's parent)", 0.8)
+                elif thigh is not None and q == thigh:
+                    how[names[thigh]] = ("name and structure", 1.0)
+            toe = bone_of(T(f"toe-{side}"))
+            kids = [c for c in children[foot] if not names[c].lower().startswith("end")]
+            if toe is None and len(kids) == 1:
+                put(kids[0], T(f"toe-{side}"), "structure (the foot's child)", 0.6)
+        for side in ("left", "right"):
+            fa, ua = bone_of(T(f"forearm-{side}")), bone_of(T(f"upper-arm-{side}"))
+            sh = bone_of(T(f"shoulder-{side}"))
+            if fa is not None and ua is None and sh is not None and par[fa] == sh:
+                put(sh, T(f"upper-arm-{side}"), "structure (the forearm's parent)", 0.7)
+        thighs = [bone_of(T("thigh-left")), bone_of(T("thigh-right"))]
+        if None not in thighs:
+            common = [b for b in ancestors(thighs[0]) if b in set(ancestors(thighs[1]))]
+            if common:
+                lca = common[0]
+                hips = bone_of(T.HIPS)
+                if hips != lca:
+                    was = by_name.get(names[lca])
+                    put(lca, T.HIPS, "structure (above both thighs)", 0.8)
+                    if was in (T.SPINE, T.CHEST):
+                        # the spine-named bones after the hips are the spine, then the chest
+                        spine = [b for b in range(len(names)) if b != lca and
+                                 split[b][0] is None and _SPINE_RE.fullmatch(split[b][1])
+                                 and lca in ancestors(b)]
+                        for b, t in zip(spine, (T.SPINE, T.CHEST)):
+                            if bone_of(T.CHEST) is None or t is T.SPINE:
+                                put(b, t, "name and structure (the spine above the hips)", 0.8)
+                else:
+                    how[names[hips]] = ("name and structure", 1.0)
+        if overrides is not None and not isinstance(overrides, Mapping):
+            raise TypeError(f"overrides: expected a dict of bone name -> HumanoidBoneType, got "
+                            f"{type(overrides).__name__}")
+        if overrides:
+            over = cls(overrides)._by_name
+            taken = set(over.values())
+            by_name = {n: t for n, t in by_name.items() if t not in taken and n not in over}
+            by_name.update(over)
+            how.update({n: ("override", 1.0) for n in over})
+        out = cls(by_name)
+        out._how = {n: how.get(n, ("name", 0.9)) for n in out._by_name}
+        out._unmapped = tuple(n for n in names if n not in out._by_name)
+        return out
+
+    @property
+    def report(self):
+        """How each bone was mapped: ``{type string: (bone name, how, confidence)}`` (how:
+        ``"name"``, ``"structure ..."``, ``"name and structure ..."``, ``"override"``,
+        ``"given"``; confidence in (0, 1]) and ``"unmapped"``: the names left untagged (not
+        a humanoid part, or a part another bone took)."""
+        how = getattr(self, "_how", {})
+        out = {t.value: (n, *how.get(n, ("given", 1.0))) for n, t in self._by_name.items()}
+        out["unmapped"] = getattr(self, "_unmapped", ())
+        return out
 
     def type_of(self, name: str) -> HumanoidBoneType | None:
         """The humanoid type of bone ``name``, or ``None`` when it is not mapped."""
@@ -516,7 +658,7 @@ class Skeleton:
                                  "quaternions (x, y, z, w)")
         self._rest_rotations = _readonly(rot)
         if mapping is None:
-            mapping = BoneMapping.from_names(names)
+            mapping = BoneMapping.from_hierarchy(names, parents)
         elif isinstance(mapping, Mapping):
             mapping = BoneMapping(mapping)
         elif not isinstance(mapping, BoneMapping):

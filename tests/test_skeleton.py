@@ -575,3 +575,133 @@ def test_names_overrides_and_hip_height_errors_name_the_argument():
         BoneMapping.from_names(names, overrides=[("Hips", "hips")])
     with pytest.raises(ValueError, match="hip_height"):
         humanoid_skeleton(hip_height=1e39)
+
+
+# ------------------------------------------------------------------ mapping by structure
+
+def _rig(spec):
+    """(names, parents) from [(name, parent name or None), ...]."""
+    names = [n for n, _ in spec]
+    return names, [-1 if p is None else names.index(p) for _, p in spec]
+
+
+def _legs(m):
+    return {t: m.name_of(t) for t in ("hips", "thigh-left", "shin-left", "foot-left", "toe-left",
+                                      "thigh-right", "shin-right", "foot-right", "toe-right")}
+
+
+def _humanoid_spec(pelvis, legs, spine=()):
+    spec = [(pelvis, None)]
+    parent = pelvis
+    for s in spine:
+        spec.append((s, parent))
+        parent = s
+    for chain in legs:
+        p = pelvis
+        for b in chain:
+            spec.append((b, p))
+            p = b
+    return spec
+
+
+STRUCT_SCHEMES = {
+    "vroid": (_humanoid_spec("J_Bip_C_Hips", [
+        ["J_Bip_L_UpperLeg", "J_Bip_L_LowerLeg", "J_Bip_L_Foot", "J_Bip_L_ToeBase"],
+        ["J_Bip_R_UpperLeg", "J_Bip_R_LowerLeg", "J_Bip_R_Foot", "J_Bip_R_ToeBase"]],
+        ["J_Bip_C_Spine", "J_Bip_C_Chest"]), "J_Bip_C_Hips"),
+    "german biped": (_humanoid_spec("Bip01 Becken", [
+        ["Bip01 L Oberschenkel", "Bip01 L Unterschenkel", "Bip01 L Fuß", "Bip01 L Zeh0"],
+        ["Bip01 R Oberschenkel", "Bip01 R Unterschenkel", "Bip01 R Fu_", "Bip01 R Zeh0"]],
+        ["Bip01 Wirbelsäule"]), "Bip01 Becken"),
+    "rigify": (_humanoid_spec("DEF-spine", [
+        ["DEF-thigh.L", "DEF-shin.L", "DEF-foot.L", "DEF-toe.L"],
+        ["DEF-thigh.R", "DEF-shin.R", "DEF-foot.R", "DEF-toe.R"]],
+        ["DEF-spine.001", "DEF-spine.002"]), "DEF-spine"),
+    "robot": (_humanoid_spec("root", [
+        ["left_thigh", "left_shin", "left_foot", "left_toe"],
+        ["right_thigh", "right_shin", "right_foot", "right_toe"]]), "root"),
+    "hip before thigh": (_humanoid_spec("pelvis", [
+        ["Hip.L", "Thigh.L", "Shin.L", "Foot.L", "Toe.L"],
+        ["Hip.R", "Thigh.R", "Shin.R", "Foot.R", "Toe.R"]]), "pelvis"),
+    "one-bone LeftLeg": (_humanoid_spec("Hips", [
+        ["LeftLeg", "LeftShin", "LeftFoot", "LeftToe"],
+        ["RightLeg", "RightShin", "RightFoot", "RightToe"]]), "Hips"),
+    "upper/lower foot": (_humanoid_spec("Pelvis", [
+        ["Thigh.L", "LowerLeg.L", "UpperFoot.L", "LowerFoot.L"],
+        ["Thigh.R", "LowerLeg.R", "UpperFoot.R", "LowerFoot.R"]]), "Pelvis"),
+}
+
+
+@pytest.mark.parametrize("scheme", sorted(STRUCT_SCHEMES))
+def test_legs_by_names_and_structure(scheme):
+    from meep_ik.skeleton import BoneMapping
+
+    spec, hips = STRUCT_SCHEMES[scheme]
+    names, parents = _rig(spec)
+    m = BoneMapping.from_hierarchy(names, parents)
+    got = _legs(m)
+    assert got["hips"] == hips
+    # each leg: the foot, its parent the shin, that one's the thigh, the foot's child the toe
+    for side in ("left", "right"):
+        foot = got[f"foot-{side}"]
+        assert foot is not None, (scheme, got)
+        i = names.index(foot)
+        assert got[f"shin-{side}"] == names[parents[i]]
+        assert got[f"thigh-{side}"] == names[parents[parents[i]]]
+        toe = got[f"toe-{side}"]
+        assert toe is not None and parents[names.index(toe)] == i
+    rep = m.report
+    assert all(0 < v[2] <= 1 for k, v in rep.items() if k != "unmapped")
+    sk = Skeleton(names, parents, np.tile([0.0, -0.2, 0.0], (len(names), 1)).astype(np.float32))
+    assert sk.mapping == m                               # a Skeleton maps by structure too
+
+
+def test_rigify_spine_after_the_pelvis_and_report():
+    from meep_ik.skeleton import BoneMapping
+
+    names, parents = _rig(STRUCT_SCHEMES["rigify"][0])
+    m = BoneMapping.from_hierarchy(names, parents)
+    assert m.name_of("spine") == "DEF-spine.001" and m.name_of("chest") == "DEF-spine.002"
+    n, how, conf = m.report["hips"]
+    assert n == "DEF-spine" and "structure" in how
+    assert m.report["foot-left"][1].startswith("name")
+    assert m.report["unmapped"] == ()
+
+
+def test_shoulder_above_the_forearm_is_the_upper_arm():
+    from meep_ik.skeleton import BoneMapping
+
+    names, parents = _rig([("pelvis", None), ("torso", "pelvis"),
+                           ("left_shoulder", "torso"), ("left_elbow", "left_shoulder"),
+                           ("left_hand", "left_elbow")])
+    m = BoneMapping.from_hierarchy(names, parents)
+    assert m.name_of("upper-arm-left") == "left_shoulder"
+    assert m.name_of("forearm-left") == "left_elbow"
+    assert m.name_of("shoulder-left") is None
+
+
+@pytest.mark.parametrize("spec", [
+    # a quadruped
+    [("root", None), ("spine", "root"), ("LeftFrontLeg", "spine"), ("LeftFrontPaw", "LeftFrontLeg"),
+     ("RightFrontLeg", "spine"), ("LeftHindLeg", "root"), ("LeftHindPaw", "LeftHindLeg"),
+     ("tail", "root")],
+    # a robot arm (UR5-style links)
+    [("base_link", None), ("shoulder_link", "base_link"), ("upper_arm_link", "shoulder_link"),
+     ("forearm_link", "upper_arm_link"), ("wrist_1_link", "forearm_link"),
+     ("wrist_2_link", "wrist_1_link"), ("tool0", "wrist_2_link")],
+])
+def test_non_humanoid_rigs_get_no_legs(spec):
+    from meep_ik.skeleton import BoneMapping
+
+    names, parents = _rig(spec)
+    m = BoneMapping.from_hierarchy(names, parents)
+    assert all(m.name_of(f"{p}-{s}") is None for p in ("thigh", "shin", "foot", "toe")
+               for s in ("left", "right"))
+
+
+def test_overrides_win_over_structure():
+    from meep_ik.skeleton import BoneMapping
+
+    names, parents = _rig(STRUCT_SCHEMES["hip before thigh"][0])
+    m = BoneMapping.from_hierarchy(names, parents, overrides={"Hip.L": "thigh-left"})
+    assert m.name_of("thigh-left") == "Hip.L" and m.report["thigh-left"][1] == "override"

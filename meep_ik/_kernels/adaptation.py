@@ -5,16 +5,19 @@ Per chunk of in-view characters, on the crowd frame's scratch (``crowd.Scratch``
 FK. ``crowd.stage_fk``: float64 forward kinematics of the animated pose;
 A. per leg: the ankle's height ``h`` above the character's floor (the plane through its root
    position, normal up), foot-plant detection and the lock weight, the ankle's ground point
-   (pulled sideways to the lock point by the lock weight), one vertical ray there;
+   (pulled sideways to the lock point by the lock weight), one vertical ray there (and one
+   under the toe, moved alike);
 C. per leg the target ankle: straight above that ground point at ``(h + offset) / (n . up)``
-   (the animated height above the floor, measured along the ground normal); per character
-   the hip drop (the most any placed foot goes down, or more where a lock needs it to reach,
-   >= 0, smoothed and rate-limited); the knee damped near full extension; ``two_bone_batch``
-   from the lowered hips;
+   (the animated height above the floor, measured along the ground normal ``n``: the
+   ankle's, or with the toe's contact the heel-to-toe chord along the foot); per character
+   the hip drop (a critically damped follower of the most any placed foot goes down, pushed
+   lower where a target is out of reach, >= 0, rate-limited); the knee damped beyond the
+   animation's extension; ``two_bone_batch`` from the lowered hips;
 D. each bone's change clamped to its limit, forward kinematics of the moved leg, the foot:
    its animated world rotation tilted from up to the ground normal (rate-limited), or Meep's
    1BSA axis alignment, or left alone;
-E. ``crowd.stage_e``, then the pelvis's local position lowered by the hip drop.
+E. ``crowd.stage_e``, then the upper body leaned into the slope (optional) and the pelvis's
+   local position lowered by the hip drop.
 
 State that lives from frame to frame is one ``State`` tuple of per-character arrays
 (``meep_ik.crowd`` keeps it in its tables).
@@ -36,7 +39,7 @@ from .quat import q_from_unit_vectors, q_mul, q_rotate
 from .two_bone import NON_FINITE
 
 #: Options, scalars.  ``hips``: lower the pelvis; ``hip_speed`` (m/s) its most change per
-#: second, ``hip_tau`` (s) its smoothing time constant; ``lock``: 0 off, 1 plants detected
+#: second, ``hip_tau`` (s) the time constant of its critically damped follower; ``lock``: 0 off, 1 plants detected
 #: from the animation, 2 plants from ``State.channel``; ``plant_height`` / ``plant_speed``:
 #: a foot plants when its ankle is at most that high above its lowest height so far and
 #: moves slower than that (horizontally), ``release_height`` / ``release_speed`` the
@@ -46,16 +49,15 @@ from .two_bone import NON_FINITE
 #: ``soften``: the knee's damping zone, as a fraction of the leg's reach; ``toes``: a
 #: second contact under each foot's toe (``Rig.toes``), the foot's ground from both;
 #: ``lean``: the fraction of the ground's slope the upper body (``Rig.lean``) leans into
-#: (0: none), turning at most ``foot_rate``; ``dt``: seconds
-#: since the last frame (0: a cut, every state starts again); ``pelvis``: the place in the
-#: FK bone list of the bone the hip drop moves (-1: none, no hip drop).
+#: (0: none), turning at most ``foot_rate``; ``dt``: seconds since the last frame (0: a cut,
+#: every state starts again); ``pelvis``: the place in the FK bone list of the bone the hip
+#: drop moves (-1: none, no hip drop).
 Opts = namedtuple("Opts", "hips hip_speed hip_tau lock plant_height plant_speed release_height "
                           "release_speed lock_blend feet foot_rate soften toes lean dt pelvis")
 #: Per character (m,) / per character and leg (m, L): ``valid`` the state continues from the
-#: last frame; ``drop`` the hip drop (m, along -up) and ``rate`` its velocity
-#: (m/s); ``prev`` the animated ankle last frame
-#: (world, (m, L, 3)); ``low`` its lowest height above the floor so far; ``planted`` the
-#: plant detector's state; ``lock`` the locked ankle position ((m, L, 3) world); ``lockw``
+#: last frame; ``drop`` the hip drop (m, along -up) and ``rate`` its velocity (m/s); ``prev``
+#: the animated ankle last frame (world, (m, L, 3)); ``low`` its lowest height above the
+#: floor so far; ``planted`` the plant detector's state; ``lock`` the locked ankle position ((m, L, 3) world); ``lockw``
 #: the lock weight in [0, 1]; ``tilt`` the foot tilt last frame ((m, L, 4)); ``channel``
 #: the caller's plant channels (``lock`` 2); ``lean`` the upper body's lean last frame
 #: ((m, 4)).

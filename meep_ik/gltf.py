@@ -8,7 +8,8 @@ meep_ik's convention: Y up, metres, quaternions x, y, z, w.
   :class:`GltfClip` of local poses at its key times.
 * :func:`save_gltf` writes a baked result as ``.glb`` (or ``.gltf`` with the buffer
   embedded): one node hierarchy and skin per character, their animation (local poses and
-  root transforms per frame, linear keys) and, optionally, the terrain as a mesh.
+  root transforms per frame, linear keys), the skinned meshes given and, optionally, the
+  terrain as a mesh.
 
 What is read: a joint's ``translation`` / ``rotation`` (or ``matrix``), the nodes between
 the skin's joints and their lowest common ancestor (bones too: exporters may leave an
@@ -17,8 +18,10 @@ skeleton's roots), ``translation`` /
 ``rotation`` animation channels with ``STEP``, ``LINEAR`` (rotations: shortest-path slerp)
 or ``CUBICSPLINE`` interpolation.  Joint scales are not part of a meep_ik skeleton: a
 non-unit scale is dropped with a warning; scale and morph-weight channels are ignored, as
-are the animations of nodes above the skeleton (their rest transform is read) and skinned
-meshes (not carried through).
+are the animations of nodes above the skeleton (their rest transform is read).  The
+triangle meshes bound to the skin come along as :class:`SkinnedMesh` es (their joints as
+the skeleton's bone indices), and :func:`save_gltf` writes them back bound to each
+character.
 Malformed or unsupported input raises ValueError naming what is wrong.
 """
 from __future__ import annotations
@@ -32,12 +35,12 @@ import numpy as np
 
 from .skeleton import BoneMapping, Skeleton
 
-__all__ = ["GltfClip", "GltfAsset", "load_gltf", "save_gltf"]
+__all__ = ["GltfClip", "GltfAsset", "SkinnedMesh", "load_gltf", "save_gltf"]
 
 _COMPONENTS = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16,
                5125: np.uint32, 5126: np.float32}
 _WIDTH = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
-_FLOAT, _UINT, _ARRAY_BUFFER, _ELEMENTS = 5126, 5125, 34962, 34963
+_FLOAT, _UINT, _USHORT, _ARRAY_BUFFER, _ELEMENTS = 5126, 5125, 5123, 34962, 34963
 
 
 def _pygltflib():
@@ -65,12 +68,28 @@ class GltfClip(NamedTuple):
         return float(1.0 / np.median(d)) if d.size and np.median(d) > 0 else 0.0
 
 
+class SkinnedMesh(NamedTuple):
+    """A triangle mesh skinned to a skeleton, as the file binds it: ``positions`` /
+    ``normals`` (V, 3) float32 (normals may be None), ``indices`` (T, 3) uint32,
+    ``joints`` (V, 4) int the skeleton's bone indices, ``weights`` (V, 4) float32, and
+    ``inverse_bind`` (n, 4, 4) float64 per bone (row-major: world -> bone at bind time)."""
+    name: str
+    positions: np.ndarray
+    normals: object
+    indices: np.ndarray
+    joints: np.ndarray
+    weights: np.ndarray
+    inverse_bind: np.ndarray
+
+
 class GltfAsset(NamedTuple):
-    """What :func:`load_gltf` found: the ``skeleton``, its ``clips``, and ``joint_nodes``
-    (the glTF node index of each bone)."""
+    """What :func:`load_gltf` found: the ``skeleton``, its ``clips``, ``joint_nodes`` (the
+    glTF node index of each bone) and ``meshes``: the :class:`SkinnedMesh` es bound to the
+    skin (pass them to :func:`save_gltf` to carry them through)."""
     skeleton: Skeleton
     clips: list
     joint_nodes: tuple
+    meshes: list = []
 
 
 # ------------------------------------------------------------------ quaternion / TRS maths
@@ -349,7 +368,44 @@ def load_gltf(path, skin=0):
             t[:, k], r[:, k] = to_model(k, lt, lr)
         clips.append(GltfClip(anim.name or f"animation{a_i}", keys, t.astype(np.float32),
                               r.astype(np.float32)))
-    return GltfAsset(skeleton, clips, tuple(joints))
+    meshes = _skinned_meshes(g, path, skin, joints, place, skeleton, cache) if g.skins else []
+    return GltfAsset(skeleton, clips, tuple(joints), meshes)
+
+
+def _skinned_meshes(g, path, skin, joints, place, skeleton, cache):
+    """The triangle primitives of the nodes bound to skin ``skin``, their joints as the
+    skeleton's bone indices; inverse bind matrices per bone (the file's, or the inverse of
+    the rest pose for a bone the skin does not list)."""
+    sk = g.skins[skin]
+    rest_p, rest_r = skeleton.forward_kinematics(dtype=np.float64)
+    ibm = np.stack([np.linalg.inv(_matrix(rest_p[b], rest_r[b])) for b in range(len(joints))])
+    if sk.inverseBindMatrices is not None:
+        given = _accessor(g, path, sk.inverseBindMatrices, cache).reshape(-1, 4, 4)
+        for k, j in enumerate(sk.joints):
+            ibm[place[j]] = given[k].T                     # column-major in the file
+    to_bone = np.array([place[j] for j in sk.joints], np.int64)
+    out = []
+    for node in g.nodes:
+        if node.skin != skin or node.mesh is None:
+            continue
+        mesh = g.meshes[node.mesh]
+        for k, prim in enumerate(mesh.primitives):
+            a = prim.attributes
+            if (prim.mode or 4) != 4 or a.POSITION is None or a.JOINTS_0 is None \
+                    or a.WEIGHTS_0 is None:
+                continue
+            pos = _accessor(g, path, a.POSITION, cache).astype(np.float32)
+            nor = (_accessor(g, path, a.NORMAL, cache).astype(np.float32)
+                   if a.NORMAL is not None else None)
+            if prim.indices is not None:
+                idx = _accessor(g, path, prim.indices, cache).astype(np.uint32).reshape(-1, 3)
+            else:
+                idx = np.arange(len(pos), dtype=np.uint32).reshape(-1, 3)
+            jnt = to_bone[_accessor(g, path, a.JOINTS_0, cache).astype(np.int64)]
+            wts = _accessor(g, path, a.WEIGHTS_0, cache).astype(np.float32)
+            out.append(SkinnedMesh(f"{mesh.name or 'mesh'}{'' if k == 0 else k}", pos, nor,
+                                   idx, jnt, wts, ibm))
+    return out
 
 
 # ------------------------------------------------------------------ writing
@@ -368,7 +424,7 @@ class _Blob:
                                   target=target)
         self.data += a.tobytes()
         self.g.bufferViews.append(view)
-        comp = _UINT if a.dtype == np.uint32 else _FLOAT
+        comp = {np.dtype(np.uint32): _UINT, np.dtype(np.uint16): _USHORT}.get(a.dtype, _FLOAT)
         acc = self.pg.Accessor(bufferView=len(self.g.bufferViews) - 1, componentType=comp,
                                count=int(a.shape[0]), type=kind)
         if minmax:
@@ -377,6 +433,14 @@ class _Blob:
             acc.max = [float(x) for x in flat.max(axis=0)]
         self.g.accessors.append(acc)
         return len(self.g.accessors) - 1
+
+
+def _unit_weights(w):
+    """Skin weights (V, 4) float32 scaled to sum to 1 per vertex (glTF requires it; a
+    vertex with none keeps zeros)."""
+    w = np.asarray(w, np.float64)
+    s = w.sum(axis=1, keepdims=True)
+    return np.where(s > 0, w / np.where(s > 0, s, 1.0), 0.0).astype(np.float32)
 
 
 def _matrix(t, r):
@@ -390,7 +454,7 @@ def _matrix(t, r):
 
 
 def save_gltf(path, skeleton, local_positions, local_rotations, fps, *, root_positions=None,
-              root_rotations=None, terrain=None, name="meep_ik"):
+              root_rotations=None, terrain=None, meshes=(), name="meep_ik"):
     """Write characters of one rig and their animation (and a terrain) as glTF 2.0.
 
     ``local_positions`` / ``local_rotations``: (F, n, 3) / (F, n, 4) for one character or
@@ -398,8 +462,9 @@ def save_gltf(path, skeleton, local_positions, local_rotations, fps, *, root_pos
     each character's model-to-world transform, (F, [m,] 3) / (F, [m,] 4) (default: the
     origin, identity), animated on its character node.  ``terrain``: a
     :class:`~meep_ik.Terrain` written as a mesh (its triangles, flat normals per vertex
-    averaged).  ``path`` ending in ``.glb``: binary; ``.gltf``: JSON with the buffer
-    embedded.  Every character is a node hierarchy with a skin (inverse bind matrices from
+    averaged).  ``meshes``: :class:`SkinnedMesh` es of this skeleton (``load_gltf``'s) drawn
+    on every character, bound with their own inverse bind matrices.  ``path`` ending in
+    ``.glb``: binary; ``.gltf``: JSON with the buffer embedded.  Every character is a node hierarchy with a skin (inverse bind matrices from
     the rest pose) and channels of every joint's translation and rotation per frame.
     """
     pg = _pygltflib()
@@ -454,9 +519,33 @@ def save_gltf(path, skeleton, local_positions, local_rotations, fps, *, root_pos
                                             target=pg.AnimationChannelTarget(node=node,
                                                                              path=path_)))
 
-    ibm = np.stack([np.linalg.inv(_matrix(rest_w_p[b], rest_w_r[b])).T.reshape(16)
-                    for b in range(n)]).astype(np.float32)
+    if meshes:
+        ibm = np.asarray(meshes[0].inverse_bind, np.float64)
+        if ibm.shape != (n, 4, 4) or any(np.asarray(mm.inverse_bind).shape != (n, 4, 4)
+                                         for mm in meshes):
+            raise ValueError(f"meshes: expected SkinnedMesh es of this {n}-bone skeleton")
+        ibm = np.stack([m_.T.reshape(16) for m_ in ibm]).astype(np.float32)
+    else:
+        ibm = np.stack([np.linalg.inv(_matrix(rest_w_p[b], rest_w_r[b])).T.reshape(16)
+                        for b in range(n)]).astype(np.float32)
     ibm_acc = blob.add(ibm, "MAT4")
+    mesh_ids = []
+    for mm in meshes:
+        if int(np.max(mm.joints, initial=0)) >= n:
+            raise ValueError(f"meshes: {mm.name!r} binds bone {int(np.max(mm.joints))}, the "
+                             f"skeleton has {n}")
+        attrs = pg.Attributes(POSITION=blob.add(np.asarray(mm.positions, np.float32), "VEC3",
+                                                _ARRAY_BUFFER, minmax=True),
+                              JOINTS_0=blob.add(np.asarray(mm.joints, np.uint16), "VEC4",
+                                                _ARRAY_BUFFER),
+                              WEIGHTS_0=blob.add(_unit_weights(mm.weights), "VEC4",
+                                                 _ARRAY_BUFFER))
+        if mm.normals is not None:
+            attrs.NORMAL = blob.add(np.asarray(mm.normals, np.float32), "VEC3", _ARRAY_BUFFER)
+        idx = blob.add(np.asarray(mm.indices, np.uint32).reshape(-1, 1), "SCALAR", _ELEMENTS)
+        g.meshes.append(pg.Mesh(name=mm.name, primitives=[pg.Primitive(attributes=attrs,
+                                                                       indices=idx)]))
+        mesh_ids.append(len(g.meshes) - 1)
     for c in range(m):
         first = len(g.nodes)
         g.nodes.append(pg.Node(name=f"{name} {c}" if m > 1 else name,
@@ -482,6 +571,10 @@ def save_gltf(path, skeleton, local_positions, local_rotations, fps, *, root_pos
         if root_rotations is not None:
             animate(first, "rotation", rr[:, c], "VEC4")
         scene_nodes.append(first)
+        for mid in mesh_ids:                 # the skinned meshes, bound to this character
+            g.nodes.append(pg.Node(name=f"{g.meshes[mid].name} {c}", mesh=mid,
+                                   skin=len(g.skins) - 1))
+            scene_nodes.append(len(g.nodes) - 1)   # (a skinned mesh's node is a root)
     g.animations.append(pg.Animation(name=name, channels=channels, samplers=samplers))
     if terrain is not None:
         v = np.asarray(terrain.vertices, np.float64)
@@ -497,8 +590,9 @@ def save_gltf(path, skeleton, local_positions, local_rotations, fps, *, root_pos
         g.materials.append(pg.Material(name="terrain", pbrMetallicRoughness=pg.PbrMetallicRoughness(
             baseColorFactor=[0.55, 0.6, 0.45, 1.0], metallicFactor=0.0, roughnessFactor=1.0)))
         g.meshes.append(pg.Mesh(name="terrain", primitives=[pg.Primitive(
-            attributes=pg.Attributes(POSITION=pos, NORMAL=nor), indices=idx, material=0)]))
-        g.nodes.append(pg.Node(name="terrain", mesh=0))
+            attributes=pg.Attributes(POSITION=pos, NORMAL=nor), indices=idx,
+            material=len(g.materials) - 1)]))
+        g.nodes.append(pg.Node(name="terrain", mesh=len(g.meshes) - 1))
         scene_nodes.append(len(g.nodes) - 1)
     g.scenes.append(pg.Scene(nodes=scene_nodes))
     g.scene = 0

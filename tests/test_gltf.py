@@ -185,3 +185,30 @@ def test_rigs_converted_by_assimp_load(tmp_path, model, humanoid):
             assert foot is not None and len(a.skeleton.chain(foot, 3)) == 3
         from meep_ik import Crowd
         Crowd(a.skeleton, 2)                              # a crowd of it can be made
+
+
+@pytest.mark.skipif(not os.path.exists(SIMPLE_SKIN), reason="assimp-testmodels not installed")
+def test_skinned_meshes_are_carried_through(tmp_path):
+    a = load_gltf(SIMPLE_SKIN)
+    (mesh,) = a.meshes
+    assert mesh.positions.shape == (10, 3) and mesh.indices.shape == (8, 3)
+    assert mesh.joints.max() == 1 and np.allclose(mesh.weights.sum(axis=1), 1.0)
+    clip = a.clips[0]
+    out = tmp_path / "skin.glb"
+    save_gltf(out, a.skeleton, clip.local_positions, clip.local_rotations, 2.0,
+              meshes=a.meshes)
+    b = load_gltf(out)
+    (back,) = b.meshes
+    np.testing.assert_array_equal(back.positions, mesh.positions)
+    np.testing.assert_array_equal(back.indices, mesh.indices)
+    np.testing.assert_array_equal(back.joints, mesh.joints)
+    np.testing.assert_allclose(back.weights, mesh.weights, atol=1e-7)
+    np.testing.assert_allclose(back.inverse_bind, mesh.inverse_bind, atol=1e-6)
+    g = pygltflib.GLTF2().load(str(out))
+    skinned = [n for n in g.nodes if n.mesh is not None]
+    assert len(skinned) == 1 and skinned[0].skin == 0
+    assert g.scenes[0].nodes.count(g.nodes.index(skinned[0])) == 1     # a root node
+    other = humanoid_skeleton()
+    lp, lr, _ = walk_clip(other, 3)
+    with pytest.raises(ValueError, match="meshes"):
+        save_gltf(tmp_path / "x.glb", other, lp, lr, 30.0, meshes=a.meshes)

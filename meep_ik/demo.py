@@ -427,10 +427,10 @@ def _write_outputs(outdir, terrain, sk, kept, fps, out):
     except ImportError as e:
         out(f"  pictures skipped: {e}")
     try:
-        from meep_ik.gltf import save_gltf
+        from meep_ik.gltf import save_gltf, stick_figure
         glb = os.path.join(outdir, "crowd.glb")
         save_gltf(glb, sk, kept["out_p"], kept["out_r"], fps, root_positions=kept["root_p"],
-                  root_rotations=kept["root_r"], terrain=terrain)
+                  root_rotations=kept["root_r"], terrain=terrain, meshes=[stick_figure(sk)])
         written.append(glb)
     except ImportError as e:
         out(f"  .glb skipped: {e}")

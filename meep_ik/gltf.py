@@ -35,7 +35,8 @@ import numpy as np
 
 from .skeleton import BoneMapping, Skeleton
 
-__all__ = ["GltfClip", "GltfAsset", "SkinnedMesh", "load_gltf", "save_gltf"]
+__all__ = ["GltfClip", "GltfAsset", "SkinnedMesh", "load_gltf", "save_gltf",
+           "stick_figure"]
 
 _COMPONENTS = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16,
                5125: np.uint32, 5126: np.float32}
@@ -433,6 +434,43 @@ class _Blob:
             acc.max = [float(x) for x in flat.max(axis=0)]
         self.g.accessors.append(acc)
         return len(self.g.accessors) - 1
+
+
+def stick_figure(skeleton, radius=0.025):
+    """A :class:`SkinnedMesh` that shows ``skeleton`` in any viewer: a square tube of half
+    width ``radius`` (metres) along each bone, from its parent's joint to its own, bound
+    rigidly to the parent (the bone that moves it), in the rest pose."""
+    p, r = skeleton.forward_kinematics(dtype=np.float64)
+    pos, idx, jnt = [], [], []
+    for b, par in enumerate(skeleton.parents):
+        if par < 0:
+            continue
+        a, e = p[par], p[b]
+        d = e - a
+        ln = np.linalg.norm(d)
+        if ln < 1e-6:
+            continue
+        d = d / ln
+        u = np.cross(d, [0.0, 1.0, 0.0] if abs(d[1]) < 0.9 else [1.0, 0.0, 0.0])
+        u /= np.linalg.norm(u)
+        v = np.cross(d, u)
+        ring = [radius * (su * u + sv * v) for su, sv in ((1, 1), (-1, 1), (-1, -1), (1, -1))]
+        base = len(pos)
+        pos += [a + q for q in ring] + [e + q for q in ring]
+        for k in range(4):
+            k2 = (k + 1) % 4
+            idx += [(base + k, base + k2, base + 4 + k2), (base + k, base + 4 + k2, base + 4 + k)]
+        idx += [(base, base + 2, base + 1), (base, base + 3, base + 2),
+                (base + 4, base + 5, base + 6), (base + 4, base + 6, base + 7)]
+        jnt += [par] * 8
+    n = len(skeleton)
+    ibm = np.stack([np.linalg.inv(_matrix(p[b], r[b])) for b in range(n)])
+    jn = np.zeros((len(pos), 4), np.int64)
+    jn[:, 0] = jnt
+    w = np.zeros((len(pos), 4), np.float32)
+    w[:, 0] = 1.0
+    return SkinnedMesh("bones", np.asarray(pos, np.float32).reshape(-1, 3), None,
+                       np.asarray(idx, np.uint32).reshape(-1, 3), jn, w, ibm)
 
 
 def _unit_weights(w):

@@ -212,3 +212,31 @@ def test_skinned_meshes_are_carried_through(tmp_path):
     lp, lr, _ = walk_clip(other, 3)
     with pytest.raises(ValueError, match="meshes"):
         save_gltf(tmp_path / "x.glb", other, lp, lr, 30.0, meshes=a.meshes)
+
+
+def test_stick_figure_follows_its_bones(tmp_path):
+    from meep_ik.gltf import stick_figure
+    from meep_ik.quat import q_conj, q_mul, q_rotate
+
+    sk = humanoid_skeleton()
+    mesh = stick_figure(sk)
+    bones = int((sk.parents >= 0).sum())
+    assert mesh.positions.shape == (8 * bones, 3) and mesh.indices.shape == (12 * bones, 3)
+    assert (mesh.weights[:, 0] == 1).all() and (mesh.weights[:, 1:] == 0).all()
+    # skinned by a pose: each vertex moves rigidly with the bone it is bound to
+    lp, lr, _ = walk_clip(sk, 5)
+    wp, wr = sk.forward_kinematics(lp[4], lr[4], dtype=np.float64)
+    rp, rr = sk.forward_kinematics(dtype=np.float64)
+    j = mesh.joints[:, 0]
+    local = mesh.positions - rp[j]                         # in the rest pose, about the joint
+    moved = wp[j] + q_rotate(q_mul(wr[j], q_conj(rr[j])), local)
+    M = np.einsum("vab,vb->va", np.stack([_mat(wp[b], wr[b]) for b in j]) @ mesh.inverse_bind[j],
+                  np.c_[mesh.positions, np.ones(len(j))])[:, :3]
+    np.testing.assert_allclose(M, moved, atol=1e-5)
+    save_gltf(tmp_path / "s.glb", sk, lp, lr, 60.0, meshes=[mesh])
+    assert len(load_gltf(tmp_path / "s.glb").meshes) == 1
+
+
+def _mat(t, q):
+    from meep_ik.gltf import _matrix
+    return _matrix(t, q)

@@ -310,9 +310,6 @@ class InverseKinematicsSystem:
             plan = self._make_plan(world, registry, solvers)     # raises on a bad entity
             if plan.error is None:
                 self._state = plan
-        if plan.params_at != EPOCH.params:
-            plan.refresh_params()
-
         self.queues = {k: [] for k, _, _ in solvers}
         if not plan.meshes:
             self.frame = None
@@ -330,6 +327,9 @@ class InverseKinematicsSystem:
                                  "/ 1BSA solvers only (2BIK first, no constraint depending on "
                                  "another, independent legs); this world's constraints need "
                                  "the registry: set system.adaptation = None")
+        # the registry's solvers read the batches' parameter arrays (the tables keep their own)
+        if plan.params_at != EPOCH.params:
+            plan.refresh_params()
         lp = np.concatenate(plan.anim_positions)
         lr = np.concatenate(plan.anim_rotations)
         self._check_finite(plan.entities, plan.bases, lp, lr)

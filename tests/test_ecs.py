@@ -1838,3 +1838,18 @@ def test_crowd_tables_output_views_and_a_frame_without_terrain():
     world.update(1 / 60)
     for m in meshes:
         np.testing.assert_array_equal(m.pose.local_rotations, m.animated.local_rotations)
+
+
+def test_an_animated_pose_viewing_another_entitys_table_row_is_still_refused():
+    """On crowd tables the output poses are row views of a table; an animated pose made a
+    view of such a row (another entity's output) must still be named, not slip through."""
+    world = World(_flat_heightfield())
+    world.add_system(InverseKinematicsSystem())
+    a, b = Mesh(_SK_REVIEW, position=(5.0, 0.1, 5.0)), Mesh(_SK_REVIEW, position=(6.0, 0.1, 5.0))
+    for m in (a, b):
+        world.create_entity(m, InverseKinematics([IKConstraint("foot-left")]))
+    world.update(1 / 60)
+    assert a.pose.local_rotations.base is not None          # a view of a table row
+    b.animated.local_rotations = a.pose.local_rotations[:]   # another view of that row
+    with pytest.raises(ValueError, match="shares memory"):
+        world.update(1 / 60)

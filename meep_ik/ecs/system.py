@@ -473,7 +473,8 @@ class InverseKinematicsSystem:
                 blocks[j] = self._resolve(eids[j], iks[j], meshes[j], cons[j], registry)
 
         if prev is None or cols is not prev.cols or vis != prev.vis:
-            _check_shared_buffers(eids, cols, vis)
+            tables = self._prev_tables.buffers() if self._prev_tables else frozenset()
+            _check_shared_buffers(eids, cols, vis, tables)
         plan = _Plan(basis, eids, iks, meshes, cols, cons, blocks)
         plan.vis = vis
         self._last = plan
@@ -639,7 +640,7 @@ _POSE_BUFFERS = ("animated.local_positions", "animated.local_rotations",
 _OWNDATA = operator.attrgetter("flags.owndata")
 
 
-def _check_shared_buffers(eids, cols, vis):
+def _check_shared_buffers(eids, cols, vis, tables=frozenset()):
     """Across the visible entities, no output pose array may share memory with another
     entity's animated or output pose array.
 
@@ -649,14 +650,18 @@ def _check_shared_buffers(eids, cols, vis):
     only read).  Distinct arrays that own their memory cannot overlap, so the common case is
     one identity test per array; when some array is a view (of any buffer: another array, a
     memoryview, an mmap) or is used twice, every byte range is compared (the arrays are
-    C-contiguous, checked before, so sharing is overlap).
+    C-contiguous, checked before, so sharing is overlap).  ``tables``: ids of the crowd
+    tables' output arrays (``ecs.tables``): an output pose that is a row of one of them is a
+    disjoint view of memory the table owns, so it counts as an owning array here (an
+    animated pose that is a view of a table does not: it takes the full check).
     """
     arrs, who = [], []
     ents = _pick(eids, vis)
     for c, name in enumerate(_POSE_BUFFERS):
         arrs.extend(_pick(cols[4 + c], vis))
         who.extend(zip(ents, repeat(name), repeat(c >= 2)))
-    if all(map(_OWNDATA, arrs)) and len(set(map(id, arrs))) == len(arrs):
+    if (all(a.flags.owndata or (w[2] and id(a.base) in tables) for a, w in zip(arrs, who))
+            and len(set(map(id, arrs))) == len(arrs)):
         return
     # one array read by many entities is one range; an array that is written stays in once
     # per use, so that a second use of it overlaps

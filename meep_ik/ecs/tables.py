@@ -186,6 +186,12 @@ class CrowdTables:
         plan.cols[6][:] = [getattr(x, "local_positions", None) for x in poses]
         plan.cols[7][:] = [getattr(x, "local_rotations", None) for x in poses]
 
+    def buffers(self):
+        """Ids of the tables' output pose arrays (the visible meshes' ``pose`` arrays are
+        row views of them)."""
+        return frozenset(id(c._t[k]) for c, *_ in self.groups
+                         for k in ("pose_positions", "pose_rotations"))
+
     def finite(self):
         """Whether every gathered animated pose is finite (NaN / inf: the caller names it)."""
         return all(np.isfinite(c._t["animated_positions"][:len(c)]).all()

@@ -502,8 +502,9 @@ def save_gltf(path, skeleton, local_positions, local_rotations, fps, *, root_pos
     :class:`~meep_ik.Terrain` written as a mesh (its triangles, flat normals per vertex
     averaged).  ``meshes``: :class:`SkinnedMesh` es of this skeleton (``load_gltf``'s) drawn
     on every character, bound with their own inverse bind matrices.  ``path`` ending in
-    ``.glb``: binary; ``.gltf``: JSON with the buffer embedded.  Every character is a node hierarchy with a skin (inverse bind matrices from
-    the rest pose) and channels of every joint's translation and rotation per frame.
+    ``.glb``: binary; ``.gltf``: JSON with the buffer embedded.  Every character is a node
+    hierarchy with a skin (inverse bind matrices: the meshes', else the rest pose's) and
+    channels of every joint's translation and rotation per frame.
     """
     pg = _pygltflib()
     if not isinstance(skeleton, Skeleton):

@@ -380,6 +380,9 @@ def adapted_walk(heights=None, spacing=0.5, characters=24, frames=240, out=print
                              ("Meep's 2BIK + 1BSA", None, dict(offset=ankle)),
                              ("adapted (Adaptation())", Adaptation(),
                               dict(keep=outdir is not None, progress=progress))):
+        if ad is not None and ad.hips:
+            out("  (the adapted frame's kernels load now; the first run after an install "
+                "compiles them, ~20 s)")
         r = play_on_terrain(sk, lp, lr, travel, terrain, characters, frames, ad, fps,
                             (extent[0], extent[1]), seed=seed, **opts)
         src, res, floors, dt = r[:4]
@@ -492,8 +495,13 @@ def _progress(total, out):
             if f == 0 or (f + 1) % max(1, total // 4) == 0:
                 out(f"  frame {f + 1} of {total}")
         return tick, lambda: None
-    bar = tqdm(total=total, desc="  adapted crowd", unit="frame", leave=False)
-    return (lambda f: bar.update(1)), bar.close
+    bar = []                          # made at the first frame: the bar shows that run only
+
+    def tick(f):
+        if not bar:
+            bar.append(tqdm(total=total, desc="  adapted crowd", unit="frame", leave=False))
+        bar[0].update(1)
+    return tick, (lambda: bar and bar[0].close())
 
 
 def main(argv=None, out=print):

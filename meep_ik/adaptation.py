@@ -141,8 +141,8 @@ class ContactQuality(NamedTuple):
                 f"{self.source_slide * 1e3:.2f})")
 
 
-def contact_quality(terrain, source, output, floor, dt, up=(0.0, 1.0, 0.0), height=0.02,
-                    speed=0.2):
+def contact_quality(terrain, source, output, floor, dt: float, up=(0.0, 1.0, 0.0),
+                    height: float = 0.02, speed: float = 0.2) -> ContactQuality:
     """Contact figures of a clip played over ``terrain``, before vs after IK.
 
     ``source`` / ``output``: (F, m, L, 3) world ankle positions per frame, character and

@@ -372,7 +372,7 @@ def _float_ok(t):
         return False
 
 
-def quaternions_to_euler(axes, quaternions):
+def quaternions_to_euler(axes: str, quaternions) -> np.ndarray:
     """Degrees (..., 3) of the intrinsic rotations ``axes`` (three distinct letters of
     ``"XYZ"``, applied left to right) that make the unit quaternions (..., 4) (x, y, z, w):
     the inverse of :func:`euler_to_quaternions`.  The middle angle is in [-90, 90]; at
@@ -433,8 +433,8 @@ _DEFAULT_ROOT = ("Xposition", "Yposition", "Zposition", "Zrotation", "Yrotation"
 _DEFAULT_JOINT = ("Zrotation", "Yrotation", "Xrotation")
 
 
-def write_bvh(path, skeleton, local_positions, local_rotations, frame_time, *, channels=None,
-              end_sites=None, scale=1.0):
+def write_bvh(path: str | os.PathLike, skeleton: Skeleton, local_positions, local_rotations,
+              frame_time: float, *, channels=None, end_sites=None, scale: float = 1.0) -> None:
     """Write a skeleton and its frames as a BVH file.
 
     ``skeleton``: a :class:`~meep_ik.skeleton.Skeleton` (its rest local positions are the

@@ -161,9 +161,11 @@ class Crowd:
     storage: take them again after.
     """
 
-    def __init__(self, skeleton, count=0, *, legs=("foot-left", "foot-right"), two_bone=True,
-                 one_bone=True, terrain=None, up=(0.0, 1.0, 0.0), eps=1e-3, soften=0.0,
-                 parallel=False, adaptation=Adaptation()):
+    def __init__(self, skeleton: Skeleton, count: int = 0, *,
+                 legs=("foot-left", "foot-right"), two_bone=True, one_bone=True,
+                 terrain: Terrain | None = None, up=(0.0, 1.0, 0.0), eps: float = 1e-3,
+                 soften: float = 0.0, parallel: bool = False,
+                 adaptation: Adaptation | None = Adaptation()) -> None:
         if not isinstance(skeleton, Skeleton):
             raise TypeError(f"skeleton: expected a meep_ik.skeleton.Skeleton, got "
                             f"{type(skeleton).__name__}")
@@ -289,7 +291,7 @@ class Crowd:
         self._p2 = _K.Params(*(t[f + "2"] for f in SolverTable._FIELDS))
         self._p1 = _K.Params(*(t[f + "1"] for f in SolverTable._FIELDS))
 
-    def add(self, n=1):
+    def add(self, n: int = 1) -> np.ndarray:
         """Append ``n`` characters (rest pose, identity root at the origin, in view, default
         parameters: offset 0, distance (0, 0.1), strength 1, limit 0.9 pi, default axis);
         returns their indices."""
@@ -321,7 +323,7 @@ class Crowd:
         self._count = c + n
         return np.arange(c, c + n)
 
-    def remove(self, indices):
+    def remove(self, indices) -> None:
         """Remove the characters at ``indices`` (ints or a bool mask); the others keep their
         order (indices after a removed one move down)."""
         keep = np.ones(self._count, np.bool_)
@@ -446,7 +448,7 @@ class Crowd:
             self._sc = {key: sc}           # one layout kept: the one in use
         return sc
 
-    def update(self, dt=None):
+    def update(self, dt: float | None = None) -> None:
         """Solve one frame for every character in view.  ``dt``: seconds since the last
         frame (finite, >= 0 with adaptation), or None; Meep's frame is stateless, the
         adapted one reads ``dt`` for its smoothing, plant speeds and rates (None or 0: a

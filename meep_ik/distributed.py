@@ -197,7 +197,7 @@ class DistributedCrowd:
     def __len__(self):
         return self._m
 
-    def add(self, n=1):
+    def add(self, n: int = 1) -> np.ndarray:
         """Append ``n`` characters (the defaults of ``Crowd.add``); re-shards the crowd.
         Returns their indices."""
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
@@ -318,7 +318,7 @@ class DistributedCrowd:
         return rows
 
     # ------------------------------------------------------------------ frame
-    def update(self, dt=None):
+    def update(self, dt: float | None = None) -> None:
         """One frame on every shard at once (see ``Crowd.update``).  The fetched output poses
         land in ``pose_positions`` / ``pose_rotations`` once every shard has answered;
         errors name the character by its index in the whole crowd, before anything is

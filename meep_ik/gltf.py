@@ -221,7 +221,7 @@ def _sample(times, values, interp, at, rotation):
     return out
 
 
-def load_gltf(path, skin=0):
+def load_gltf(path: str | os.PathLike, skin: int = 0) -> GltfAsset:
     """Read a glTF 2.0 file (``.gltf`` or ``.glb``): the joints of skin ``skin`` as a
     skeleton and every animation as a :class:`GltfClip`.  Returns :class:`GltfAsset`.
 
@@ -436,7 +436,7 @@ class _Blob:
         return len(self.g.accessors) - 1
 
 
-def stick_figure(skeleton, radius=0.025):
+def stick_figure(skeleton: Skeleton, radius: float = 0.025) -> SkinnedMesh:
     """A :class:`SkinnedMesh` that shows ``skeleton`` in any viewer: a square tube of half
     width ``radius`` (metres) along each bone, from its parent's joint to its own, bound
     rigidly to the parent (the bone that moves it), in the rest pose."""
@@ -491,8 +491,9 @@ def _matrix(t, r):
     return M
 
 
-def save_gltf(path, skeleton, local_positions, local_rotations, fps, *, root_positions=None,
-              root_rotations=None, terrain=None, meshes=(), name="meep_ik"):
+def save_gltf(path: str | os.PathLike, skeleton: Skeleton, local_positions, local_rotations,
+              fps: float, *, root_positions=None, root_rotations=None, terrain=None,
+              meshes=(), name: str = "meep_ik") -> None:
     """Write characters of one rig and their animation (and a terrain) as glTF 2.0.
 
     ``local_positions`` / ``local_rotations``: (F, n, 3) / (F, n, 4) for one character or

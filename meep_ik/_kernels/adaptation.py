@@ -36,7 +36,6 @@ from .crowd import stage_e as crowd_stage_e
 from .heightfield import hf_raycast
 from .one_bone import align_serial, ground_contact
 from .quat import q_from_unit_vectors, q_mul, q_rotate
-from .two_bone import NON_FINITE
 
 #: Options, scalars.  ``hips``: lower the pelvis; ``hip_speed`` (m/s) its most change per
 #: second, ``hip_tau`` (s) the time constant of its critically damped follower; ``lock``: 0 off, 1 plants detected
@@ -351,7 +350,7 @@ def stage_c(k0, k1, w, active, lr, rig, p2, p1, st, op, up, eps, sc, res):
                     st.planted[i, leg] = False
             w2[s] = f32(st2_[i, leg] * res.inf2[i, leg]) if has2[leg] else f32(0.0)
             t32[s, 0], t32[s, 1], t32[s, 2] = f32(ex), f32(ey), f32(ez)
-    stage_two_bone(k0, k1, w, active, lr, rig, eps, f32(0.0), sc)
+    stage_two_bone(k0, k1, w, active, lr, rig, lim2_, eps, f32(0.0), sc, res)
 
 
 @jit
@@ -370,12 +369,12 @@ def _limit_turn(ax, ay, az, aw, bx, by, bz, bw, ch, sh):
 @jit
 def stage_d(k0, k1, w, active, lp, lr, root_r, rig, p2, p1, st, op, axis, default_axis, up, sc,
             res):
-    """The limits, forward kinematics of each moved leg from the lowered hips, the feet."""
-    lim2_, st1_, lim1_ = p2.limit, p1.strength, p1.limit
+    """Forward kinematics of each moved leg (limited in ``stage_two_bone``) from the
+    lowered hips, the feet."""
+    st1_, lim1_ = p1.strength, p1.limit
     fkp, fkr = sc.fkp[w], sc.fkr[w]
     cn, fresh = sc.cn[w], sc.ad_new[w]
     alr, blr, alr0, blr0 = sc.tb_alr[w], sc.tb_blr[w], sc.tb_alr0[w], sc.tb_blr0[w]
-    w2, stt = sc.tb_w[w], sc.tb_st[w]
     rot, par, ax1, nr = sc.ob_rot[w], sc.ob_par[w], sc.ob_axis[w], sc.ob_normal[w]
     w1, lim, out = sc.ob_w[w], sc.ob_limit[w], sc.ob_out[w]
     legs, fk_legs, has2, has1 = rig.legs, rig.fk_legs, rig.has2, rig.has1
@@ -393,21 +392,7 @@ def stage_d(k0, k1, w, active, lp, lr, root_r, rig, p2, p1, st, op, axis, defaul
         for leg in range(L):
             s = kk * L + leg
             ja, jc = fk_legs[leg, 0], fk_legs[leg, 2]
-            wrote = False
-            if has2[leg]:
-                x0, y0, z0, q0, ca = _clamp_delta(alr0[s, 0], alr0[s, 1], alr0[s, 2], alr0[s, 3],
-                                                  alr[s, 0], alr[s, 1], alr[s, 2], alr[s, 3],
-                                                  lim2_[i, leg])
-                x1, y1, z1, q1_, cb = _clamp_delta(blr0[s, 0], blr0[s, 1], blr0[s, 2],
-                                                   blr0[s, 3], blr[s, 0], blr[s, 1], blr[s, 2],
-                                                   blr[s, 3], lim2_[i, leg])
-                alr[s, 0], alr[s, 1], alr[s, 2], alr[s, 3] = x0, y0, z0, q0
-                blr[s, 0], blr[s, 1], blr[s, 2], blr[s, 3] = x1, y1, z1, q1_
-                wrote = res.hit[i, leg] and w2[s] > 0.0 and (stt[s] & NON_FINITE) == 0
-                res.w2[i, leg] = w2[s]
-                res.status[i, leg] = stt[s]
-                res.written2[i, leg] = wrote
-                res.clamped[i, leg] = (ca or cb) and wrote
+            wrote = has2[leg] and res.written2[i, leg]
             w1[s] = f32(0.0)
             if not has1[leg] or op.feet == 0:
                 continue

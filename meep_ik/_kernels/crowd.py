@@ -403,15 +403,16 @@ def stage_c(k0, k1, w, active, lr, rig, p1, p2, up, eps, soften, sc, res):
             ok = 1.0 if limb > 1e-6 else 0.0
             w2[s] = f32(st2_[i, leg] * infl * ok) if has2[leg] else f32(0.0)
             t32[s, 0], t32[s, 1], t32[s, 2] = f32(tx - ax_), f32(ty - ay_), f32(tz - az_)
-    stage_two_bone(k0, k1, w, active, lr, rig, eps, soften, sc)
+    stage_two_bone(k0, k1, w, active, lr, rig, lim2_, eps, soften, sc, res)
 
 
 @jit
-def stage_two_bone(k0, k1, w, active, lr, rig, eps, soften, sc):
+def stage_two_bone(k0, k1, w, active, lr, rig, limit, eps, soften, sc, res):
     """The two-bone batch of active characters ``k0:k1``, each leg recentred on its hip A
     (``tb_t`` / ``tb_w``, its target and weight, written before): the bones from forward
-    kinematics, the animated local rotations (kept in ``tb_alr0`` / ``tb_blr0`` for the
-    limits)."""
+    kinematics, the animated local rotations (kept in ``tb_alr0`` / ``tb_blr0``); then each
+    bone's change clamped to the leg's ``limit`` (m, L) and the two-bone results: written
+    where the contact hit, the weight is > 0 and the solve was finite."""
     fkp, fkr = sc.fkp[w], sc.fkr[w]
     a32, b32, c32, t32 = sc.tb_a[w], sc.tb_b[w], sc.tb_c[w], sc.tb_t[w]
     agr, bgr, alr, blr = sc.tb_agr[w], sc.tb_bgr[w], sc.tb_alr[w], sc.tb_blr[w]
@@ -445,18 +446,38 @@ def stage_two_bone(k0, k1, w, active, lr, rig, eps, soften, sc):
                 blr[s, c] = qb[c]
     two_bone_batch(a32[:n], b32[:n], c32[:n], t32[:n], a32[:n], False, eps, soften, w2[:n],
                    agr[:n], bgr[:n], alr[:n], blr[:n], st[:n], None)
+    has2 = rig.has2
+    for kk in range(k1 - k0):
+        i = active[k0 + kk]
+        for leg in range(L):
+            if not has2[leg]:
+                continue
+            s = kk * L + leg
+            lim2 = limit[i, leg]
+            x0, y0, z0, q0, ca = _clamp_delta(alr0[s, 0], alr0[s, 1], alr0[s, 2], alr0[s, 3],
+                                              alr[s, 0], alr[s, 1], alr[s, 2], alr[s, 3], lim2)
+            x1, y1, z1, q1_, cb = _clamp_delta(blr0[s, 0], blr0[s, 1], blr0[s, 2],
+                                               blr0[s, 3], blr[s, 0], blr[s, 1], blr[s, 2],
+                                               blr[s, 3], lim2)
+            alr[s, 0], alr[s, 1], alr[s, 2], alr[s, 3] = x0, y0, z0, q0
+            blr[s, 0], blr[s, 1], blr[s, 2], blr[s, 3] = x1, y1, z1, q1_
+            wrote = res.hit[i, leg] and w2[s] > 0.0 and (st[s] & NON_FINITE) == 0
+            res.w2[i, leg] = w2[s]
+            res.status[i, leg] = st[s]
+            res.written2[i, leg] = wrote
+            res.clamped[i, leg] = (ca or cb) and wrote
 
 
 @jit
 def stage_d(k0, k1, w, active, lp, lr, root_r, rig, p1, p2, axis, default_axis, up, sc, res):
-    """The limits, forward kinematics of each moved leg and the 1BSA batch (its influence
-    from the moved foot's hover over the leg's contact) for active characters ``k0:k1``."""
+    """Forward kinematics of each moved leg (limited in ``stage_two_bone``) and the 1BSA
+    batch (its influence from the moved foot's hover over the leg's contact) for active
+    characters ``k0:k1``."""
     off2_, lo2_, hi2_, st2_, lim2_ = p2
     off1_, lo1_, hi1_, st1_, lim1_ = p1
     fkp, fkr = sc.fkp[w], sc.fkr[w]
     inf1, cs, cn = sc.inf1[w], sc.cs[w], sc.cn[w]
-    alr, blr, alr0, blr0 = sc.tb_alr[w], sc.tb_blr[w], sc.tb_alr0[w], sc.tb_blr0[w]
-    w2, st = sc.tb_w[w], sc.tb_st[w]
+    alr, blr = sc.tb_alr[w], sc.tb_blr[w]
     rot, par, ax1, nr = sc.ob_rot[w], sc.ob_par[w], sc.ob_axis[w], sc.ob_normal[w]
     w1, lim, out = sc.ob_w[w], sc.ob_limit[w], sc.ob_out[w]
     legs, fk_legs, has2, has1 = rig.legs, rig.fk_legs, rig.has2, rig.has1
@@ -464,27 +485,13 @@ def stage_d(k0, k1, w, active, lp, lr, root_r, rig, p1, p2, axis, default_axis, 
     L = legs.shape[0]
     n = (k1 - k0) * L
     f32 = np.float32
-    # D: limits, forward kinematics of the moved leg, the 1BSA inputs
+    # D: forward kinematics of the moved leg, the 1BSA inputs
     for kk in range(k1 - k0):
         i = active[k0 + kk]
         for leg in range(L):
             s = kk * L + leg
             ja, jb, jc = fk_legs[leg, 0], fk_legs[leg, 1], fk_legs[leg, 2]
-            wrote = False
-            if has2[leg]:
-                lim2 = lim2_[i, leg]
-                x0, y0, z0, q0, ca = _clamp_delta(alr0[s, 0], alr0[s, 1], alr0[s, 2], alr0[s, 3],
-                                                  alr[s, 0], alr[s, 1], alr[s, 2], alr[s, 3], lim2)
-                x1, y1, z1, q1_, cb = _clamp_delta(blr0[s, 0], blr0[s, 1], blr0[s, 2],
-                                                   blr0[s, 3], blr[s, 0], blr[s, 1], blr[s, 2],
-                                                   blr[s, 3], lim2)
-                alr[s, 0], alr[s, 1], alr[s, 2], alr[s, 3] = x0, y0, z0, q0
-                blr[s, 0], blr[s, 1], blr[s, 2], blr[s, 3] = x1, y1, z1, q1_
-                wrote = res.hit[i, leg] and w2[s] > 0.0 and (st[s] & NON_FINITE) == 0
-                res.w2[i, leg] = w2[s]
-                res.status[i, leg] = st[s]
-                res.written2[i, leg] = wrote
-                res.clamped[i, leg] = (ca or cb) and wrote
+            wrote = has2[leg] and res.written2[i, leg]
             if not has1[leg]:
                 continue
             # the shin's world rotation and the knee / foot positions after the two-bone write

@@ -39,6 +39,7 @@ from itertools import chain
 
 import numpy as np
 
+from .quat import q_mul
 from .skeleton import BoneMapping, Skeleton
 
 __all__ = ["BVH", "read_bvh", "write_bvh", "euler_to_quaternions", "quaternions_to_euler"]
@@ -382,17 +383,7 @@ def quaternions_to_euler(axes: str, quaternions) -> np.ndarray:
                          f"{axes!r}")
     q = np.asarray(quaternions, np.float64)
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    R = np.empty(q.shape[:-1] + (3, 3))
-    R[..., 0, 0] = 1 - 2 * (y * y + z * z)
-    R[..., 0, 1] = 2 * (x * y - z * w)
-    R[..., 0, 2] = 2 * (x * z + y * w)
-    R[..., 1, 0] = 2 * (x * y + z * w)
-    R[..., 1, 1] = 1 - 2 * (x * x + z * z)
-    R[..., 1, 2] = 2 * (y * z - x * w)
-    R[..., 2, 0] = 2 * (x * z - y * w)
-    R[..., 2, 1] = 2 * (y * z + x * w)
-    R[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    R = _matrix(q)
     i, j, k = (_AXES[a] for a in axes.upper())
     s = 1.0 if (j - i) % 3 == 1 else -1.0          # cyclic order (XYZ, YZX, ZXY) or not
     # R = Ri(a) Rj(b) Rk(c): R[i, k] = s sin b, and a, c from the i-row and k-column
@@ -408,17 +399,10 @@ def quaternions_to_euler(axes: str, quaternions) -> np.ndarray:
         qb = np.zeros(half.shape + (4,))
         qb[..., j] = -np.sin(half)
         qb[..., 3] = np.cos(half)
-        M = _matrix(_qmul(q[lock], qb))
+        M = _matrix(q_mul(q[lock], qb))
         a[lock] = np.arctan2(M[..., k2, j2], M[..., j2, j2])
         c[lock] = 0.0
     return np.degrees(np.stack([a, b, c], axis=-1))
-
-
-def _qmul(a, b):
-    av, aw = a[..., :3], a[..., 3:]
-    bv, bw = b[..., :3], b[..., 3:]
-    return np.concatenate([aw * bv + bw * av + np.cross(av, bv),
-                           aw * bw - np.sum(av * bv, -1, keepdims=True)], -1)
 
 
 def _matrix(q):

@@ -33,6 +33,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from .quat import q_mul, q_rotate
 from .skeleton import BoneMapping, Skeleton
 
 __all__ = ["GltfClip", "GltfAsset", "SkinnedMesh", "load_gltf", "save_gltf",
@@ -94,18 +95,6 @@ class GltfAsset(NamedTuple):
 
 
 # ------------------------------------------------------------------ quaternion / TRS maths
-
-def _qmul(a, b):
-    av, aw = a[..., :3], a[..., 3:]
-    bv, bw = b[..., :3], b[..., 3:]
-    return np.concatenate([aw * bv + bw * av + np.cross(av, bv),
-                           aw * bw - np.sum(av * bv, -1, keepdims=True)], -1)
-
-
-def _rotate(q, v):
-    t = 2.0 * np.cross(q[..., :3], v)
-    return v + q[..., 3:] * t + np.cross(q[..., :3], t)
-
 
 def _from_matrix(m):
     """(translation, rotation x y z w, scale) of a column-major glTF 4x4 matrix (16,)."""
@@ -306,8 +295,8 @@ def load_gltf(path: str | os.PathLike, skin: int = 0) -> GltfAsset:
             if not np.allclose(ns, ns[0], rtol=1e-5):
                 warnings.warn(f"node {node}: non-uniform scale {ns.tolist()} above the skeleton "
                               "is dropped", stacklevel=3)
-            t = t + _rotate(r, nt * s)
-            r = _qmul(r, nr)
+            t = t + q_rotate(r, nt * s)
+            r = q_mul(r, nr)
             s = s * float(ns[0])
         return t, r, s
     worlds = [ancestors_world(c) if c else None for c in above]
@@ -317,7 +306,7 @@ def load_gltf(path: str | os.PathLike, skin: int = 0) -> GltfAsset:
         if worlds[k] is None:
             return t, r
         wt, wr, ws = worlds[k]
-        return wt + _rotate(np.broadcast_to(wr, r.shape), t * ws), _qmul(np.broadcast_to(wr, r.shape), r)
+        return wt + q_rotate(np.broadcast_to(wr, r.shape), t * ws), q_mul(np.broadcast_to(wr, r.shape), r)
 
     names, seen = [], set()
     rest_t = np.zeros((n, 3))
